@@ -1,0 +1,43 @@
+"""sidiff: force-domain diffusion policies for search and high-precision insertion (SI-Diff).
+
+Importing ``sidiff`` is cheap: Newton, Warp and MuJoCo load only when a simulation is built.
+"""
+
+from __future__ import annotations
+
+from importlib import import_module
+from typing import TYPE_CHECKING
+
+__version__ = "0.1.0"
+
+_LAZY = {
+    "ShapeSpec": "sidiff.shapes",
+    "ShapeSpecError": "sidiff.shapes",
+    "load_shape": "sidiff.shapes",
+    "available_shapes": "sidiff.shapes",
+    "SceneConfig": "sidiff.config",
+    "load_scene_config": "sidiff.config",
+    "ArmKinematics": "sidiff.kinematics",
+    "LowPassFilter": "sidiff.controller",
+    "PegInHoleSim": "sidiff.sim",
+    "SimulationBlowUp": "sidiff.sim",
+    "OBS_KEYS": "sidiff.sim",
+}
+
+__all__ = [
+    "ShapeSpec", "ShapeSpecError", "load_shape", "available_shapes", "SceneConfig", "load_scene_config",
+    "ArmKinematics", "LowPassFilter", "PegInHoleSim", "SimulationBlowUp", "OBS_KEYS", "__version__",
+]
+
+if TYPE_CHECKING:  # pragma: no cover
+    from sidiff.config import SceneConfig, load_scene_config
+    from sidiff.controller import LowPassFilter
+    from sidiff.kinematics import ArmKinematics
+    from sidiff.shapes import ShapeSpec, ShapeSpecError, available_shapes, load_shape
+    from sidiff.sim import OBS_KEYS, PegInHoleSim, SimulationBlowUp
+
+
+def __getattr__(name: str):
+    if name in _LAZY:
+        return getattr(import_module(_LAZY[name]), name)
+    raise AttributeError(f"module 'sidiff' has no attribute {name!r}")

@@ -1,0 +1,299 @@
+"""Peg and hole geometry from data: one TOML spec per shape in ``envs/shapes/``.
+
+Frames: every polygon here lives in the *hole frame* H, whose origin is the centre of the hole's
+top surface, z up (out of the hole). The peg frame P has the same axes, origin at the centre of the
+peg's tip face, so a perfectly aligned peg resting on the entrance has P = H.
+
+All lengths are metres.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import numpy as np
+
+__all__ = [
+    "ShapeSpec",
+    "ShapeSpecError",
+    "SHAPES_DIR",
+    "available_shapes",
+    "load_shape",
+    "peg_polygon",
+    "hole_polygon",
+    "hole_wall_pieces",
+]
+
+#: Folder holding the shipped shape specs (one ``<name>.toml`` per peg).
+SHAPES_DIR = Path(__file__).resolve().parent.parent / "envs" / "shapes"
+
+_KINDS = ("box", "prism", "cylinder")
+_MAX_CLEARANCE = 5.0e-3  # a "precision" hole with more than 5 mm of play is a typo, not a task
+
+
+class ShapeSpecError(ValueError):
+    """A shape spec is unknown, malformed or geometrically impossible."""
+
+
+@dataclass(frozen=True)
+class ShapeSpec:
+    """Peg and hole of one task, as data.
+
+    Attributes:
+        name: spec name (the file stem).
+        kind: ``"box"`` (size = 2 widths), ``"prism"`` (regular polygon) or ``"cylinder"``.
+        length: peg length along z [m].
+        clearance: hole width minus peg width, per width ``(cx, cy)`` [m]; prisms and cylinders
+            use ``cx`` across every pair of flats.
+        chamfer: width = depth of the 45-degree entrance chamfer of the hole [m].
+        insertion_depth: depth counted as success in the two-stage protocol [m].
+        single_stage_depth: desired-pose shift of the single-stage baseline [m].
+        size: box widths ``(wx, wy)`` [m] (box only).
+        sides: number of polygon sides (prism only).
+        apothem: prism apothem [m] (prism only).
+        diameter: cylinder diameter [m] (cylinder only).
+        hole_sides: sides of the polygonal hole that approximates the cylinder's bore.
+        hole_depth: height of the hole walls [m]; the hole has a floor below it.
+        wall_thickness: radial thickness of the hole walls [m]; must exceed the largest
+            misalignment so that a misaligned peg rests on the top surface.
+        peg_inflation: grows the *peg* by this much across every width [m] while the hole keeps
+            its size; 0 for every task. The physics tests set it above the clearance to build a
+            peg that cannot fit.
+    """
+
+    name: str
+    kind: str
+    length: float
+    clearance: tuple[float, float]
+    chamfer: float
+    insertion_depth: float
+    single_stage_depth: float
+    size: tuple[float, float] | None = None
+    sides: int | None = None
+    apothem: float | None = None
+    diameter: float | None = None
+    hole_sides: int = 128
+    hole_depth: float = 0.030
+    wall_thickness: float = 0.030
+    peg_inflation: float = 0.0
+
+    def __post_init__(self) -> None:
+        if self.kind not in _KINDS:
+            raise ShapeSpecError(f"shape {self.name!r}: unknown kind {self.kind!r}; expected one of {_KINDS}")
+        for cl in self.clearance:
+            if not math.isfinite(cl) or cl <= 0.0:
+                raise ShapeSpecError(f"shape {self.name!r}: clearance must be positive, got {cl!r} m")
+            if cl > _MAX_CLEARANCE:
+                raise ShapeSpecError(
+                    f"shape {self.name!r}: clearance {cl!r} m is absurd (more than {_MAX_CLEARANCE} m)"
+                )
+        if not (math.isfinite(self.peg_inflation) and 0.0 <= self.peg_inflation < _MAX_CLEARANCE):
+            raise ShapeSpecError(f"shape {self.name!r}: peg_inflation {self.peg_inflation!r} m is invalid")
+        if not self.length > 0.0:
+            raise ShapeSpecError(f"shape {self.name!r}: length must be positive, got {self.length!r} m")
+        if self.kind == "box":
+            if self.size is None or len(self.size) != 2 or min(self.size) <= 0.0:
+                raise ShapeSpecError(f"shape {self.name!r}: box needs two positive widths, got size={self.size!r}")
+        elif self.kind == "prism":
+            if self.sides is None or self.sides < 3:
+                raise ShapeSpecError(f"shape {self.name!r}: prism needs sides >= 3, got {self.sides!r}")
+            if self.apothem is None or self.apothem <= 0.0:
+                raise ShapeSpecError(f"shape {self.name!r}: prism apothem must be positive, got {self.apothem!r}")
+        else:
+            if self.diameter is None or self.diameter <= 0.0:
+                raise ShapeSpecError(f"shape {self.name!r}: cylinder diameter must be positive, got {self.diameter!r}")
+            if self.hole_sides < 16:
+                raise ShapeSpecError(f"shape {self.name!r}: hole_sides must be >= 16, got {self.hole_sides!r}")
+        half = self.min_half_width
+        if not math.isfinite(self.chamfer) or self.chamfer < 0.0:
+            raise ShapeSpecError(f"shape {self.name!r}: chamfer must be >= 0, got {self.chamfer!r} m")
+        if self.chamfer >= min(self.wall_thickness, self.hole_depth) or self.chamfer >= half:
+            raise ShapeSpecError(
+                f"shape {self.name!r}: chamfer {self.chamfer!r} m is larger than the hole "
+                f"(half width {half:.4g} m, wall {self.wall_thickness} m, depth {self.hole_depth} m)"
+            )
+        if not 0.0 < self.insertion_depth < self.hole_depth:
+            raise ShapeSpecError(
+                f"shape {self.name!r}: insertion_depth {self.insertion_depth!r} m must lie in (0, hole_depth="
+                f"{self.hole_depth})"
+            )
+        if not 0.0 < self.single_stage_depth <= self.hole_depth:
+            raise ShapeSpecError(f"shape {self.name!r}: single_stage_depth {self.single_stage_depth!r} m is invalid")
+        if self.insertion_depth >= self.length:
+            raise ShapeSpecError(f"shape {self.name!r}: insertion_depth exceeds the peg length {self.length} m")
+
+    @property
+    def min_half_width(self) -> float:
+        """Smallest distance from the peg axis to its side [m]."""
+        if self.kind == "box":
+            return 0.5 * min(self.size)
+        if self.kind == "prism":
+            return self.apothem
+        return 0.5 * self.diameter
+
+    def with_clearance(self, clearance: float | tuple[float, float]) -> ShapeSpec:
+        """The same spec with another clearance [m] (scalar: the same across every width)."""
+        cl = _as_pair(clearance, self.name)
+        return replace(self, clearance=cl)
+
+    def peg_half_widths(self) -> tuple[float, float]:
+        """Half widths of the peg along x and y of H (prism/cylinder: apothem twice) [m]."""
+        g = 0.5 * self.peg_inflation
+        if self.kind == "box":
+            return (0.5 * self.size[0] + g, 0.5 * self.size[1] + g)
+        r = (self.apothem if self.kind == "prism" else 0.5 * self.diameter) + g
+        return (r, r)
+
+
+def _as_pair(value, name: str) -> tuple[float, float]:
+    if isinstance(value, (int, float)):
+        return (float(value), float(value))
+    vals = tuple(float(v) for v in value)
+    if len(vals) != 2:
+        raise ShapeSpecError(f"shape {name!r}: clearance must be a number or two numbers, got {value!r}")
+    return vals
+
+
+def available_shapes(directory: Path | None = None) -> list[str]:
+    """Names of the specs in ``directory`` (default: the shipped ``envs/shapes``)."""
+    return sorted(p.stem for p in (directory or SHAPES_DIR).glob("*.toml"))
+
+
+def load_shape(
+    name: str, *, clearance: float | tuple[float, float] | None = None, chamfer: float | None = None,
+    directory: Path | None = None,
+) -> ShapeSpec:
+    """Load the spec ``<directory>/<name>.toml``.
+
+    Args:
+        name: shape name, e.g. ``"cuboid"``.
+        clearance: override of the spec's clearance [m].
+        chamfer: override of the entrance chamfer [m]; default: the spec's value, else the
+            calibrated default of ``envs/scene.toml``.
+        directory: where to look (default: the shipped ``envs/shapes``).
+    """
+    directory = directory or SHAPES_DIR
+    path = directory / f"{name}.toml"
+    if not path.is_file():
+        raise ShapeSpecError(f"unknown shape {name!r}; available: {', '.join(available_shapes(directory))}")
+    with path.open("rb") as fh:
+        raw = tomllib.load(fh)
+    if raw.get("name", name) != name:
+        raise ShapeSpecError(f"{path}: name {raw.get('name')!r} does not match the file name {name!r}")
+    kind = raw.get("kind")
+    kw: dict = {}
+    if kind == "prism":
+        sides = int(raw["sides"])
+        if "flat_to_flat" in raw:
+            apothem = 0.5 * float(raw["flat_to_flat"])
+        elif "side" in raw:
+            apothem = float(raw["side"]) / (2.0 * math.tan(math.pi / sides))
+        else:
+            raise ShapeSpecError(f"{path}: a prism needs 'flat_to_flat' or 'side'")
+        kw.update(sides=sides, apothem=apothem)
+    elif kind == "box":
+        kw.update(size=tuple(float(v) for v in raw.get("size", ())))
+    elif kind == "cylinder":
+        kw.update(diameter=float(raw.get("diameter", 0.0)), hole_sides=int(raw.get("hole_sides", 128)))
+    if chamfer is None:
+        from sidiff.config import load_scene_config  # noqa: PLC0415 - config imports shapes' folder only
+
+        chamfer = float(raw.get("chamfer", load_scene_config().hole.chamfer))
+    known = {"name", "kind", "size", "sides", "flat_to_flat", "side", "diameter", "hole_sides", "length",
+             "clearance", "chamfer", "insertion_depth", "single_stage_depth", "hole_depth", "wall_thickness"}
+    unknown = set(raw) - known
+    if unknown:
+        raise ShapeSpecError(f"{path}: unknown keys {sorted(unknown)}")
+    try:
+        return ShapeSpec(
+            name=name,
+            kind=str(kind),
+            length=float(raw["length"]),
+            clearance=_as_pair(raw["clearance"] if clearance is None else clearance, name),
+            chamfer=float(chamfer),
+            insertion_depth=float(raw["insertion_depth"]),
+            single_stage_depth=float(raw.get("single_stage_depth", raw["insertion_depth"])),
+            hole_depth=float(raw.get("hole_depth", 0.030)),
+            wall_thickness=float(raw.get("wall_thickness", 0.030)),
+            **kw,
+        )
+    except KeyError as exc:
+        raise ShapeSpecError(f"{path}: missing key {exc.args[0]!r}") from None
+
+
+def _regular_polygon(sides: int, apothem: float, phase: float) -> np.ndarray:
+    """CCW vertices (sides, 2) of a regular polygon with the given apothem; the first edge's normal
+    points at angle ``phase``."""
+    r = apothem / math.cos(math.pi / sides)
+    ang = phase - math.pi / sides + 2.0 * math.pi * np.arange(sides) / sides
+    return np.stack([r * np.cos(ang), r * np.sin(ang)], axis=1)
+
+
+def _prism_phase(sides: int) -> float:
+    # One flat faces -y, so the triangle points along +y and the hexagon has flats on +-y.
+    return -math.pi / 2.0
+
+
+def peg_polygon(spec: ShapeSpec) -> np.ndarray:
+    """Cross-section of the peg in the hole frame, CCW vertices (n, 2) [m] (cylinder: the bore
+    polygon's orientation with the peg's radius as apothem, used for drawing only)."""
+    g = 0.5 * spec.peg_inflation
+    if spec.kind == "box":
+        hx, hy = 0.5 * spec.size[0] + g, 0.5 * spec.size[1] + g
+        return np.array([[hx, -hy], [hx, hy], [-hx, hy], [-hx, -hy]])
+    if spec.kind == "prism":
+        return _regular_polygon(spec.sides, spec.apothem + g, _prism_phase(spec.sides))
+    return _regular_polygon(spec.hole_sides, 0.5 * spec.diameter + g, 0.0)
+
+
+def hole_polygon(spec: ShapeSpec) -> np.ndarray:
+    """Opening of the hole below the chamfer, CCW vertices (n, 2) [m]: the peg polygon with every
+    flat moved out by half the clearance (so hole width = peg width + clearance)."""
+    if spec.kind == "box":
+        hx = 0.5 * (spec.size[0] + spec.clearance[0])
+        hy = 0.5 * (spec.size[1] + spec.clearance[1])
+        return np.array([[hx, -hy], [hx, hy], [-hx, hy], [-hx, -hy]])
+    if spec.kind == "prism":
+        return _regular_polygon(spec.sides, spec.apothem + 0.5 * spec.clearance[0], _prism_phase(spec.sides))
+    return _regular_polygon(spec.hole_sides, 0.5 * (spec.diameter + spec.clearance[0]), 0.0)
+
+
+def _offset_polygon(poly: np.ndarray, dist: float) -> np.ndarray:
+    """Move every edge of a convex CCW polygon outward by ``dist`` [m]; returns the new vertices."""
+    n = len(poly)
+    edges = np.roll(poly, -1, axis=0) - poly
+    normals = np.stack([edges[:, 1], -edges[:, 0]], axis=1)
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    n_prev = np.roll(normals, 1, axis=0)  # normal of the edge ending at vertex i
+    bis = n_prev + normals
+    scale = dist / (1.0 + np.sum(n_prev * normals, axis=1))
+    out = poly + bis * scale[:, None]
+    assert out.shape == (n, 2)
+    return out
+
+
+def hole_wall_pieces(spec: ShapeSpec) -> list[np.ndarray]:
+    """Convex pieces of the hole walls, each an array (10, 3) of vertices in the hole frame [m].
+
+    Piece i spans edge i of :func:`hole_polygon` (mitred at the vertices), from z = -hole_depth to
+    z = 0, with the inner top edge cut by a 45-degree chamfer of width = depth ``spec.chamfer``.
+    The convex hull of each vertex set is the piece.
+    """
+    inner = hole_polygon(spec)
+    outer = _offset_polygon(inner, spec.wall_thickness)
+    top_inner = _offset_polygon(inner, spec.chamfer) if spec.chamfer > 0.0 else inner
+    zb, zt, zc = -spec.hole_depth, 0.0, -spec.chamfer
+    pieces = []
+    n = len(inner)
+    for i in range(n):
+        j = (i + 1) % n
+        v = [
+            (*inner[i], zb), (*inner[j], zb), (*outer[j], zb), (*outer[i], zb),
+            (*inner[i], zc), (*inner[j], zc),
+            (*top_inner[i], zt), (*top_inner[j], zt), (*outer[j], zt), (*outer[i], zt),
+        ]
+        pieces.append(np.asarray(v, dtype=np.float64))
+    return pieces

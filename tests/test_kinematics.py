@@ -1,0 +1,61 @@
+import pytorch_kinematics as pk
+import torch
+
+from sidiff.controller import LowPassFilter, check_wrench, wrench_from_joint_torques
+from sidiff.kinematics import ArmKinematics, panda_urdf_path
+
+
+def test_fused_kinematics_match_pytorch_kinematics():
+    chain = pk.build_serial_chain_from_urdf(panda_urdf_path().read_bytes(), "panda_hand_tcp").to(dtype=torch.float64)
+    kin = ArmKinematics()
+    q = torch.randn(16, 7, dtype=torch.float64, generator=torch.Generator().manual_seed(0))
+    p, r, jac = kin.forward(q)
+    t = chain.forward_kinematics(q).get_matrix()
+    flip = torch.diag(torch.tensor([1.0, -1.0, -1.0], dtype=torch.float64))
+    assert torch.allclose(jac, chain.jacobian(q), atol=1e-9)
+    assert torch.allclose(p, t[:, :3, 3], atol=1e-9)
+    assert torch.allclose(r, t[:, :3, :3] @ flip, atol=1e-9)
+
+
+def test_ik_reaches_target():
+    kin = ArmKinematics()
+    q0 = torch.tensor([[0.0, -0.3, 0.0, -2.2, 0.0, 1.9, 0.785]], dtype=torch.float64)
+    target = torch.tensor([[0.5, 0.01, 0.25]], dtype=torch.float64)
+    q = kin.inverse(target, torch.eye(3, dtype=torch.float64)[None], q0)
+    p, r, _ = kin.forward(q)
+    assert torch.allclose(p, target, atol=1e-8)
+    assert torch.allclose(r[0], torch.eye(3, dtype=torch.float64), atol=1e-7)
+
+
+def test_wrench_round_trip():
+    kin = ArmKinematics()
+    q = torch.tensor([[0.0, -0.3, 0.0, -2.2, 0.0, 1.9, 0.785]], dtype=torch.float64)
+    _, r, jac = kin.forward(q)
+    je = kin.to_ee(jac, r)
+    f = torch.tensor([[1.0, -2.0, 7.0, 0.1, 0.2, -0.3]], dtype=torch.float64)
+    tau = (je.transpose(1, 2) @ f[:, :, None])[..., 0]
+    assert torch.allclose(wrench_from_joint_torques(tau, je), f, atol=1e-10)
+
+
+def test_low_pass_filter_unit_gain_and_smoothing():
+    filt = LowPassFilter(30.0, 1e-3, (2, 6))
+    u = torch.ones(2, 6, dtype=torch.float64)
+    first = filt(u)
+    assert float(first.max()) < 0.02  # a step is not passed through at once
+    for _ in range(300):
+        y = filt(u)
+    assert torch.allclose(y, u, atol=1e-6)
+
+
+def test_check_wrench_errors():
+    import pytest
+
+    with pytest.raises(ValueError, match=r"shape \(2, 6\), got \(2, 5\)"):
+        check_wrench(torch.zeros(2, 5), 2)
+    bad = torch.zeros(2, 6)
+    bad[1, 3] = float("nan")
+    with pytest.raises(ValueError, match="nan at world 1, axis 3"):
+        check_wrench(bad, 2)
+    bad[1, 3] = float("inf")
+    with pytest.raises(ValueError, match="inf"):
+        check_wrench(bad, 2)

@@ -1,0 +1,161 @@
+"""Physics validation on the CPU (issue 2): the numbers here are the acceptance criteria."""
+
+import mujoco
+import numpy as np
+import pytest
+import torch
+
+from sidiff.shapes import hole_polygon, load_shape
+from sidiff.sim import PegInHoleSim, SimulationBlowUp
+
+F64 = torch.float64
+STEPS = 2000  # 2 s at 1 kHz
+
+
+def _run(sim, f_ff, steps=STEPS):
+    depth0 = sim.depth().clone()
+    hist = []
+    for _ in range(steps):
+        sig = sim.control_step(f_ff)
+        hist.append((sig.f_ext.clone(), sig.f_in.clone(), sig.command.clone()))
+    return depth0, hist
+
+
+@pytest.fixture(scope="module")
+def cuboid_run():
+    """World 0 aligned and pushed 20 mm down; 1: 3 mm off, F_ff = 0; 2: 3 mm off, pressed with 7 N;
+    3: 5 cm above the hole in free space."""
+    sim = PegInHoleSim("cuboid", clearance=1e-4, num_envs=4)
+    off = torch.tensor([[0.0, 0.0], [0.003, 0.0], [0.0, -0.003], [0.0, 0.0]], dtype=F64)
+    sim.reset(off)
+    sim.reset(off, mask=torch.tensor([False, False, False, True]), lift=0.05)
+    sim.shift_desired_along_z(torch.tensor([-0.02, 0.0, 0.0, 0.0], dtype=F64))
+    f = torch.zeros(4, 6, dtype=F64)
+    f[2, 2] = -7.0
+    depth0, hist = _run(sim, f)
+    return sim, depth0, hist
+
+
+def test_aligned_peg_goes_in(cuboid_run):
+    sim, depth0, _ = cuboid_run
+    assert float(sim.depth()[0]) >= 0.015
+
+
+def test_misaligned_peg_rests_on_surface(cuboid_run):
+    sim, depth0, _ = cuboid_run
+    assert abs(float(sim.depth()[1] - depth0[1])) < 1e-3
+
+
+def test_pressing_force_settles_and_internal_wrench_matches(cuboid_run):
+    _, _, hist = cuboid_run
+    f_ext = torch.stack([h[0][2] for h in hist[-500:]])
+    f_in = torch.stack([h[1][2] for h in hist[-500:]])
+    cmd = torch.stack([h[2][2] for h in hist[-500:]])
+    assert abs(float(f_ext[:, 2].mean()) - 7.0) < 0.7
+    assert float((f_ext[:, 2] - 7.0).abs().max()) < 0.7
+    # paper footnote to Eq. 4: tau_in equals F_ff + K e + D e_dot
+    assert float((f_in - cmd).norm(dim=1).max()) <= 0.1 * float(cmd.norm(dim=1).min())
+
+
+def test_free_space_external_wrench_is_small(cuboid_run):
+    _, _, hist = cuboid_run
+    f_ext = torch.stack([h[0][3] for h in hist])
+    assert float(f_ext[:, :3].norm(dim=1).max()) < 0.2
+
+
+def test_wider_peg_never_enters():
+    spec = load_shape("cuboid", clearance=1e-4)
+    from dataclasses import replace
+
+    wide = replace(spec, peg_inflation=2e-4)  # peg 0.1 mm wider than the hole
+    sim = PegInHoleSim(wide, num_envs=1)
+    sim.reset()
+    sim.shift_desired_along_z(-0.02)
+    d0 = float(sim.depth()[0])
+    _run(sim, torch.zeros(1, 6, dtype=F64))
+    assert float(sim.depth()[0]) - d0 <= spec.chamfer + 2e-4
+
+
+def test_hexagonal_prism_inserts_and_rests():
+    sim = PegInHoleSim("hexagonal_prism", clearance=1e-4, num_envs=2)
+    sim.reset(torch.tensor([[0.0, 0.0], [0.0, 0.003]], dtype=F64))
+    sim.shift_desired_along_z(torch.tensor([-0.02, 0.0], dtype=F64))
+    d0, _ = _run(sim, torch.zeros(2, 6, dtype=F64))
+    d = sim.depth()
+    assert float(d[0]) >= 0.015
+    assert abs(float(d[1] - d0[1])) < 1e-3
+
+
+@pytest.mark.parametrize("name", ["cuboid", "hexagonal_prism", "triangular_prism"])
+def test_built_hole_opening_matches_spec(name):
+    """Measured from the compiled MuJoCo geometry: every inner wall face lies at the hole
+    polygon's apothem, so the opening equals peg size + clearance to within 1 um."""
+    sim = PegInHoleSim(name, num_envs=1)
+    spec, m = sim.spec, sim.mj_model
+    d = mujoco.MjData(m)
+    mujoco.mj_forward(m, d)
+    hole = np.asarray(sim.cfg.hole.position)
+    poly = hole_polygon(spec)
+    edges = np.roll(poly, -1, axis=0) - poly
+    normals = np.stack([edges[:, 1], -edges[:, 0]], axis=1)
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    names = [mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_GEOM, g) or "" for g in range(m.ngeom)]
+    walls = [g for g, name in enumerate(names) if name.startswith("hole_wall")]
+    assert len(walls) == len(poly)
+    measured = []
+    for k, g in enumerate(walls):
+        mid = m.geom_dataid[g]
+        start, count = m.mesh_vertadr[mid], m.mesh_vertnum[mid]
+        verts = d.geom_xpos[g] + m.mesh_vert[start:start + count] @ d.geom_xmat[g].reshape(3, 3).T - hole
+        below = verts[verts[:, 2] < -spec.chamfer - 1e-6]
+        measured.append(float((below[:, :2] @ normals[k]).min()))
+    peg = spec.peg_half_widths()
+    if spec.kind == "box":
+        width_x = measured[0] + measured[2]
+        width_y = measured[1] + measured[3]
+        assert abs(width_x - (2 * peg[0] + spec.clearance[0])) < 1e-6
+        assert abs(width_y - (2 * peg[1] + spec.clearance[1])) < 1e-6
+    else:
+        for a in measured:
+            assert abs(a - (peg[0] + 0.5 * spec.clearance[0])) < 1e-6
+
+
+def test_same_seed_bit_identical():
+    def run():
+        sim = PegInHoleSim("cuboid", num_envs=2, seed=3)
+        sim.reset(torch.tensor([[0.002, 0.0], [0.0, 0.0]], dtype=F64))
+        f = torch.tensor([[1.0, -1.0, -6.0, 0.0, 0.0, 0.1]] * 2, dtype=F64)
+        obs = []
+        for _ in range(30):
+            sim.policy_step(f)
+            obs.append(sim.observation().clone())
+        return torch.stack(obs)
+
+    a, b = run(), run()
+    assert a.shape == (30, 2, 36)
+    assert torch.equal(a, b)
+
+
+def test_blow_up_is_detected_and_isolated():
+    sim = PegInHoleSim("cuboid", num_envs=2)
+    sim.reset()
+    f = torch.zeros(2, 6, dtype=F64)
+    sim.control_step(f)
+    sim.datas[1].qvel[2] = float("nan")
+    with pytest.warns(SimulationBlowUp, match="world 1"):
+        sim.control_step(f)
+    assert sim.blown_up.tolist() == [False, True]
+    assert sim.blowup_events[0][0] == 1
+    assert np.isfinite(sim.qpos()).all()
+    obs = sim.observation()
+    assert bool(torch.isfinite(obs).all())
+
+
+def test_bad_actions_raise():
+    sim = PegInHoleSim("cuboid", num_envs=2)
+    with pytest.raises(ValueError, match=r"\(2, 6\)"):
+        sim.control_step(torch.zeros(3, 6, dtype=F64))
+    bad = torch.zeros(2, 6, dtype=F64)
+    bad[0, 2] = float("inf")
+    with pytest.raises(ValueError, match="inf at world 0, axis 2"):
+        sim.policy_step(bad)

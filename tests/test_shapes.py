@@ -1,0 +1,65 @@
+import math
+
+import numpy as np
+import pytest
+
+from sidiff.shapes import ShapeSpecError, available_shapes, hole_polygon, hole_wall_pieces, load_shape
+
+SHAPES = ["cuboid", "hexagonal_prism", "pentagonal_prism", "triangular_prism", "cylinder", "usb_a"]
+
+
+def test_all_six_shapes_ship():
+    assert set(SHAPES) <= set(available_shapes())
+
+
+@pytest.mark.parametrize("name", SHAPES)
+def test_spec_loads_and_pieces_are_convex_around_the_hole(name):
+    spec = load_shape(name)
+    pieces = hole_wall_pieces(spec)
+    assert len(pieces) == len(hole_polygon(spec))
+    for piece in pieces:
+        assert piece.shape == (10, 3)
+        assert piece[:, 2].min() == pytest.approx(-spec.hole_depth)
+        assert piece[:, 2].max() == pytest.approx(0.0)
+
+
+def test_prism_dimensions():
+    assert load_shape("hexagonal_prism").apothem == pytest.approx(0.0095)
+    assert load_shape("pentagonal_prism").apothem == pytest.approx(0.0095)
+    tri = load_shape("triangular_prism")
+    assert 2 * tri.apothem * math.tan(math.pi / 3) == pytest.approx(0.034)
+
+
+def test_usb_clearance_per_width():
+    spec = load_shape("usb_a")
+    poly = hole_polygon(spec)
+    assert np.ptp(poly[:, 0]) == pytest.approx(0.0125)
+    assert np.ptp(poly[:, 1]) == pytest.approx(0.00512)
+
+
+def test_unknown_shape_names_the_value():
+    with pytest.raises(ShapeSpecError, match="'dodecahedron'"):
+        load_shape("dodecahedron")
+
+
+@pytest.mark.parametrize("bad", [0.0, -1e-4, float("nan"), 0.05])
+def test_bad_clearance(bad):
+    with pytest.raises(ShapeSpecError, match="clearance"):
+        load_shape("cuboid", clearance=bad)
+
+
+def test_chamfer_larger_than_hole():
+    with pytest.raises(ShapeSpecError, match="chamfer 0.02"):
+        load_shape("usb_a", chamfer=0.02)
+
+
+def test_new_shape_is_a_file(tmp_path):
+    (tmp_path / "octagon.toml").write_text(
+        'name = "octagon"\nkind = "prism"\nsides = 8\nflat_to_flat = 0.02\nlength = 0.05\n'
+        'clearance = 2e-4\ninsertion_depth = 0.02\nchamfer = 5e-4\n')
+    spec = load_shape("octagon", directory=tmp_path)
+    assert len(hole_wall_pieces(spec)) == 8
+    (tmp_path / "broken.toml").write_text('name = "broken"\nkind = "prism"\nsides = 8\nlength = 0.05\n'
+                                          'clearance = 2e-4\ninsertion_depth = 0.02\nchamfer = 5e-4\n')
+    with pytest.raises(ShapeSpecError, match="flat_to_flat"):
+        load_shape("broken", directory=tmp_path)

@@ -1,0 +1,49 @@
+"""Train the mode-conditioned force-domain DDPM from a demonstration buffer on disk.
+
+    python recipes/train.py --data outputs/demos --out outputs/run1            # paper defaults
+    python recipes/train.py --synthetic 20000 --out outputs/toy --epochs 20 --batch-size 1024
+    python recipes/train.py ... --no-mode-embedding      # ablation
+    python recipes/train.py ... --no-bbs                 # ablation
+Re-running with the same --out resumes from outputs/.../last (use --no-resume to start over).
+"""
+
+from __future__ import annotations
+
+import argparse
+
+from sidiff.data import load_buffer, synthetic_two_mode
+from sidiff.diffusion import DiffusionConfig
+from sidiff.training import TrainConfig, train
+
+
+def main(argv: list[str] | None = None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    src = ap.add_mutually_exclusive_group(required=True)
+    src.add_argument("--data", help="replay buffer folder written by the collection recipe")
+    src.add_argument("--synthetic", type=int, metavar="N", help="train on N samples of the synthetic two-mode set")
+    ap.add_argument("--out", required=True, help="output folder (checkpoints, train_log.jsonl)")
+    ap.add_argument("--arch", choices=["fc", "transformer"], default="fc")
+    ap.add_argument("--epochs", type=int, default=2000)
+    ap.add_argument("--batch-size", type=int, default=4096)
+    ap.add_argument("--lr", type=float, default=1e-3)
+    ap.add_argument("--bbs-ratio", type=float, default=0.5, help="share of search samples per batch")
+    ap.add_argument("--no-bbs", action="store_true", help="ablation: uniform batches")
+    ap.add_argument("--no-mode-embedding", action="store_true", help="ablation: no mode token")
+    ap.add_argument("--device", default="cpu")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--save-every", type=int, default=50, help="epochs between checkpoints")
+    ap.add_argument("--no-resume", action="store_true")
+    args = ap.parse_args(argv)
+
+    data = load_buffer(args.data) if args.data else synthetic_two_mode(args.synthetic, seed=args.seed)
+    pcfg = DiffusionConfig(arch=args.arch, use_mode=not args.no_mode_embedding)
+    tcfg = TrainConfig(epochs=args.epochs, batch_size=args.batch_size, lr=args.lr, balanced=not args.no_bbs,
+                       bbs_ratio=args.bbs_ratio, seed=args.seed, device=args.device, save_every=args.save_every)
+    prov = {"data": args.data or f"synthetic_two_mode({args.synthetic}, seed={args.seed})", "seed": args.seed}
+    policy = train(data, args.out, pcfg, tcfg, provenance=prov, resume=not args.no_resume)
+    print(f"checkpoint: {args.out}/last ({sum(p.numel() for p in policy.parameters()):,} parameters)")
+    return policy
+
+
+if __name__ == "__main__":
+    main()

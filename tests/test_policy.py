@@ -1,0 +1,143 @@
+import json
+
+import pytest
+import torch
+
+from sidiff.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from sidiff.data import DatasetError, load_buffer, make_buffer, save_buffer, synthetic_two_mode
+from sidiff.diffusion import DiffusionConfig, ForceDiffusionPolicy, make_actor
+from sidiff.sampler import BalancedModeSampler
+from sidiff.training import TrainConfig, train
+
+
+def _imbalanced(n0=300, n1=1500):
+    td = synthetic_two_mode(n0 + n1)
+    td["mode"] = torch.cat([torch.zeros(n0), torch.ones(n1)]).long()
+    return td
+
+
+def test_bbs_proportions_whatever_the_counts():
+    rb = make_buffer(2000, sampler=BalancedModeSampler(ratio=0.5), batch_size=512, seed=0)
+    rb.extend(_imbalanced())
+    shares = [float((rb.sample()["mode"] == 0).float().mean()) for _ in range(50)]
+    assert all(s == 0.5 for s in shares)
+    rb2 = make_buffer(2000, sampler=BalancedModeSampler(ratio=0.25), batch_size=400, seed=0)
+    rb2.extend(_imbalanced())
+    assert float((rb2.sample()["mode"] == 0).float().mean()) == 0.25
+
+
+def test_bbs_determinism_and_state_round_trip(tmp_path):
+    def draw(seed):
+        rb = make_buffer(2000, sampler=BalancedModeSampler(), batch_size=64, seed=seed)
+        rb.extend(_imbalanced())
+        return torch.stack([rb.sample()["episode"] for _ in range(5)])
+
+    assert torch.equal(draw(1), draw(1))
+    assert not torch.equal(draw(1), draw(2))
+    s = BalancedModeSampler(ratio=0.3)
+    s.dumps(tmp_path)
+    t = BalancedModeSampler()
+    t.loads(tmp_path)
+    assert t.state_dict()["ratio"] == 0.3
+    t.load_state_dict(BalancedModeSampler(ratio=0.7).state_dict())
+    assert t.ratio == 0.7
+    with pytest.raises(ValueError, match="1.5"):
+        BalancedModeSampler(ratio=1.5)
+
+
+def test_buffer_round_trip_and_truncation(tmp_path):
+    rb = make_buffer(1000, tmp_path / "scratch")
+    rb.extend(synthetic_two_mode(256))
+    save_buffer(rb, tmp_path / "demos")
+    back = load_buffer(tmp_path / "demos")
+    assert len(back) == 256
+    # damage: cut a storage file short
+    files = sorted((tmp_path / "demos" / "storage").rglob("observation*.memmap"))
+    assert files
+    raw = files[0].read_bytes()
+    files[0].write_bytes(raw[: len(raw) // 3])
+    with pytest.raises(DatasetError, match="truncated"):
+        load_buffer(tmp_path / "demos")
+    with pytest.raises(DatasetError, match="no replay buffer"):
+        load_buffer(tmp_path / "nothing")
+
+
+def test_checkpoint_strict(tmp_path):
+    pol = ForceDiffusionPolicy(DiffusionConfig(hidden_dim=64))
+    save_checkpoint(tmp_path / "ck", pol, provenance={"seed": 0})
+    back, meta = load_checkpoint(tmp_path / "ck")
+    assert meta["format_version"] == 1 and "code_revision" in meta["provenance"]
+    for k, v in pol.state_dict().items():
+        assert torch.equal(v, back.state_dict()[k])
+    cfg = json.loads((tmp_path / "ck" / "config.json").read_text())
+    cfg["format_version"] = 99
+    (tmp_path / "ck" / "config.json").write_text(json.dumps(cfg))
+    with pytest.raises(CheckpointError, match="version 99"):
+        load_checkpoint(tmp_path / "ck")
+    cfg["format_version"] = 1
+    cfg["policy"]["hidden_dim"] = 128
+    (tmp_path / "ck" / "config.json").write_text(json.dumps(cfg))
+    with pytest.raises(CheckpointError, match="do not match"):
+        load_checkpoint(tmp_path / "ck")
+    with pytest.raises(CheckpointError, match="not a sidiff checkpoint"):
+        load_checkpoint(tmp_path)
+
+
+@pytest.mark.parametrize("arch", ["fc", "transformer"])
+def test_actor_is_a_tensordict_module(arch):
+    from tensordict import TensorDict
+
+    actor = make_actor(ForceDiffusionPolicy(DiffusionConfig(arch=arch, hidden_dim=64)))
+    td = TensorDict({"observation": torch.randn(5, 36), "mode": torch.ones(5, 1, dtype=torch.long)}, [5])
+    out = actor(td)
+    assert out["action"].shape == (5, 6) and bool(torch.isfinite(out["action"]).all())
+
+
+def test_bad_policy_inputs():
+    pol = ForceDiffusionPolicy(DiffusionConfig(hidden_dim=32))
+    with pytest.raises(ValueError, match=r"\(B, 36\)"):
+        pol.sample(torch.zeros(2, 35), torch.zeros(2, dtype=torch.long))
+    with pytest.raises(ValueError, match=r"\[2\]"):
+        pol.sample(torch.zeros(2, 36), torch.tensor([0, 2]))
+    with pytest.raises(ValueError, match="arch"):
+        DiffusionConfig(arch="unet")
+
+
+def _conditional_error(policy, use_mode, swap=False):
+    td = synthetic_two_mode(2000, seed=123, noise=0.0)
+    obs, mode, target = td["observation"], td["mode"], td["action"]
+    prompt = (1 - mode) if swap else mode
+    g = torch.Generator().manual_seed(0)
+    pred = policy.sample(obs, prompt if use_mode else None, generator=g)
+    return float((pred - target).abs()[:, :4].mean())
+
+
+def test_mode_prompt_is_learned_and_swaps_behaviour(tmp_path):
+    data = synthetic_two_mode(8000, seed=0)
+    cfg = TrainConfig(epochs=60, batch_size=512, lr=2e-3, save_every=1000, seed=0)
+    small = {"hidden_dim": 256}
+    with_mode = train(data, tmp_path / "mode", DiffusionConfig(**small), cfg, progress=False)
+    no_mode = train(data, tmp_path / "nomode", DiffusionConfig(use_mode=False, **small), cfg, progress=False)
+    err = _conditional_error(with_mode, True)
+    err_swapped = _conditional_error(with_mode, True, swap=True)
+    err_none = _conditional_error(no_mode, False)
+    print(f"mean |error|: mode {err:.3f}, swapped prompt {err_swapped:.3f}, no mode embedding {err_none:.3f}")
+    assert err < 0.35
+    assert err_swapped > 4 * err   # the prompt, not the observation, selects the behaviour
+    assert err_none > 4 * err      # without the token the two modes blur into one
+    # swapping the prompt gives the other mode's conditional mean: its z force sign flips
+    obs = synthetic_two_mode(500, seed=7)["observation"]
+    fz0 = with_mode.sample(obs, torch.zeros(500, dtype=torch.long))[:, 2].mean()
+    fz1 = with_mode.sample(obs, torch.ones(500, dtype=torch.long))[:, 2].mean()
+    assert abs(float(fz0) - 3.0) < 0.3 and abs(float(fz1) + 3.0) < 0.3
+
+
+def test_training_resumes(tmp_path):
+    data = synthetic_two_mode(1024)
+    cfg = TrainConfig(epochs=4, batch_size=256, save_every=2, seed=0)
+    train(data, tmp_path, DiffusionConfig(hidden_dim=32), TrainConfig(**{**cfg.__dict__, "epochs": 2}),
+          progress=False)
+    lines = (tmp_path / "train_log.jsonl").read_text().splitlines()
+    train(data, tmp_path, DiffusionConfig(hidden_dim=32), cfg, progress=False)
+    lines = (tmp_path / "train_log.jsonl").read_text().splitlines()
+    assert [json.loads(x)["epoch"] for x in lines] == [2, 4]

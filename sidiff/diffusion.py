@@ -81,6 +81,10 @@ class DDPMSchedule(nn.Module):
                           "coef_eps": betas / (1 - abar).sqrt(), "inv_sqrt_alpha": alphas.rsqrt(),
                           "sigma": betas.sqrt()}.items():
             self.register_buffer(name, val.float(), persistent=False)
+        # Host copies for the sampling loop (no device sync per step, CUDA-graph capturable).
+        self.host = {k: v.tolist() for k, v in {"inv_sqrt_alpha": alphas.rsqrt(), "coef_eps": betas / (1 - abar).sqrt(),
+                                                "sigma": betas.sqrt(), "sqrt_abar": abar.sqrt(),
+                                                "sqrt_1m_abar": (1 - abar).sqrt()}.items()}
 
     def add_noise(self, a0: torch.Tensor, t: torch.Tensor, eps: torch.Tensor) -> torch.Tensor:
         """q(a_t | a_0): sqrt(abar_t) a_0 + sqrt(1 - abar_t) eps, t (B,) int in [0, steps)."""
@@ -149,6 +153,15 @@ class NoiseEstimator(nn.Module):
     def forward(self, obs: torch.Tensor, mode: torch.Tensor | None, a_t: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
         return self.step(self.prepare(self.condition(obs, mode)), a_t, t)
 
+    def fused_step_tables(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """FC only, for inference: the per-step first-layer terms folded into tables. The time path
+        (sinusoid -> MLP -> projection) depends on t alone, and the action embedding is linear, so
+        step_proj([e_t, e_a]) = T[t] + W a + c exactly. Returns T (steps, hidden), W (hidden, 6), c."""
+        d = self.cfg.embed_dim
+        w_t, w_a = self.step_proj.weight[:, :d], self.step_proj.weight[:, d:]
+        table = self.embed_time(self.time_table) @ w_t.T
+        return table, w_a @ self.embed_act.weight, w_a @ self.embed_act.bias
+
 
 class ForceDiffusionPolicy(nn.Module):
     """DDPM over F_ff with observation/action normalisation.
@@ -172,7 +185,7 @@ class ForceDiffusionPolicy(nn.Module):
         self.act_mean.copy_(act.float().mean(0))
         self.act_std.copy_(act.float().std(0).clamp_min(1e-6))
 
-    def _inputs(self, obs: torch.Tensor, mode: torch.Tensor | None):
+    def _inputs(self, obs: torch.Tensor, mode: torch.Tensor | None, validate: bool = True):
         if obs.dim() != 2 or obs.shape[-1] != OBS_DIM:
             raise ValueError(f"observation must have shape (B, {OBS_DIM}), got {tuple(obs.shape)}")
         obs_n = (obs.float() - self.obs_mean) / self.obs_std
@@ -184,7 +197,7 @@ class ForceDiffusionPolicy(nn.Module):
         if mode.numel() != obs.shape[0]:
             raise ValueError(f"mode must have {obs.shape[0]} entries, got {mode.numel()}")
         bad = (mode < 0) | (mode >= self.cfg.num_modes)
-        if bool(bad.any()):
+        if validate and bool(bad.any()):
             bad_vals = mode[bad].unique().tolist()
             raise ValueError(f"mode must lie in [0, {self.cfg.num_modes}), got bad values {bad_vals}")
         return obs_n, mode
@@ -202,35 +215,49 @@ class ForceDiffusionPolicy(nn.Module):
 
     @torch.no_grad()
     def sample(self, obs: torch.Tensor, mode: torch.Tensor | None = None, *, sampler: str = "ddpm",
-               steps: int | None = None, generator: torch.Generator | None = None) -> torch.Tensor:
+               steps: int | None = None, generator: torch.Generator | None = None,
+               validate: bool = True) -> torch.Tensor:
         """Denoise a_N ~ N(0, I) to a_0 (Eq. 8) and return F_ff (B, 6).
 
         Args:
             sampler: ``"ddpm"`` (the full 50-step chain of the paper) or ``"ddim"`` (deterministic,
                 ``steps`` evenly spaced steps, for faster inference).
+            validate: check shapes and mode values (a host sync; off inside CUDA-graph capture).
         """
-        obs_n, mode = self._inputs(obs, mode)
+        obs_n, mode = self._inputs(obs, mode, validate)
         prepared = self.net.prepare(self.net.condition(obs_n, mode))
         b = obs_n.shape[0]
         sch = self.schedule
         a = torch.randn(b, ACT_DIM, device=obs_n.device, generator=generator)
+        if self.cfg.arch == "fc":
+            table, w_act, b_act = self.net.fused_step_tables()
+            prepared = prepared + b_act
+            trunk = self.net.trunk
+
+            def eps_at(a_k: torch.Tensor, k: int) -> torch.Tensor:
+                return trunk(torch.addmm(prepared + table[k], a_k, w_act.T))
+        else:
+            def eps_at(a_k: torch.Tensor, k: int) -> torch.Tensor:
+                return self.net.step(prepared, a_k, torch.full((b,), k, device=a_k.device, dtype=torch.long))
         if sampler == "ddpm":
+            # Python floats and one noise draw per chain keep the per-step work to the network.
+            inv_sqrt_alpha, coef, sigma = sch.host["inv_sqrt_alpha"], sch.host["coef_eps"], sch.host["sigma"]
+            z = torch.randn((self.cfg.steps, b, ACT_DIM), device=a.device, generator=generator)
             for k in range(self.cfg.steps - 1, -1, -1):
-                t = torch.full((b,), k, device=a.device, dtype=torch.long)
-                eps = self.net.step(prepared, a, t)
-                a = sch.inv_sqrt_alpha[k] * (a - sch.coef_eps[k] * eps)
+                eps = eps_at(a, k)
+                a = torch.add(a, eps, alpha=-coef[k]).mul_(inv_sqrt_alpha[k])
                 if k > 0:
-                    a = a + sch.sigma[k] * torch.randn(a.shape, device=a.device, generator=generator)
+                    a.add_(z[k], alpha=sigma[k])
         elif sampler == "ddim":
             n = steps or 10
             ks = torch.linspace(self.cfg.steps - 1, 0, n).round().long().tolist()
             for i, k in enumerate(ks):
-                t = torch.full((b,), k, device=a.device, dtype=torch.long)
-                eps = self.net.step(prepared, a, t)
-                a0 = (a - sch.sqrt_1m_abar[k] * eps) / sch.sqrt_abar[k]
+                eps = eps_at(a, k)
+                sa, s1 = sch.host["sqrt_abar"], sch.host["sqrt_1m_abar"]
+                a0 = (a - s1[k] * eps) / sa[k]
                 if i + 1 < len(ks):
                     kp = ks[i + 1]
-                    a = sch.sqrt_abar[kp] * a0 + sch.sqrt_1m_abar[kp] * eps
+                    a = sa[kp] * a0 + s1[kp] * eps
                 else:
                     a = a0
         else:

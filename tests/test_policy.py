@@ -141,3 +141,15 @@ def test_training_resumes(tmp_path):
     train(data, tmp_path, DiffusionConfig(hidden_dim=32), cfg, progress=False)
     lines = (tmp_path / "train_log.jsonl").read_text().splitlines()
     assert [json.loads(x)["epoch"] for x in lines] == [2, 4]
+
+
+def test_fused_fc_sampling_equals_the_plain_network():
+    pol = ForceDiffusionPolicy(DiffusionConfig(hidden_dim=64))
+    obs, mode = torch.randn(4, 36), torch.tensor([0, 1, 0, 1])
+    table, w, c = pol.net.fused_step_tables()
+    a = torch.randn(4, 6)
+    prepared = pol.net.prepare(pol.net.condition(obs, mode))
+    for k in (0, 17, 49):
+        plain = pol.net.step(prepared, a, torch.full((4,), k))
+        fused = pol.net.trunk(prepared + c + table[k] + a @ w.T)
+        assert torch.allclose(plain, fused, atol=1e-5)

@@ -1,0 +1,91 @@
+"""Benchmark (not a test): full-chain DDPM actions/s of the policy, eager and CUDA-graph captured,
+plus the reduced-step DDIM sampler (its accuracy cost is recorded in docs/benchmarks.md).
+
+    python recipes/bench_policy.py --device cpu --batch 1 256
+    python recipes/bench_policy.py --device cuda --batch 1 4096
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import time
+
+import torch
+
+from sidiff.diffusion import DiffusionConfig, ForceDiffusionPolicy
+
+
+def _machine(device: str) -> str:
+    if device.startswith("cuda"):
+        return torch.cuda.get_device_name(0)
+    try:
+        with open("/proc/cpuinfo") as fh:
+            return next(line.split(":", 1)[1].strip() for line in fh if line.startswith("model name")) + \
+                f", {os.cpu_count()} cores"
+    except (OSError, StopIteration):
+        return platform.machine()
+
+
+def _time(fn, sync, min_s: float = 1.0) -> float:
+    fn()
+    sync()
+    n, t0 = 0, time.perf_counter()
+    while time.perf_counter() - t0 < min_s:
+        fn()
+        n += 1
+    sync()
+    return n / (time.perf_counter() - t0)
+
+
+def main(argv: list[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--device", default="cpu")
+    ap.add_argument("--batch", type=int, nargs="+", default=[1, 256])
+    ap.add_argument("--arch", default="fc", choices=["fc", "transformer"])
+    ap.add_argument("--threads", type=int, default=None)
+    ap.add_argument("--ddim-steps", type=int, default=10)
+    ap.add_argument("--tf32", action="store_true", help="allow TF32 matmuls on CUDA")
+    args = ap.parse_args(argv)
+    if args.tf32:
+        torch.backends.cuda.matmul.allow_tf32 = True
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    dev = torch.device(args.device)
+    policy = ForceDiffusionPolicy(DiffusionConfig(arch=args.arch)).to(dev).eval()
+    params = sum(p.numel() for p in policy.parameters())
+    sync = torch.cuda.synchronize if dev.type == "cuda" else (lambda: None)
+    print(f"machine: {_machine(args.device)}; torch {torch.__version__}; {args.arch} net, {params:,} parameters, "
+          f"{policy.cfg.steps}-step DDPM, tf32={args.tf32}")
+    print("| batch | sampler | mode | chains/s | actions/s |")
+    print("|---:|---|---|---:|---:|")
+    for b in args.batch:
+        obs = torch.randn(b, 36, device=dev)
+        mode = torch.randint(0, 2, (b,), device=dev)
+        for sampler, steps in (("ddpm", None), ("ddim", args.ddim_steps)):
+            with torch.inference_mode():
+                def run(o=obs, m=mode, smp=sampler, k=steps):
+                    return policy.sample(o, m, sampler=smp, steps=k)
+
+                rate = _time(run, sync)
+            label = "DDPM-50" if sampler == "ddpm" else f"DDIM-{steps}"
+            print(f"| {b} | {label} | eager | {rate:,.1f} | {rate * b:,.0f} |")
+            if dev.type == "cuda":
+                graph = torch.cuda.CUDAGraph()
+                s_obs, s_mode = obs.clone(), mode.clone()
+                stream = torch.cuda.Stream()
+                stream.wait_stream(torch.cuda.current_stream())
+                with torch.cuda.stream(stream), torch.no_grad():
+                    for _ in range(3):
+                        policy.sample(s_obs, s_mode, sampler=sampler, steps=steps, validate=False)
+                torch.cuda.current_stream().wait_stream(stream)
+                with torch.no_grad(), torch.cuda.graph(graph):
+                    out = policy.sample(s_obs, s_mode, sampler=sampler, steps=steps, validate=False)
+                rate = _time(graph.replay, sync)
+                assert out.shape == (b, 6)
+                print(f"| {b} | {label} | CUDA graph | {rate:,.1f} | {rate * b:,.0f} |")
+
+
+if __name__ == "__main__":
+    main()

@@ -224,8 +224,8 @@ class PegInHoleSim:
         self.blown_up[idx] = False
         # Fill the observation history with the measured frame at rest.
         self._gather(step1=False)
-        frame = self._measure(torch.zeros(n, 6, dtype=f64), apply=False)
-        self._history[:, idx] = frame[idx]
+        _, _, _, _, jac_e, twist, f_in = self._control(torch.zeros(n, 6, dtype=f64))
+        self._history[:, idx] = self._frame(jac_e, f_in, twist)[1][idx]
 
     def set_desired_pose(self, p_des: torch.Tensor, r_des: torch.Tensor | None = None,
                          mask: torch.Tensor | None = None) -> None:
@@ -242,14 +242,17 @@ class PegInHoleSim:
 
     # -- stepping ---------------------------------------------------------------------------------
     def _gather(self, step1: bool) -> None:
+        """Read qpos, qvel and qfrc_bias of every world, after ``mj_step1`` when ``step1``; without
+        it (after ``mj_forward``) also the constraint torques, which a step reads after ``mj_step2``."""
         mj, m = self._mj, self.mj_model
         for i, d in enumerate(self.datas):
             if step1:
                 mj.mj_step1(m, d)
+            else:
+                self._cons[i] = d.qfrc_constraint
             self._qpos[i] = d.qpos
             self._qvel[i] = d.qvel
             self._bias[i] = d.qfrc_bias
-            self._cons[i] = d.qfrc_constraint
 
     def _check_blowup(self) -> None:
         vmax = self.cfg.safety.max_joint_velocity
@@ -274,9 +277,9 @@ class PegInHoleSim:
             self._bias[i] = d.qfrc_bias
         self.blown_up[torch.from_numpy(bad)] = True
 
-    def _measure(self, f_ff: torch.Tensor, apply: bool) -> torch.Tensor:
-        """Controller and signals at the gathered state; writes torques when ``apply``. Returns the
-        18-D frame (num_envs, 18)."""
+    def _control(self, f_ff: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        """Eq. 2 at the gathered state: writes the joint torques for ``mj_step2`` and returns
+        ``(command, error, tcp_pos, rot, jac_e, twist, f_in)``."""
         q = self._t_qpos[:, :7]
         qd = self._t_qvel[:, :7]
         bias = self._t_bias[:, :7]
@@ -289,46 +292,49 @@ class PegInHoleSim:
         tau = impedance_torques(cmd, jac_e, bias, qd=qd, q=q, q_home=self.q_home, ns_stiffness=ctl.nullspace_stiffness,
                                 ns_damping=ctl.nullspace_damping, effort_limit=self.effort)
         f_in = wrench_from_joint_torques(tau - bias, jac_e)
-        if apply:
-            self._t_tau[:, :7] = tau
-            rc = self.cfg.robot
-            fq = self._t_qpos[:, self._finger_dof]
-            fqd = self._t_qvel[:, self._finger_dof]
-            self._t_tau[:, self._finger_dof] = (rc.finger_kp * (rc.finger_opening - fq) - rc.finger_kd * fqd
-                                                + self._t_bias[:, self._finger_dof])
-        self._pending = (f_ff, cmd, err, p, r, jac_e, twist, f_in)
-        return torch.cat([wrench_from_joint_torques(self._t_cons[:, :7], jac_e), f_in, twist], dim=1)
+        self._t_tau[:, :7] = tau
+        rc = self.cfg.robot
+        fq = self._t_qpos[:, self._finger_dof]
+        fqd = self._t_qvel[:, self._finger_dof]
+        self._t_tau[:, self._finger_dof] = (rc.finger_kp * (rc.finger_opening - fq) - rc.finger_kd * fqd
+                                            + self._t_bias[:, self._finger_dof])
+        return cmd, err, p, r, jac_e, twist, f_in
 
-    def control_step(self, f_ff: torch.Tensor) -> Signals:
-        """One 1 kHz step: Eq. 2 with the feed-forward wrench ``f_ff`` (num_envs, 6) [N, N m] in E
-        applied as given (no filter), then physics. Returns the signals of this step."""
-        check_wrench(f_ff, self.num_envs)
-        f_ff = f_ff.to(torch.float64)
+    def _frame(self, jac_e: torch.Tensor, f_in: torch.Tensor, twist: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """External wrench from the gathered constraint torques and the 18-D frame (num_envs, 18)."""
+        f_ext = wrench_from_joint_torques(self._t_cons[:, :7], jac_e)
+        return f_ext, torch.cat([f_ext, f_in, twist], dim=1)
+
+    def _step(self, f_ff: torch.Tensor) -> Signals:
+        """One 1 kHz control + physics step with an already validated float64 ``f_ff``."""
         self._gather(step1=True)
         self._check_blowup()
-        self._measure(f_ff, apply=True)
+        cmd, err, p, r, jac_e, twist, f_in = self._control(f_ff)
         mj, m = self._mj, self.mj_model
         for i, d in enumerate(self.datas):
             d.qfrc_applied[:] = self._tau[i]
             mj.mj_step2(m, d)
             self._cons[i] = d.qfrc_constraint
-        f_ff, cmd, err, p, r, jac_e, twist, f_in = self._pending
-        f_ext = wrench_from_joint_torques(self._t_cons[:, :7], jac_e)
+        f_ext, frame = self._frame(jac_e, f_in, twist)
         self._head = (self._head + 1) % self._history.shape[0]
-        self._history[self._head] = torch.cat([f_ext, f_in, twist], dim=1)
+        self._history[self._head] = frame
         self.time += self.dt
         self.signals = Signals(f_ext=f_ext, f_in=f_in, twist=twist, command=cmd, f_ff=f_ff, error=err,
                                tcp_pos=p, rot=r)
         return self.signals
 
+    def control_step(self, f_ff: torch.Tensor) -> Signals:
+        """One 1 kHz step: Eq. 2 with the feed-forward wrench ``f_ff`` (num_envs, 6) [N, N m] in E
+        applied as given (no filter), then physics. Returns the signals of this step."""
+        return self._step(check_wrench(f_ff, self.num_envs).to(torch.float64))
+
     def policy_step(self, f_ff: torch.Tensor, decimation: int | None = None) -> Signals:
         """Hold the policy's ``f_ff`` (num_envs, 6) for ``decimation`` 1 kHz steps through the
         second-order low-pass filter. Returns the signals of the last step."""
-        check_wrench(f_ff, self.num_envs)
-        f_ff = f_ff.to(torch.float64)
+        f_ff = check_wrench(f_ff, self.num_envs).to(torch.float64)
         sig = None
         for _ in range(decimation or self.cfg.controller.decimation):
-            sig = self.control_step(self.filter(f_ff))
+            sig = self._step(self.filter(f_ff))
         return sig
 
     # -- observations -----------------------------------------------------------------------------

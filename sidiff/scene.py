@@ -114,10 +114,11 @@ def build_model(spec: ShapeSpec, cfg: SceneConfig, *, num_worlds: int = 1, devic
     hp = cfg.hole.position
     hole_x = wp.transform(tuple(hp), wp.quat_identity())
     hole_shapes = []
-    for k, piece in enumerate(hole_wall_pieces(spec)):
+    pieces = hole_wall_pieces(spec)
+    for k, piece in enumerate(pieces):
         hole_shapes.append(robot.add_shape_convex_hull(-1, xform=hole_x, mesh=hull_mesh(piece), cfg=hole_cfg,
                                                        label=f"hole_wall_{k}"))
-    reach = float(np.abs(hole_wall_pieces(spec)[0][:, :2]).max()) + spec.wall_thickness
+    reach = float(np.abs(pieces[0][:, :2]).max()) + spec.wall_thickness
     floor_half = 0.005
     floor_x = wp.transform((hp[0], hp[1], hp[2] - spec.hole_depth - floor_half), wp.quat_identity())
     hole_shapes.append(robot.add_shape_box(-1, xform=floor_x, hx=reach, hy=reach, hz=floor_half, cfg=hole_cfg,

@@ -232,9 +232,8 @@ def _regular_polygon(sides: int, apothem: float, phase: float) -> np.ndarray:
     return np.stack([r * np.cos(ang), r * np.sin(ang)], axis=1)
 
 
-def _prism_phase(sides: int) -> float:
-    # One flat faces -y, so the triangle points along +y and the hexagon has flats on +-y.
-    return -math.pi / 2.0
+# Prisms have one flat facing -y: the triangle points along +y and the hexagon has flats on +-y.
+_PRISM_PHASE = -math.pi / 2.0
 
 
 def peg_polygon(spec: ShapeSpec) -> np.ndarray:
@@ -245,7 +244,7 @@ def peg_polygon(spec: ShapeSpec) -> np.ndarray:
         hx, hy = 0.5 * spec.size[0] + g, 0.5 * spec.size[1] + g
         return np.array([[hx, -hy], [hx, hy], [-hx, hy], [-hx, -hy]])
     if spec.kind == "prism":
-        return _regular_polygon(spec.sides, spec.apothem + g, _prism_phase(spec.sides))
+        return _regular_polygon(spec.sides, spec.apothem + g, _PRISM_PHASE)
     return _regular_polygon(spec.hole_sides, 0.5 * spec.diameter + g, 0.0)
 
 
@@ -257,7 +256,7 @@ def hole_polygon(spec: ShapeSpec) -> np.ndarray:
         hy = 0.5 * (spec.size[1] + spec.clearance[1])
         return np.array([[hx, -hy], [hx, hy], [-hx, hy], [-hx, -hy]])
     if spec.kind == "prism":
-        return _regular_polygon(spec.sides, spec.apothem + 0.5 * spec.clearance[0], _prism_phase(spec.sides))
+        return _regular_polygon(spec.sides, spec.apothem + 0.5 * spec.clearance[0], _PRISM_PHASE)
     return _regular_polygon(spec.hole_sides, 0.5 * (spec.diameter + spec.clearance[0]), 0.0)
 
 

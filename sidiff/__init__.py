@@ -22,17 +22,25 @@ _LAZY = {
     "PegInHoleSim": "sidiff.sim",
     "SimulationBlowUp": "sidiff.sim",
     "OBS_KEYS": "sidiff.sim",
+    "PegInHoleEnv": "sidiff.env",
+    "ForceDiffusionPolicy": "sidiff.diffusion",
+    "DiffusionConfig": "sidiff.diffusion",
+    "BalancedModeSampler": "sidiff.sampler",
 }
 
 __all__ = [
     "ShapeSpec", "ShapeSpecError", "load_shape", "available_shapes", "SceneConfig", "load_scene_config",
-    "ArmKinematics", "LowPassFilter", "PegInHoleSim", "SimulationBlowUp", "OBS_KEYS", "__version__",
+    "ArmKinematics", "LowPassFilter", "PegInHoleSim", "SimulationBlowUp", "OBS_KEYS", "PegInHoleEnv",
+    "ForceDiffusionPolicy", "DiffusionConfig", "BalancedModeSampler", "__version__",
 ]
 
 if TYPE_CHECKING:  # pragma: no cover
     from sidiff.config import SceneConfig, load_scene_config
     from sidiff.controller import LowPassFilter
+    from sidiff.diffusion import DiffusionConfig, ForceDiffusionPolicy
+    from sidiff.env import PegInHoleEnv
     from sidiff.kinematics import ArmKinematics
+    from sidiff.sampler import BalancedModeSampler
     from sidiff.shapes import ShapeSpec, ShapeSpecError, available_shapes, load_shape
     from sidiff.sim import OBS_KEYS, PegInHoleSim, SimulationBlowUp
 

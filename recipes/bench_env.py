@@ -1,0 +1,45 @@
+"""Benchmark (not a test): PegInHoleEnv throughput in controlled 1 ms env-steps/s (policy ticks x
+decimation x worlds), zero-action policy, CPU (MuJoCo C backend).
+
+    python recipes/bench_env.py --num-envs 1 8 32 --ticks 100
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import time
+
+import torch
+from tensordict import TensorDict
+
+from sidiff.env import PegInHoleEnv
+
+
+def main(argv: list[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--num-envs", type=int, nargs="+", default=[1, 8, 32])
+    ap.add_argument("--ticks", type=int, default=100, help="timed policy ticks per size")
+    ap.add_argument("--shape", default="cuboid")
+    args = ap.parse_args(argv)
+    torch.set_num_threads(1)
+    with open("/proc/cpuinfo") as fh:
+        cpu = next((ln.split(":", 1)[1].strip() for ln in fh if ln.startswith("model name")), "cpu")
+    print(f"machine: {cpu}, {os.cpu_count()} cores, torch {torch.__version__}, device cpu")
+    print("| worlds | policy ticks/s | env-steps/s (1 ms) |")
+    print("|---:|---:|---:|")
+    for n in args.num_envs:
+        env = PegInHoleEnv(args.shape, num_envs=n, seed=0)
+        env.reset()
+        act = TensorDict({"action": torch.zeros(n, 6)}, [n])
+        for _ in range(5):
+            env.step(act)
+        t = time.perf_counter()
+        for _ in range(args.ticks):
+            env.step(act)
+        rate = args.ticks / (time.perf_counter() - t)
+        print(f"| {n} | {rate:,.1f} | {rate * env.decimation * n:,.0f} |")
+
+
+if __name__ == "__main__":
+    main()

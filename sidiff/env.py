@@ -8,6 +8,7 @@ Keys (all with leading dimension ``num_envs``; frames in docs/frames.md):
 | ``mode`` | (n, 1) | int64 | 0 = search, 1 = insertion |
 | ``z_disp`` | (n, 1) | float32 | TCP displacement into the hole since the trial's start [m] |
 | ``wrench_ext`` / ``wrench_in`` / ``wrench_res`` | (n, 6) | float32 | tau_ext, tau_in, F_res = F_in + F_ext [N, N m] |
+| ``wrench_ext_mean`` | (n, 6) | float32 | tau_ext averaged over the tick's 1 kHz steps [N, N m] |
 | ``time`` | (n, 1) | float32 | time since the trial's start [s] |
 | ``success`` | (n, 1) | bool | reached the insertion depth |
 | ``action`` | (n, 6) | float32 | F_ff [N, N m] in E, held for ``decimation`` 1 kHz steps through the low-pass filter |
@@ -104,6 +105,7 @@ class PegInHoleEnv(EnvBase):
             mode=Categorical(2, (n, 1), dtype=torch.int64),
             z_disp=Unbounded((n, 1), dtype=f32),
             wrench_ext=Unbounded((n, 6), dtype=f32),
+            wrench_ext_mean=Unbounded((n, 6), dtype=f32),
             wrench_in=Unbounded((n, 6), dtype=f32),
             wrench_res=Unbounded((n, 6), dtype=f32),
             time=Unbounded((n, 1), dtype=f32),
@@ -138,6 +140,7 @@ class PegInHoleEnv(EnvBase):
             "mode": self._mode[:, None].clone(),
             "z_disp": self._z_disp(tcp_z)[:, None].to(f32),
             "wrench_ext": ext, "wrench_in": inn, "wrench_res": inn + ext,
+            "wrench_ext_mean": self.sim.f_ext_mean.to(f32),
             "time": self.sim.time[:, None].to(f32),
             "success": self._success[:, None].clone(),
         }, batch_size=self.batch_size)

@@ -164,16 +164,17 @@ def available_shapes(directory: Path | None = None) -> list[str]:
 
 def load_shape(
     name: str, *, clearance: float | tuple[float, float] | None = None, chamfer: float | None = None,
-    directory: Path | None = None,
+    directory: Path | None = None, default_chamfer: float | None = None,
 ) -> ShapeSpec:
     """Load the spec ``<directory>/<name>.toml``.
 
     Args:
         name: shape name, e.g. ``"cuboid"``.
         clearance: override of the spec's clearance [m].
-        chamfer: override of the entrance chamfer [m]; default: the spec's value, else the
-            calibrated default of ``envs/scene.toml``.
+        chamfer: override of the entrance chamfer [m]; default: the spec's value, else
+            ``default_chamfer``, else the calibrated default of ``envs/scene.toml``.
         directory: where to look (default: the shipped ``envs/shapes``).
+        default_chamfer: chamfer [m] for specs that set none (a scene config's ``hole.chamfer``).
     """
     directory = directory or SHAPES_DIR
     path = directory / f"{name}.toml"
@@ -198,10 +199,14 @@ def load_shape(
         kw.update(size=tuple(float(v) for v in raw.get("size", ())))
     elif kind == "cylinder":
         kw.update(diameter=float(raw.get("diameter", 0.0)), hole_sides=int(raw.get("hole_sides", 128)))
+    if chamfer is None and "chamfer" in raw:
+        chamfer = float(raw["chamfer"])
     if chamfer is None:
-        from sidiff.config import load_scene_config  # noqa: PLC0415 - config imports shapes' folder only
+        if default_chamfer is None:
+            from sidiff.config import load_scene_config  # noqa: PLC0415
 
-        chamfer = float(raw.get("chamfer", load_scene_config().hole.chamfer))
+            default_chamfer = load_scene_config().hole.chamfer
+        chamfer = float(default_chamfer)
     known = {"name", "kind", "size", "sides", "flat_to_flat", "side", "diameter", "hole_sides", "length",
              "clearance", "chamfer", "insertion_depth", "single_stage_depth", "hole_depth", "wall_thickness"}
     unknown = set(raw) - known

@@ -99,7 +99,7 @@ class PegInHoleSim:
         if isinstance(shape, ShapeSpec):
             spec = shape if clearance is None else shape.with_clearance(clearance)
         else:
-            spec = load_shape(shape, clearance=clearance, chamfer=chamfer)
+            spec = load_shape(shape, clearance=clearance, chamfer=chamfer, default_chamfer=self.cfg.hole.chamfer)
         self.spec = spec
         self.num_envs = num_envs
         self.seed = seed
@@ -109,6 +109,7 @@ class PegInHoleSim:
         c = self.cfg.contact
         self._solver = newton.solvers.SolverMuJoCo(
             self.model, use_mujoco_cpu=True, cone=c.cone, iterations=c.iterations, ls_iterations=c.ls_iterations,
+            enable_multiccd=True,
         )
         m = self._solver.mj_model
         self._patch_contacts(m, self.info)
@@ -152,6 +153,7 @@ class PegInHoleSim:
         self.blowup_events: list[tuple[int, float, str]] = []
         self._start_qpos = np.zeros((n, m.nq))
         self.signals: Signals | None = None
+        self.f_ext_mean = torch.zeros(n, 6, dtype=torch.float64)
         self._q_start_guess: torch.Tensor | None = None
         self.reset()
 
@@ -330,11 +332,15 @@ class PegInHoleSim:
 
     def policy_step(self, f_ff: torch.Tensor, decimation: int | None = None) -> Signals:
         """Hold the policy's ``f_ff`` (num_envs, 6) for ``decimation`` 1 kHz steps through the
-        second-order low-pass filter. Returns the signals of the last step."""
+        second-order low-pass filter. Returns the signals of the last step; ``f_ext_mean`` (num_envs, 6)
+        holds the external wrench averaged over the tick, as a 1 kHz force reading integrates it."""
         f_ff = check_wrench(f_ff, self.num_envs).to(torch.float64)
-        sig = None
-        for _ in range(decimation or self.cfg.controller.decimation):
+        steps = decimation or self.cfg.controller.decimation
+        total = torch.zeros(self.num_envs, 6, dtype=torch.float64)
+        for _ in range(steps):
             sig = self._step(self.filter(f_ff))
+            total += sig.f_ext
+        self.f_ext_mean = total / steps
         return sig
 
     # -- observations -----------------------------------------------------------------------------

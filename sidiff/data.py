@@ -59,8 +59,10 @@ def save_buffer(rb, path: str | Path, **extra) -> Path:
     import json  # noqa: PLC0415
 
     path = Path(path)
-    check_schema(rb.storage[: len(rb)], "buffer to save")
-    rb.dumps(str(path))
+    path.mkdir(parents=True, exist_ok=True)
+    if len(rb):  # an empty buffer is only its sidecar (nothing was kept yet)
+        check_schema(rb.storage[: len(rb)], "buffer to save")
+        rb.dumps(str(path))
     meta = {"format_version": FORMAT_VERSION, "max_size": int(rb.storage.max_size), "len": len(rb),
             "schema": {k: list(v[0]) for k, v in SCHEMA.items()}, **extra}
     tmp = path / "sidiff_buffer.json.tmp"

@@ -33,7 +33,7 @@ from sidiff.sim import PegInHoleSim
 __all__ = ["PegInHoleEnv", "SEARCH", "INSERTION"]
 
 SEARCH, INSERTION = 0, 1
-_SCHEDULES = ("two_stage", "single_stage")
+_SCHEDULES = ("two_stage", "single_stage", "search_only")
 
 
 class PegInHoleEnv(EnvBase):
@@ -45,7 +45,11 @@ class PegInHoleEnv(EnvBase):
         schedule: ``"two_stage"`` (SI-Diff: search until the z displacement reaches ``switch_depth``,
             then mode 1 with the desired pose shifted by ``-(insertion_depth - switch_depth)``) or
             ``"single_stage"`` (TacDiffusion baseline: mode 1 throughout, desired pose at
-            ``start - single_stage_depth``).
+            ``start - single_stage_depth``) or ``"search_only"`` (search demonstrations: mode 0
+            throughout; success, and the end of the trial, once the z displacement has stayed at or
+            beyond ``switch_depth`` for ``switch_hold`` seconds).
+        switch_hold: time the peg must stay past ``switch_depth`` before the stage switch [s]
+            (0: switch at once, as SI-Diff executes; 0.25 s reproduces Algorithm 1's hold in demos).
         switch_depth: z displacement of the mode switch [m] (3 mm).
         max_time: trial cut-off [s] (6 s); a trial without success by then is truncated.
         max_offset: radius of the sampled misalignment [m] (5 mm).
@@ -60,7 +64,7 @@ class PegInHoleEnv(EnvBase):
     def __init__(self, shape: str = "cuboid", *, clearance: float | None = None, num_envs: int = 1,
                  device: str | torch.device = "cpu", seed: int = 0, schedule: str = "two_stage",
                  switch_depth: float = 3.0e-3, max_time: float = 6.0, max_offset: float = 5.0e-3,
-                 success_tolerance: float = 5.0e-4, decimation: int | None = None,
+                 success_tolerance: float = 5.0e-4, decimation: int | None = None, switch_hold: float = 0.0,
                  scene_cfg: SceneConfig | None = None) -> None:
         device = torch.device(device)
         if device.type != "cpu":
@@ -73,6 +77,8 @@ class PegInHoleEnv(EnvBase):
         for name, val in (("max_time", max_time), ("switch_depth", switch_depth), ("max_offset", max_offset)):
             if not (isinstance(val, (int, float)) and val > 0):
                 raise ValueError(f"{name} must be positive, got {val!r}")
+        if not (isinstance(switch_hold, (int, float)) and switch_hold >= 0):
+            raise ValueError(f"switch_hold must be >= 0, got {switch_hold!r}")
         if decimation is not None and (not isinstance(decimation, int) or decimation < 1):
             raise ValueError(f"decimation must be a positive int, got {decimation!r}")
         super().__init__(device=device, batch_size=torch.Size([num_envs]))
@@ -84,6 +90,7 @@ class PegInHoleEnv(EnvBase):
         self.num_envs = num_envs
         self.schedule = schedule
         self.switch_depth = float(switch_depth)
+        self.switch_hold = float(switch_hold)
         self.max_time = float(max_time)
         self.max_offset = float(max_offset)
         self.success_depth = spec.insertion_depth - success_tolerance
@@ -94,6 +101,7 @@ class PegInHoleEnv(EnvBase):
         self._start_z = torch.zeros(n, dtype=torch.float64)
         self._z_prev = torch.zeros(n, dtype=torch.float64)
         self._success = torch.zeros(n, dtype=torch.bool)
+        self._reached = torch.full((n,), float("inf"), dtype=torch.float64)  # time z first passed switch_depth
         self._make_specs()
 
     # -- specs ------------------------------------------------------------------------------------
@@ -175,6 +183,7 @@ class PegInHoleEnv(EnvBase):
         self._start_z = torch.where(mask, p[:, 2], self._start_z)
         self._z_prev = torch.where(mask, 0.0, self._z_prev)
         self._success = self._success & ~mask
+        self._reached = torch.where(mask, float("inf"), self._reached)
         out = self._obs_td(p[:, 2])
         false = torch.zeros(n, 1, dtype=torch.bool)
         out.update({"done": false, "terminated": false.clone(), "truncated": false.clone()})
@@ -188,12 +197,16 @@ class PegInHoleEnv(EnvBase):
         self.sim.policy_step(action.to(torch.float64), self.decimation)
         p, _ = self.sim.tcp_pose()
         z = self._z_disp(p[:, 2])
+        t = self.sim.time
+        self._reached = torch.where(torch.isinf(self._reached) & (z >= self.switch_depth), t, self._reached)
+        held = t - self._reached >= self.switch_hold - 1e-9
         if self.schedule == "two_stage":
-            switch = (self._mode == SEARCH) & (z >= self.switch_depth)
+            switch = (self._mode == SEARCH) & held
             if bool(switch.any()):
                 self.sim.shift_desired_along_z(-(self.sim.spec.insertion_depth - self.switch_depth), mask=switch)
                 self._mode = torch.where(switch, INSERTION, self._mode)
-        newly = (z >= self.success_depth) & ~self._success
+        reached = held if self.schedule == "search_only" else z >= self.success_depth
+        newly = reached & ~self._success
         self._success = self._success | newly
         reward = (z - self._z_prev) / self.sim.spec.insertion_depth + newly.to(torch.float64)
         self._z_prev = z

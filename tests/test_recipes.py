@@ -1,0 +1,35 @@
+"""Recipe smoke runs with tiny settings."""
+
+import importlib.util
+import json
+from pathlib import Path
+
+RECIPES = Path(__file__).resolve().parent.parent / "recipes"
+
+
+def _load(name):
+    spec = importlib.util.spec_from_file_location(name, RECIPES / f"{name}.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_insert_recipe():
+    out = _load("insert").main(["--num-envs", "1", "--seconds", "0.8"])
+    assert float(out["depth"][0]) > 0.01
+
+
+def test_collect_then_train_recipes(tmp_path):
+    summary = _load("collect").main(["--out", str(tmp_path / "demos"), "--search-trials", "0",
+                                     "--insertion-trials", "2", "--num-envs", "2", "--max-time", "1.0"])
+    assert summary["samples"]["insertion"] > 0
+    _load("train").main(["--data", str(tmp_path / "demos"), "--out", str(tmp_path / "run"), "--epochs", "2",
+                         "--batch-size", "16", "--no-bbs", "--save-every", "1"])
+    cfg = json.loads((tmp_path / "run" / "last" / "config.json").read_text())
+    assert cfg["train"]["mode_counts"][1] == summary["samples"]["insertion"]
+    assert str(tmp_path / "demos") in cfg["provenance"]["data"]
+
+
+def test_train_recipe_synthetic(tmp_path):
+    _load("train").main(["--synthetic", "512", "--out", str(tmp_path / "toy"), "--epochs", "2", "--batch-size", "128"])
+    assert (tmp_path / "toy" / "last" / "model.safetensors").is_file()

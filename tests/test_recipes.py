@@ -33,3 +33,9 @@ def test_collect_then_train_recipes(tmp_path):
 def test_train_recipe_synthetic(tmp_path):
     _load("train").main(["--synthetic", "512", "--out", str(tmp_path / "toy"), "--epochs", "2", "--batch-size", "128"])
     assert (tmp_path / "toy" / "last" / "model.safetensors").is_file()
+
+
+def test_playback_recipe(tmp_path):
+    out = _load("playback").main(["--policy", "insertion", "--offset-mm", "0", "0", "--seconds", "0.3",
+                                  "--out", str(tmp_path / "pb.rrd")])
+    assert (tmp_path / "pb.rrd").stat().st_size > 10_000 and out.endswith("pb.rrd")

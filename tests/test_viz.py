@@ -1,0 +1,45 @@
+import re
+import shutil
+import subprocess
+import sys
+from collections import Counter
+
+import torch
+from tensordict import TensorDict
+
+from sidiff.env import PegInHoleEnv
+from sidiff.teachers import InsertionTeacher
+from sidiff.viz import EpisodeRecorder
+
+
+def _rerun_entities(path) -> Counter:
+    """Rows per entity, read back with rerun's own reader (`rerun rrd print -v`)."""
+    exe = shutil.which("rerun") or str(__import__("pathlib").Path(sys.executable).with_name("rerun"))
+    out = subprocess.run([exe, "rrd", "print", "-v", str(path)], capture_output=True, text=True, timeout=120,
+                         env={"RERUN_ANALYTICS": "0", "PATH": ""}, check=True).stdout
+    rows = Counter()
+    for m in re.finditer(r"with (\d+) rows .*? - (/\S+) - data columns", out):
+        rows[m.group(2)] += int(m.group(1))
+    return rows
+
+
+def test_recording_reloads_with_entities_and_series(tmp_path):
+    env = PegInHoleEnv("cuboid", num_envs=2, schedule="single_stage")
+    td = env.reset(TensorDict({"offset": torch.zeros(2, 2)}, [2]))
+    pol = InsertionTeacher(2)
+    rec = EpisodeRecorder(tmp_path / "ep.rrd", env.sim, worlds=[0, 1])
+    ticks = 12
+    for _ in range(ticks):
+        td = env.step(pol(td))["next"]
+        rec.log_tick(float(env.sim.time[0]), mode=td["mode"], z_disp=td["z_disp"])
+    rec.log_outcome(float(env.sim.time[0]), 0, True)
+    rec.close()
+    rows = _rerun_entities(tmp_path / "ep.rrd")
+    for w in (0, 1):
+        assert rows[f"/world/env_{w}/robot/panda_link7"] == ticks
+        assert rows[f"/world/env_{w}/robot/panda_link7/mesh"] == 1
+        assert rows[f"/world/env_{w}/peg"] == ticks
+        assert rows[f"/world/env_{w}/hole/piece_0"] == 1
+        for series in ("f_ff/x", "f_ext/z", "f_in/rz", "velocity/z", "mode", "z_disp"):
+            assert rows[f"/plots/env_{w}/{series}"] == ticks
+    assert rows["/events/env_0"] == 1

@@ -11,5 +11,6 @@ nav:
   - PegInHoleEnv and TorchRL collectors: env.md
   - Teachers and collection: teachers.md
   - Policy, training, checkpoints: policy.md
+  - Evaluation protocol: evaluation.md
   - Playback in Rerun: playback.md
   - Benchmarks: benchmarks.md

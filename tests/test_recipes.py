@@ -39,3 +39,12 @@ def test_playback_recipe(tmp_path):
     out = _load("playback").main(["--policy", "insertion", "--offset-mm", "0", "0", "--seconds", "0.3",
                                   "--out", str(tmp_path / "pb.rrd")])
     assert (tmp_path / "pb.rrd").stat().st_size > 10_000 and out.endswith("pb.rrd")
+
+
+def test_evaluate_recipe(tmp_path):
+    res = _load("evaluate").main(["--method", "insertion-teacher", "--trials", "1", "--distances-mm", "0",
+                                  "--max-time", "0.5", "--num-envs", "8", "--out", str(tmp_path)])
+    r = res["insertion-teacher/cuboid"]
+    assert r["trials"] == 8 and 0.0 <= r["success_rate"] <= 1.0
+    assert (tmp_path / "table.md").read_text().count("insertion-teacher") == 1
+    assert (tmp_path / "heatmap_insertion-teacher_cuboid.png").stat().st_size > 1000

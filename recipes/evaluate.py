@@ -4,7 +4,8 @@
 
     python recipes/evaluate.py --method teacher-d --method teacher-r --shape cuboid --out outputs/eval
     python recipes/evaluate.py --method outputs/run1/last --shape cuboid --shape hexagonal_prism --out outputs/eval
-Writes OUT/results.json, OUT/table.md and OUT/heatmap_<method>_<shape>.png.
+Writes OUT/results.json, OUT/table.md and OUT/heatmap_<method>_<shape>.png (and, with --record K,
+OUT/episodes_<method>_<shape>.rrd of the first K trials).
 """
 
 from __future__ import annotations
@@ -67,6 +68,8 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--max-time", type=float, default=6.0, help="cut-off [s]")
     ap.add_argument("--num-envs", type=int, default=32)
     ap.add_argument("--out", default="outputs/eval")
+    ap.add_argument("--record", type=int, default=0, metavar="K",
+                    help="save a Rerun recording of the first K trials per method and shape")
     args = ap.parse_args(argv)
     methods = args.method or ["teacher-d", "teacher-r"]
     shapes = args.shape or ["cuboid"]
@@ -81,9 +84,10 @@ def main(argv: list[str] | None = None) -> dict:
         make, schedule = _factory(method)
         for shape in shapes:
             with torch.no_grad():
+                key = f"{Path(method).name if '/' in method else method}/{shape}"
+                rrd = str(out / f"episodes_{key.replace('/', '_')}.rrd") if args.record else None
                 res = run_trials(make, offsets, shape=shape, clearance=args.clearance, num_envs=args.num_envs,
-                                 schedule=schedule, max_time=args.max_time)
-            key = f"{Path(method).name if '/' in method else method}/{shape}"
+                                 schedule=schedule, max_time=args.max_time, record=rrd, record_worlds=args.record)
             results[key] = {"success_rate": res.success_rate, "mean_time": res.mean_time,
                             "mean_success_time": res.mean_success_time, "trials": len(res.success),
                             "success": res.success.tolist(), "time": res.time.tolist(),

@@ -48,6 +48,8 @@ class CollectConfig:
     randomized: bool = True
     seed: int = 0
     max_time: float = 6.0
+    record: str | None = None
+    record_worlds: int = 0
 
     def __post_init__(self) -> None:
         if self.search_trials < 0 or self.insertion_trials < 0 or self.num_envs < 1:
@@ -153,6 +155,13 @@ def collect(out_dir: str | Path, cfg: CollectConfig | None = None, *, progress: 
         # a fresh seed per resumed chunk, so a resumed run does not replay the trials it already ran
         seed = cfg.seed * 1000 + (0 if kind == "search" else 500) + int(state["trials"][kind])
         env, policy = _kind_setup(kind, cfg, seed)
+        if cfg.record and cfg.record_worlds > 0:
+            from sidiff.viz import EpisodeRecorder  # noqa: PLC0415
+
+            path = Path(cfg.record)
+            path = path.with_name(f"{path.stem}_{kind}{path.suffix or '.rrd'}")
+            worlds = list(range(min(cfg.record_worlds, cfg.num_envs)))
+            env.attach_recorder(EpisodeRecorder(path, env.sim, worlds=worlds))
         collector = Collector(env, policy=policy, frames_per_batch=cfg.num_envs * 50, total_frames=-1)
         bar = tqdm(total=target, initial=target - remaining, desc=f"{kind} trials", unit="ep", disable=not progress)
         since_save = 0
@@ -183,6 +192,8 @@ def collect(out_dir: str | Path, cfg: CollectConfig | None = None, *, progress: 
         finally:
             collector.shutdown()
             bar.close()
+            if env.recorder is not None:
+                env.recorder.close()
             save()
     summary = summarize(state["episodes"], rb)
     state["summary"] = summary

@@ -102,7 +102,15 @@ class PegInHoleEnv(EnvBase):
         self._z_prev = torch.zeros(n, dtype=torch.float64)
         self._success = torch.zeros(n, dtype=torch.bool)
         self._reached = torch.full((n,), float("inf"), dtype=torch.float64)  # time z first passed switch_depth
+        self.recorder = None
         self._make_specs()
+
+    def attach_recorder(self, recorder) -> None:
+        """Log every step of the recorder's worlds (a :class:`sidiff.viz.EpisodeRecorder` on this env's
+        sim) with outcomes, also when a collector drives the env. ``None`` detaches it."""
+        if recorder is not None and recorder.sim is not self.sim:
+            raise ValueError("the recorder must record this env's simulation (EpisodeRecorder(path, env.sim, ...))")
+        self.recorder = recorder
 
     # -- specs ------------------------------------------------------------------------------------
     def _make_specs(self) -> None:
@@ -214,6 +222,12 @@ class PegInHoleEnv(EnvBase):
         terminated = self._success.clone()
         truncated = ((self.sim.time >= self.max_time - 1e-9) | blown) & ~terminated
         out = self._obs_td(p[:, 2])
+        if self.recorder is not None:
+            rec = self.recorder
+            rec.log_tick(float(self.sim.time[rec.worlds[0]]), mode=out["mode"], z_disp=out["z_disp"])
+            for w in rec.worlds:
+                if bool(terminated[w] | truncated[w]):
+                    rec.log_outcome(float(self.sim.time[w]), w, bool(terminated[w]))
         out.update({
             "reward": reward[:, None].to(torch.float32),
             "terminated": terminated[:, None],

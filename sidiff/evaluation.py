@@ -41,12 +41,14 @@ class TrialResults:
 
 def run_trials(make_policy: Callable[[int], Callable], offsets: torch.Tensor, *, shape: str = "cuboid",
                clearance: float | None = None, num_envs: int = 32, schedule: str = "two_stage",
-               progress: bool = True, **env_kwargs) -> TrialResults:
+               progress: bool = True, record: str | None = None, record_worlds: int = 0,
+               **env_kwargs) -> TrialResults:
     """Run one trial per row of ``offsets`` (T, 2) [m], ``num_envs`` at a time.
 
     Args:
         make_policy: ``make_policy(num_envs)`` returns a fresh TensorDict policy (teacher state is per
             world); it is called once per batch of trials.
+        record: ``.rrd`` path: record the first ``record_worlds`` trials to Rerun.
     """
     total = offsets.shape[0]
     succ = torch.zeros(total, dtype=torch.bool)
@@ -60,6 +62,13 @@ def run_trials(make_policy: Callable[[int], Callable], offsets: torch.Tensor, *,
             env = PegInHoleEnv(shape, clearance=clearance, num_envs=n, schedule=schedule, **env_kwargs)
         policy = make_policy(n)
         td = env.reset(TensorDict({"offset": chunk.to(torch.float64)}, [n]))
+        if record and start == 0 and record_worlds > 0:
+            from sidiff.viz import EpisodeRecorder  # noqa: PLC0415
+
+            env.attach_recorder(EpisodeRecorder(record, env.sim, worlds=list(range(min(record_worlds, n)))))
+        elif env.recorder is not None:
+            env.recorder.close()
+            env.attach_recorder(None)
         done = torch.zeros(n, dtype=torch.bool)
         ok = torch.zeros(n, dtype=torch.bool)
         t_end = torch.full((n,), env.max_time, dtype=torch.float64)
@@ -76,4 +85,7 @@ def run_trials(make_policy: Callable[[int], Callable], offsets: torch.Tensor, *,
         times[start:start + n] = t_end
         bar.update(n)
     bar.close()
+    if env is not None and env.recorder is not None:
+        env.recorder.close()
+        env.attach_recorder(None)
     return TrialResults(offsets=offsets, success=succ, time=times)

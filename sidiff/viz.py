@@ -3,8 +3,9 @@
 Entities (per recorded world i): ``world/env_i/robot/<link>`` (URDF visual meshes, transforms every
 tick), ``world/env_i/peg``, ``world/env_i/hole/<piece>`` (static), and time series under
 ``plots/env_i/{f_ff,f_ext,f_in}/{x,y,z,rx,ry,rz}``, ``plots/env_i/velocity/{x,y,z,wx,wy,wz}``,
-``plots/env_i/mode``, ``plots/env_i/z_disp``; outcomes are ``events/env_i`` text logs. Timeline:
-``sim_time`` [s]. Frames: world = robot base B; wrenches/velocities in E (docs/frames.md).
+``plots/env_i/mode``, ``plots/env_i/z_disp``; outcomes are ``events/env_i`` text logs. Timelines:
+``sim_time`` [s] (time within the trial) and ``tick`` (policy ticks since the recording started, monotonic
+across the episodes of a collector run). Frames: world = robot base B; wrenches/velocities in E (docs/frames.md).
 
 View with ``rerun FILE.rrd`` (or ``rerun FILE.rrd --web-viewer``).
 """
@@ -87,6 +88,7 @@ class EpisodeRecorder:
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self.rec = rr.RecordingStream(application_id)
         self.rec.save(str(self.path))
+        self._tick = 0
         self._bodies = self._body_map()
         self._log_static()
         self._send_blueprint()
@@ -144,6 +146,8 @@ class EpisodeRecorder:
         """Log link transforms and the last step's signals at simulation time ``t`` [s]."""
         rr = self.rr
         rec = self.rec
+        self._tick += 1
+        rec.set_time("tick", sequence=self._tick)  # monotonic across the episodes of a collector run
         rec.set_time("sim_time", duration=float(t))
         sig = self.sim.signals
         for w in self.worlds:
@@ -167,6 +171,7 @@ class EpisodeRecorder:
 
     def log_outcome(self, t: float, world: int, success: bool, detail: str = "") -> None:
         """Mark success or failure of ``world`` on the timeline."""
+        self.rec.set_time("tick", sequence=self._tick)
         self.rec.set_time("sim_time", duration=float(t))
         level = "INFO" if success else "WARN"
         text = f"{'success' if success else 'failure'} at t={t:.2f} s {detail}".strip()

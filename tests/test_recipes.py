@@ -21,7 +21,9 @@ def test_insert_recipe():
 
 def test_collect_then_train_recipes(tmp_path):
     summary = _load("collect").main(["--out", str(tmp_path / "demos"), "--search-trials", "0",
-                                     "--insertion-trials", "2", "--num-envs", "2", "--max-time", "1.0"])
+                                     "--insertion-trials", "2", "--num-envs", "2", "--max-time", "1.0",
+                                     "--record", str(tmp_path / "demos.rrd")])
+    assert (tmp_path / "demos_insertion.rrd").stat().st_size > 10_000
     assert summary["samples"]["insertion"] > 0
     _load("train").main(["--data", str(tmp_path / "demos"), "--out", str(tmp_path / "run"), "--epochs", "2",
                          "--batch-size", "16", "--no-bbs", "--save-every", "1"])
@@ -43,8 +45,9 @@ def test_playback_recipe(tmp_path):
 
 def test_evaluate_recipe(tmp_path):
     res = _load("evaluate").main(["--method", "insertion-teacher", "--trials", "1", "--distances-mm", "0",
-                                  "--max-time", "0.5", "--num-envs", "8", "--out", str(tmp_path)])
+                                  "--max-time", "0.5", "--num-envs", "8", "--out", str(tmp_path), "--record", "2"])
     r = res["insertion-teacher/cuboid"]
     assert r["trials"] == 8 and 0.0 <= r["success_rate"] <= 1.0
     assert (tmp_path / "table.md").read_text().count("insertion-teacher") == 1
     assert (tmp_path / "heatmap_insertion-teacher_cuboid.png").stat().st_size > 1000
+    assert (tmp_path / "episodes_insertion-teacher_cuboid.rrd").stat().st_size > 10_000

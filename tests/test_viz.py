@@ -43,3 +43,23 @@ def test_recording_reloads_with_entities_and_series(tmp_path):
         for series in ("f_ff/x", "f_ext/z", "f_in/rz", "velocity/z", "mode", "z_disp"):
             assert rows[f"/plots/env_{w}/{series}"] == ticks
     assert rows["/events/env_0"] == 1
+
+
+def test_env_recorder_follows_a_collector(tmp_path):
+    from torchrl.collectors import Collector
+
+    env = PegInHoleEnv("cuboid", num_envs=2, schedule="single_stage", max_time=0.05)
+    rec = EpisodeRecorder(tmp_path / "c.rrd", env.sim, worlds=[1])
+    env.attach_recorder(rec)
+    collector = Collector(env, policy=InsertionTeacher(2), frames_per_batch=24, total_frames=24)
+    list(collector)
+    collector.shutdown()
+    rec.close()
+    rows = _rerun_entities(tmp_path / "c.rrd")
+    assert rows["/world/env_1/peg"] == 12 and "/world/env_0/peg" not in rows
+    assert rows["/events/env_1"] >= 2  # 5-tick trials: two outcomes marked in 12 ticks
+    import pytest
+
+    other = PegInHoleEnv("cuboid", num_envs=1)
+    with pytest.raises(ValueError, match="this env's simulation"):
+        other.attach_recorder(rec)

@@ -14,7 +14,7 @@ import numpy as np
 
 from sidiff.config import SceneConfig
 from sidiff.kinematics import panda_urdf_path
-from sidiff.shapes import ShapeSpec, hole_wall_pieces, peg_polygon
+from sidiff.shapes import ShapeSpec, convex_hull_triangles, hole_wall_pieces, peg_polygon
 
 __all__ = ["SceneInfo", "build_model", "hull_mesh", "tip_offset"]
 
@@ -38,15 +38,8 @@ def tip_offset(spec: ShapeSpec, cfg: SceneConfig) -> float:
 def hull_mesh(vertices: np.ndarray):
     """A ``newton.Mesh`` of the convex hull of ``vertices`` (k, 3)."""
     import newton  # noqa: PLC0415
-    from scipy.spatial import ConvexHull  # noqa: PLC0415
 
-    hull = ConvexHull(vertices)
-    tris = hull.simplices.copy()
-    centre = vertices.mean(axis=0)
-    for t in tris:  # orient every face outward
-        a, b, c = vertices[t]
-        if np.dot(np.cross(b - a, c - a), a - centre) < 0:
-            t[[1, 2]] = t[[2, 1]]
+    tris = convex_hull_triangles(vertices)
     return newton.Mesh(vertices.astype(np.float32), tris.flatten().astype(np.int32), compute_inertia=True)
 
 

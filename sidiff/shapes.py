@@ -25,6 +25,7 @@ __all__ = [
     "peg_polygon",
     "hole_polygon",
     "hole_wall_pieces",
+    "convex_hull_triangles",
 ]
 
 #: Folder holding the shipped shape specs (one ``<name>.toml`` per peg).
@@ -301,3 +302,17 @@ def hole_wall_pieces(spec: ShapeSpec) -> list[np.ndarray]:
         ]
         pieces.append(np.asarray(v, dtype=np.float64))
     return pieces
+
+
+def convex_hull_triangles(vertices: np.ndarray) -> np.ndarray:
+    """Triangles (t, 3) of the convex hull of ``vertices`` (k, 3), wound counter-clockwise seen from
+    outside (outward normals)."""
+    from scipy.spatial import ConvexHull  # noqa: PLC0415
+
+    tris = ConvexHull(vertices).simplices.copy()
+    centre = vertices.mean(axis=0)
+    for t in tris:
+        a, b, c = vertices[t]
+        if np.dot(np.cross(b - a, c - a), a - centre) < 0:
+            t[[1, 2]] = t[[2, 1]]
+    return tris

@@ -19,25 +19,12 @@ import numpy as np
 import torch
 
 from sidiff.kinematics import panda_urdf_path
-from sidiff.shapes import hole_wall_pieces, peg_polygon
+from sidiff.shapes import convex_hull_triangles, hole_wall_pieces, peg_polygon
 
 __all__ = ["EpisodeRecorder"]
 
 _AXES6 = ("x", "y", "z", "rx", "ry", "rz")
 _VEL6 = ("x", "y", "z", "wx", "wy", "wz")
-
-
-def _hull_triangles(vertices: np.ndarray) -> np.ndarray:
-    from scipy.spatial import ConvexHull  # noqa: PLC0415
-
-    hull = ConvexHull(vertices)
-    tris = hull.simplices.copy()
-    centre = vertices.mean(axis=0)
-    for t in tris:
-        a, b, c = vertices[t]
-        if np.dot(np.cross(b - a, c - a), a - centre) < 0:
-            t[[1, 2]] = t[[2, 1]]
-    return tris
 
 
 def _urdf_visuals() -> dict[str, tuple[Path, np.ndarray]]:
@@ -124,11 +111,11 @@ class EpisodeRecorder:
                                                               albedo_factor=[0.85, 0.85, 0.88]), static=True)
             for k, piece in enumerate(hole_wall_pieces(spec)):
                 rr_log(f"{base}/hole/piece_{k}", rr.Mesh3D(vertex_positions=piece + hole,
-                                                           triangle_indices=_hull_triangles(piece),
+                                                           triangle_indices=convex_hull_triangles(piece),
                                                            albedo_factor=[0.55, 0.6, 0.7]), static=True)
             poly = peg_polygon(spec)
             verts = np.concatenate([np.c_[poly, np.zeros(len(poly))], np.c_[poly, np.full(len(poly), spec.length)]])
-            rr_log(f"{base}/peg/mesh", rr.Mesh3D(vertex_positions=verts, triangle_indices=_hull_triangles(verts),
+            rr_log(f"{base}/peg/mesh", rr.Mesh3D(vertex_positions=verts, triangle_indices=convex_hull_triangles(verts),
                                                  albedo_factor=[0.9, 0.55, 0.2]), static=True)
 
     def _send_blueprint(self) -> None:

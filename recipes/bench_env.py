@@ -7,13 +7,13 @@ decimation x worlds), zero-action policy, CPU (MuJoCo C backend).
 from __future__ import annotations
 
 import argparse
-import os
 import time
 
 import torch
 from tensordict import TensorDict
 
 from sidiff.env import PegInHoleEnv
+from sidiff.machine import machine_name
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -23,9 +23,7 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--shape", default="cuboid")
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
-    with open("/proc/cpuinfo") as fh:
-        cpu = next((ln.split(":", 1)[1].strip() for ln in fh if ln.startswith("model name")), "cpu")
-    print(f"machine: {cpu}, {os.cpu_count()} cores, torch {torch.__version__}, device cpu")
+    print(f"machine: {machine_name()}, torch {torch.__version__}, device cpu")
     print("| worlds | policy ticks/s | env-steps/s (1 ms) |")
     print("|---:|---:|---:|")
     for n in args.num_envs:

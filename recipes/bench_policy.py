@@ -8,24 +8,12 @@ plus the reduced-step DDIM sampler (its accuracy cost is recorded in docs/benchm
 from __future__ import annotations
 
 import argparse
-import os
-import platform
 import time
 
 import torch
 
 from sidiff.diffusion import DiffusionConfig, ForceDiffusionPolicy
-
-
-def _machine(device: str) -> str:
-    if device.startswith("cuda"):
-        return torch.cuda.get_device_name(0)
-    try:
-        with open("/proc/cpuinfo") as fh:
-            return next(line.split(":", 1)[1].strip() for line in fh if line.startswith("model name")) + \
-                f", {os.cpu_count()} cores"
-    except (OSError, StopIteration):
-        return platform.machine()
+from sidiff.machine import machine_name
 
 
 def _time(fn, sync, min_s: float = 1.0) -> float:
@@ -56,7 +44,7 @@ def main(argv: list[str] | None = None) -> None:
     policy = ForceDiffusionPolicy(DiffusionConfig(arch=args.arch)).to(dev).eval()
     params = sum(p.numel() for p in policy.parameters())
     sync = torch.cuda.synchronize if dev.type == "cuda" else (lambda: None)
-    print(f"machine: {_machine(args.device)}; torch {torch.__version__}; {args.arch} net, {params:,} parameters, "
+    print(f"machine: {machine_name(args.device)}; torch {torch.__version__}; {args.arch} net, {params:,} parameters, "
           f"{policy.cfg.steps}-step DDPM, tf32={args.tf32}")
     print("| batch | sampler | mode | chains/s | actions/s |")
     print("|---:|---|---|---:|---:|")

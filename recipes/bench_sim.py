@@ -7,12 +7,11 @@ loop, for several world counts. Prints a Markdown table with the machine named.
 from __future__ import annotations
 
 import argparse
-import os
-import platform
 import time
 
 import torch
 
+from sidiff.machine import machine_name
 from sidiff.sim import PegInHoleSim
 
 
@@ -24,13 +23,7 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--threads", type=int, default=1, help="torch intra-op threads")
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
-    cpu = platform.processor() or platform.machine()
-    try:
-        with open("/proc/cpuinfo") as fh:
-            cpu = next(line.split(":", 1)[1].strip() for line in fh if line.startswith("model name"))
-    except (OSError, StopIteration):
-        pass
-    print(f"machine: {cpu}, {os.cpu_count()} cores, torch {torch.__version__}, {args.threads} torch thread(s)")
+    print(f"machine: {machine_name()}, torch {torch.__version__}, {args.threads} torch thread(s)")
     print("| worlds | steps/s per world | env-steps/s total | real-time factor |")
     print("|---:|---:|---:|---:|")
     for n in args.num_envs:

@@ -57,7 +57,7 @@ def impedance_torques(wrench: torch.Tensor, jac_e: torch.Tensor, bias: torch.Ten
     posture = ns_stiffness * (q_home - q) - ns_damping * qd
     # Dynamically inconsistent projector I - J^T J^T+ (J^T+ = (J J^T)^-1 J): exact zero EE wrench.
     jjt = jac_e @ jt
-    proj = posture - (jt @ torch.linalg.solve(jjt, (jac_e @ posture[:, :, None])))[..., 0]
+    proj = posture - (jt @ torch.linalg.solve_ex(jjt, jac_e @ posture[:, :, None])[0])[..., 0]
     tau = tau_task + proj + bias
     return torch.clamp(tau, -effort_limit, effort_limit)
 
@@ -68,7 +68,7 @@ def wrench_from_joint_torques(tau: torch.Tensor, jac_e: torch.Tensor) -> torch.T
     constraint (contact) torques it is tau_ext, the wrench a Franka estimates from its joint
     torque sensors."""
     jjt = jac_e @ jac_e.transpose(1, 2)
-    return torch.linalg.solve(jjt, jac_e @ tau[:, :, None])[..., 0]
+    return torch.linalg.solve_ex(jjt, jac_e @ tau[:, :, None])[0][..., 0]
 
 
 def ee_twist(jac_e: torch.Tensor, qd: torch.Tensor) -> torch.Tensor:

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import glob
 import site
+import sys
 from functools import cache
 from pathlib import Path
 
@@ -31,7 +32,7 @@ R_TCP_TO_EE = ((1.0, 0.0, 0.0), (0.0, -1.0, 0.0), (0.0, 0.0, -1.0))
 def panda_urdf_path() -> Path:
     """Path of the Franka Panda URDF shipped by the ``example-robot-data`` wheel."""
     rel = "cmeel.prefix/share/example-robot-data/robots/panda_description/urdf/panda.urdf"
-    roots = [*site.getsitepackages(), site.getusersitepackages()]
+    roots = [*site.getsitepackages(), site.getusersitepackages(), *(p for p in sys.path if p)]
     for root in roots:
         hits = glob.glob(f"{root}/{rel}")
         if hits:

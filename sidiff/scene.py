@@ -54,13 +54,15 @@ def _peg_vertices_tcp(spec: ShapeSpec, cfg: SceneConfig) -> np.ndarray:
     return np.asarray(pts)
 
 
-def build_model(spec: ShapeSpec, cfg: SceneConfig, *, num_worlds: int = 1, device: str = "cpu"):
+def build_model(spec: ShapeSpec, cfg: SceneConfig, *, num_worlds: int = 1, device: str = "cpu",
+                separate_worlds: bool = False):
     """Build and finalize the Newton model.
 
     Args:
         spec: peg and hole. cfg: scene config. num_worlds: copies in separate Newton worlds (the
             MuJoCo Warp path); the MuJoCo C path uses 1 and one ``MjData`` per world.
         device: Warp device of the model.
+        separate_worlds: put even a single copy in its own Newton world (MuJoCo Warp needs that).
 
     Returns: ``(model, info)``.
     """
@@ -117,7 +119,7 @@ def build_model(spec: ShapeSpec, cfg: SceneConfig, *, num_worlds: int = 1, devic
     hole_shapes.append(robot.add_shape_box(-1, xform=floor_x, hx=reach, hy=reach, hz=floor_half, cfg=hole_cfg,
                                            label="hole_floor"))
 
-    if num_worlds == 1:
+    if num_worlds == 1 and not separate_worlds:
         model_builder = robot
     else:
         model_builder = newton.ModelBuilder()

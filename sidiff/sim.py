@@ -118,8 +118,9 @@ class PegInHoleSim:
         self.mj_model = m
         self._arm_dof = self._dof_indices(self.info.arm_joint_labels)
         self._finger_dof = self._dof_indices(self.info.finger_joint_labels)
-        if self._arm_dof != list(range(7)):
-            raise RuntimeError(f"expected arm dofs 0..6 in the MuJoCo model, got {self._arm_dof}")
+        if self._arm_dof != list(range(7)) or self._finger_dof != [7, 8]:
+            raise RuntimeError(f"expected arm dofs 0..6 and finger dofs 7, 8, got {self._arm_dof}, {self._finger_dof}")
+        self._finger_slice = slice(7, 9)
         self.datas = [mujoco.MjData(m) for _ in range(num_envs)]
         n, nv = num_envs, m.nv
         self._qpos = np.zeros((n, m.nq))
@@ -232,14 +233,15 @@ class PegInHoleSim:
     def set_desired_pose(self, p_des: torch.Tensor, r_des: torch.Tensor | None = None,
                          mask: torch.Tensor | None = None) -> None:
         """Desired TCP position (n, 3) [m] and E orientation (n, 3, 3) in B of Eq. 2."""
-        m = torch.ones(self.num_envs, dtype=torch.bool) if mask is None else mask.reshape(-1)
+        m = (torch.ones(self.num_envs, dtype=torch.bool, device=self.p_des.device) if mask is None
+             else mask.reshape(-1).to(self.p_des.device))
         self.p_des = torch.where(m[:, None], p_des.to(self.p_des), self.p_des)
         if r_des is not None:
             self.r_des = torch.where(m[:, None, None], r_des.to(self.r_des), self.r_des)
 
     def shift_desired_along_z(self, dz: float | torch.Tensor, mask: torch.Tensor | None = None) -> None:
         """Move the desired pose by ``dz`` [m] along z_E of the desired frame (negative = into the hole)."""
-        dz = torch.as_tensor(dz, dtype=torch.float64).reshape(-1, 1) * torch.ones(self.num_envs, 1, dtype=torch.float64)
+        dz = torch.as_tensor(dz).to(self.p_des).reshape(-1, 1).expand(self.num_envs, 1)
         self.set_desired_pose(self.p_des + dz * self.r_des[:, :, 2], mask=mask)
 
     # -- stepping ---------------------------------------------------------------------------------
@@ -296,10 +298,9 @@ class PegInHoleSim:
         f_in = wrench_from_joint_torques(tau - bias, jac_e)
         self._t_tau[:, :7] = tau
         rc = self.cfg.robot
-        fq = self._t_qpos[:, self._finger_dof]
-        fqd = self._t_qvel[:, self._finger_dof]
-        self._t_tau[:, self._finger_dof] = (rc.finger_kp * (rc.finger_opening - fq) - rc.finger_kd * fqd
-                                            + self._t_bias[:, self._finger_dof])
+        fs = self._finger_slice  # a slice, not a list: no host-to-device index copy (CUDA-graph safe)
+        self._t_tau[:, fs] = (rc.finger_kp * (rc.finger_opening - self._t_qpos[:, fs])
+                              - rc.finger_kd * self._t_qvel[:, fs] + self._t_bias[:, fs])
         return cmd, err, p, r, jac_e, twist, f_in
 
     def _frame(self, jac_e: torch.Tensor, f_in: torch.Tensor, twist: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -308,15 +309,10 @@ class PegInHoleSim:
         return f_ext, torch.cat([f_ext, f_in, twist], dim=1)
 
     def _step(self, f_ff: torch.Tensor) -> Signals:
-        """One 1 kHz control + physics step with an already validated float64 ``f_ff``."""
-        self._gather(step1=True)
-        self._check_blowup()
+        """One 1 kHz control + physics step with an already validated ``f_ff`` of the sim's dtype."""
+        self._physics_begin()
         cmd, err, p, r, jac_e, twist, f_in = self._control(f_ff)
-        mj, m = self._mj, self.mj_model
-        for i, d in enumerate(self.datas):
-            d.qfrc_applied[:] = self._tau[i]
-            mj.mj_step2(m, d)
-            self._cons[i] = d.qfrc_constraint
+        self._physics_end()
         f_ext, frame = self._frame(jac_e, f_in, twist)
         self._head = (self._head + 1) % self._history.shape[0]
         self._history[self._head] = frame
@@ -325,18 +321,33 @@ class PegInHoleSim:
                                tcp_pos=p, rot=r)
         return self.signals
 
+    def _physics_begin(self) -> None:
+        """Positions, velocities and C q_dot + g of every world into the ``_t_*`` views (MuJoCo C:
+        ``mj_step1``), with blow-up detection."""
+        self._gather(step1=True)
+        self._check_blowup()
+
+    def _physics_end(self) -> None:
+        """Apply ``_t_tau`` and finish the step (MuJoCo C: ``mj_step2``); constraint torques into
+        ``_t_cons``."""
+        mj, m = self._mj, self.mj_model
+        for i, d in enumerate(self.datas):
+            d.qfrc_applied[:] = self._tau[i]
+            mj.mj_step2(m, d)
+            self._cons[i] = d.qfrc_constraint
+
     def control_step(self, f_ff: torch.Tensor) -> Signals:
         """One 1 kHz step: Eq. 2 with the feed-forward wrench ``f_ff`` (num_envs, 6) [N, N m] in E
         applied as given (no filter), then physics. Returns the signals of this step."""
-        return self._step(check_wrench(f_ff, self.num_envs).to(torch.float64))
+        return self._step(check_wrench(f_ff, self.num_envs).to(self.p_des))
 
     def policy_step(self, f_ff: torch.Tensor, decimation: int | None = None) -> Signals:
         """Hold the policy's ``f_ff`` (num_envs, 6) for ``decimation`` 1 kHz steps through the
         second-order low-pass filter. Returns the signals of the last step; ``f_ext_mean`` (num_envs, 6)
         holds the external wrench averaged over the tick, as a 1 kHz force reading integrates it."""
-        f_ff = check_wrench(f_ff, self.num_envs).to(torch.float64)
+        f_ff = check_wrench(f_ff, self.num_envs).to(self.p_des)
         steps = decimation or self.cfg.controller.decimation
-        total = torch.zeros(self.num_envs, 6, dtype=torch.float64)
+        total = torch.zeros_like(f_ff)
         for _ in range(steps):
             sig = self._step(self.filter(f_ff))
             total += sig.f_ext

@@ -1,0 +1,181 @@
+"""The MuJoCo Warp backend of :class:`~sidiff.sim.PegInHoleSim`: N separate Newton worlds stepped by
+``SolverMuJoCo`` (MuJoCo Warp) on a CUDA device (or, slowly, Warp's CPU device), with the same
+controller and observations, all in float32 torch tensors that alias Warp's arrays (no copies).
+
+Differences from the MuJoCo C path (docs/physics.md):
+- C q_dot + g is MuJoCo Warp's ``qfrc_bias`` of the previous step (1 ms old): the solver computes it
+  inside ``step`` and there is no split step to read it at the current state.
+- Blow-ups are detected and the worlds reset on the device without a host sync; ``blown_up`` is set,
+  no warning is raised (read ``blown_up`` when you want to know).
+- :meth:`capture` records one control+physics step into a CUDA graph where the device allows it.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from sidiff.config import SceneConfig, load_scene_config
+from sidiff.controller import LowPassFilter
+from sidiff.kinematics import ArmKinematics
+from sidiff.scene import build_model, tip_offset
+from sidiff.shapes import ShapeSpec, load_shape
+from sidiff.sim import _EFFORT, PegInHoleSim, Signals
+
+__all__ = ["PegInHoleSimWarp"]
+
+
+class PegInHoleSimWarp(PegInHoleSim):
+    """Same API as :class:`PegInHoleSim`, physics in MuJoCo Warp. Args as there, plus ``device``
+    (a Warp/torch device string, e.g. ``"cuda:0"``)."""
+
+    def __init__(self, shape: str | ShapeSpec = "cuboid", *, clearance: float | None = None,
+                 chamfer: float | None = None, num_envs: int = 1, seed: int = 0,
+                 scene_cfg: SceneConfig | None = None, device: str = "cuda:0") -> None:
+        import newton  # noqa: PLC0415
+        import warp as wp  # noqa: PLC0415
+
+        if not isinstance(num_envs, int) or num_envs < 1:
+            raise ValueError(f"num_envs must be a positive int, got {num_envs!r}")
+        self.cfg = scene_cfg or load_scene_config()
+        if isinstance(shape, ShapeSpec):
+            spec = shape if clearance is None else shape.with_clearance(clearance)
+        else:
+            spec = load_shape(shape, clearance=clearance, chamfer=chamfer, default_chamfer=self.cfg.hole.chamfer)
+        self.spec, self.num_envs, self.seed = spec, num_envs, seed
+        self.dt = self.cfg.controller.dt
+        self._wp = wp
+        self.device = torch.device(device)
+        wp_device = str(self.device) if self.device.type == "cuda" else "cpu"
+        self.model, self.info = build_model(spec, self.cfg, num_worlds=num_envs, device=wp_device,
+                                             separate_worlds=True)
+        c = self.cfg.contact
+        self._solver = newton.solvers.SolverMuJoCo(
+            self.model, use_mujoco_cpu=False, separate_worlds=True, cone=c.cone, iterations=c.iterations,
+            ls_iterations=c.ls_iterations, enable_multiccd=True,
+        )
+        self._patch_contacts_warp()
+        self._state, self._state_next = self.model.state(), self.model.state()
+        self._ctrl = self.model.control()
+        n = num_envs
+        nq = self.model.joint_coord_count // n
+        nv = self.model.joint_dof_count // n
+        if nq != 9 or nv != 9:
+            raise RuntimeError(f"expected 9 coordinates per world (7 arm + 2 fingers), got {nq}, {nv}")
+        to_t = wp.to_torch
+        self._t_qpos = to_t(self._state.joint_q).view(n, nq)
+        self._t_qvel = to_t(self._state.joint_qd).view(n, nv)
+        self._t_bias = to_t(self._solver.mjw_data.qfrc_bias).view(n, nv)
+        self._t_cons = to_t(self._solver.mjw_data.qfrc_constraint).view(n, nv)
+        self._t_tau = to_t(self._ctrl.joint_f).view(n, nv)
+        self._finger_dof = [7, 8]
+        self._finger_slice = slice(7, 9)
+        dev, f32 = self.device, torch.float32
+        ctl = self.cfg.controller
+        self.kin = ArmKinematics(dev, f32)
+        self._kin64 = ArmKinematics("cpu", torch.float64)  # placement IK on the host, once per reset
+        self.stiffness = torch.tensor(ctl.stiffness, dtype=f32, device=dev)
+        self.damping = torch.tensor(ctl.damping, dtype=f32, device=dev)
+        self.q_home = torch.tensor(self.cfg.robot.home_q, dtype=f32, device=dev)
+        self.effort = torch.tensor(_EFFORT, dtype=f32, device=dev)
+        self.filter = LowPassFilter(ctl.filter_cutoff, self.dt, (n, 6), dtype=f32, device=dev)
+        self.hole_pos = torch.tensor(self.cfg.hole.position, dtype=torch.float64)
+        self.tip_offset = tip_offset(spec, self.cfg)
+        self.p_des = torch.zeros(n, 3, dtype=f32, device=dev)
+        self.r_des = torch.eye(3, dtype=f32, device=dev).repeat(n, 1, 1)
+        self._history = torch.zeros(ctl.history_steps + 1, n, 18, dtype=f32, device=dev)
+        self._head = 0
+        self.time = torch.zeros(n, dtype=f32, device=dev)
+        self.blown_up = torch.zeros(n, dtype=torch.bool, device=dev)
+        self.blowup_events = []
+        self._start_q = torch.zeros(n, nq, dtype=f32, device=dev)
+        self.signals: Signals | None = None
+        self.f_ext_mean = torch.zeros(n, 6, dtype=f32, device=dev)
+        self._q_start_guess = None
+        self._graph = None
+        self.reset()
+
+    def _patch_contacts_warp(self) -> None:
+        """``ContactConfig`` on every colliding geom of every world of the MuJoCo Warp model."""
+        c = self.cfg.contact
+        m = self._solver.mjw_model
+        wp = self._wp
+        colliding = self._solver.mj_model.geom_contype != 0
+        for name, value in (("geom_solref", (c.timeconst, c.dampratio)), ("geom_solimp", c.solimp),
+                            ("geom_friction", (c.friction, c.torsional_friction, c.rolling_friction))):
+            arr = getattr(m, name)
+            host = arr.numpy()
+            host[..., colliding, :] = value
+            getattr(m, name).assign(wp.array(host, dtype=arr.dtype, device=arr.device))
+
+    # -- placement --------------------------------------------------------------------------------
+    def reset(self, offsets_xy: torch.Tensor | None = None, *, mask: torch.Tensor | None = None,
+              lift: float = 1.0e-4) -> None:
+        """As :meth:`PegInHoleSim.reset`; IK runs on the host, the state is written on the device."""
+        n = self.num_envs
+        f64 = torch.float64
+        if offsets_xy is None:
+            offsets_xy = torch.zeros(n, 2, dtype=f64)
+        offsets_xy = torch.as_tensor(offsets_xy).to("cpu", f64)
+        if tuple(offsets_xy.shape) != (n, 2) or not bool(torch.isfinite(offsets_xy).all()):
+            raise ValueError(f"offsets_xy must be a finite ({n}, 2) tensor [m], got shape {tuple(offsets_xy.shape)}")
+        mask = (torch.ones(n, dtype=torch.bool) if mask is None
+                else torch.as_tensor(mask).to("cpu", torch.bool).reshape(n))
+        idx = torch.nonzero(mask).flatten()
+        if idx.numel() == 0:
+            return
+        p = self.start_pose(offsets_xy[idx], lift)
+        eye = torch.eye(3, dtype=f64)
+        if self._q_start_guess is None:
+            q_home = torch.tensor(self.cfg.robot.home_q, dtype=f64)[None]
+            self._q_start_guess = self._kin64.inverse(self.start_pose(torch.zeros(1, 2, dtype=f64), lift), eye[None],
+                                                      q_home)[0]
+        q = self._kin64.inverse(p, eye.repeat(idx.numel(), 1, 1), self._q_start_guess.repeat(idx.numel(), 1))
+        full = torch.zeros(idx.numel(), 9, dtype=f64)
+        full[:, :7] = q
+        full[:, 7:] = self.cfg.robot.finger_opening
+        dev_idx = idx.to(self.device)
+        self._start_q[dev_idx] = full.to(self._start_q)
+        self._t_qpos[dev_idx] = full.to(self._t_qpos)
+        self._t_qvel[dev_idx] = 0.0
+        self._t_bias[dev_idx] = 0.0
+        self._t_cons[dev_idx] = 0.0
+        dmask = mask.to(self.device)
+        self.p_des[dev_idx] = p.to(self.p_des)
+        self.r_des[dev_idx] = eye.to(self.r_des)
+        self.filter.reset(mask=dmask)
+        self.time[dev_idx] = 0.0
+        self.blown_up[dev_idx] = False
+        # the first control step after a reset uses gravity-only bias from a zero-torque probe step
+        _, _, _, _, jac_e, twist, f_in = self._control(torch.zeros(n, 6, dtype=self.p_des.dtype, device=self.device))
+        self._history[:, dev_idx] = self._frame(jac_e, f_in, twist)[1][dev_idx]
+
+    # -- stepping ---------------------------------------------------------------------------------
+    def _physics_begin(self) -> None:
+        q, qd = self._t_qpos, self._t_qvel
+        vmax = self.cfg.safety.max_joint_velocity
+        bad = ~(torch.isfinite(q).all(dim=1) & torch.isfinite(qd).all(dim=1)) | (qd.abs().amax(dim=1) > vmax)
+        # restore blown-up worlds to their start state, on the device, without a host sync
+        q.copy_(torch.where(bad[:, None], self._start_q, q))
+        qd.copy_(torch.where(bad[:, None], torch.zeros_like(qd), qd))
+        self._t_bias.copy_(torch.nan_to_num(self._t_bias, nan=0.0, posinf=0.0, neginf=0.0))
+        self.blown_up |= bad
+
+    def _physics_end(self) -> None:
+        self._solver.step(self._state, self._state_next, self._ctrl, None, self.dt)
+        self._wp.copy(self._state.joint_q, self._state_next.joint_q)
+        self._wp.copy(self._state.joint_qd, self._state_next.joint_qd)
+
+    def tcp_pose(self) -> tuple[torch.Tensor, torch.Tensor]:
+        p, r, _ = self.kin.forward(self._t_qpos[:, :7])
+        return p, r
+
+    def depth(self) -> torch.Tensor:
+        p, _ = self.tcp_pose()
+        return float(self.hole_pos[2]) + self.tip_offset - p[:, 2]
+
+    def qpos(self):
+        return self._t_qpos.detach().cpu().numpy().copy()
+
+    @property
+    def datas(self):  # pragma: no cover - the MuJoCo C structures do not exist here
+        raise AttributeError("PegInHoleSimWarp has no per-world MjData; use qpos() and the signals")

@@ -23,6 +23,7 @@ _LAZY = {
     "SimulationBlowUp": "sidiff.sim",
     "OBS_KEYS": "sidiff.sim",
     "PegInHoleEnv": "sidiff.env",
+    "PegInHoleSimWarp": "sidiff.sim_warp",
     "ForceDiffusionPolicy": "sidiff.diffusion",
     "DiffusionConfig": "sidiff.diffusion",
     "BalancedModeSampler": "sidiff.sampler",
@@ -31,6 +32,7 @@ _LAZY = {
 __all__ = [
     "ShapeSpec", "ShapeSpecError", "load_shape", "available_shapes", "SceneConfig", "load_scene_config",
     "ArmKinematics", "LowPassFilter", "PegInHoleSim", "SimulationBlowUp", "OBS_KEYS", "PegInHoleEnv",
+    "PegInHoleSimWarp",
     "ForceDiffusionPolicy", "DiffusionConfig", "BalancedModeSampler", "__version__",
 ]
 
@@ -43,6 +45,7 @@ if TYPE_CHECKING:  # pragma: no cover
     from sidiff.sampler import BalancedModeSampler
     from sidiff.shapes import ShapeSpec, ShapeSpecError, available_shapes, load_shape
     from sidiff.sim import OBS_KEYS, PegInHoleSim, SimulationBlowUp
+    from sidiff.sim_warp import PegInHoleSimWarp
 
 
 def __getattr__(name: str):

@@ -29,3 +29,26 @@ def test_site_builds_without_warnings(tmp_path):
     assert out.returncode == 0, out.stderr
     assert "WARNING" not in out.stderr
     assert (tmp_path / "site" / "env" / "index.html").is_file()
+
+
+TESTED = [(p, code) for p in PAGES
+          for code in re.findall(r"<!-- tested -->\n```bash\n(.*?)```", p.read_text(), re.S)]
+
+
+@pytest.mark.parametrize(("page", "code"), TESTED, ids=[p.name for p, _ in TESTED])
+def test_tested_shell_blocks_run(page, code, tmp_path):
+    import shlex
+    import subprocess
+    import sys
+
+    for line in filter(None, (ln.strip() for ln in code.splitlines())):
+        argv = shlex.split(line)
+        assert argv[0] == "python" and argv[1].startswith("recipes/"), line
+        argv = [sys.executable, str(ROOT / argv[1]), *argv[2:]]
+        out = subprocess.run(argv, cwd=tmp_path, capture_output=True, text=True, timeout=600)
+        assert out.returncode == 0, f"{page.name}: {line}\n{out.stderr[-2000:]}"
+
+
+def test_each_tutorial_has_a_tested_block():
+    pages = {p.name for p, _ in TESTED}
+    assert {"teachers.md", "policy.md", "evaluation.md", "playback.md"} <= pages

@@ -4,12 +4,15 @@
     python recipes/train.py --synthetic 20000 --out outputs/toy --epochs 20 --batch-size 1024
     python recipes/train.py ... --no-mode-embedding      # ablation
     python recipes/train.py ... --no-bbs                 # ablation
+    torchrun --standalone --nproc_per_node 2 recipes/train.py ...   # data-parallel (gloo on CPU, NCCL on CUDA)
 Re-running with the same --out resumes from outputs/.../last (use --no-resume to start over).
+With torchrun, --batch-size is the global batch: each rank draws batch-size / nproc balanced samples.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 
 from sidiff.data import load_buffer, synthetic_two_mode
 from sidiff.diffusion import DiffusionConfig
@@ -41,7 +44,8 @@ def main(argv: list[str] | None = None):
                        bbs_ratio=args.bbs_ratio, seed=args.seed, device=args.device, save_every=args.save_every)
     prov = {"data": args.data or f"synthetic_two_mode({args.synthetic}, seed={args.seed})", "seed": args.seed}
     policy = train(data, args.out, pcfg, tcfg, provenance=prov, resume=not args.no_resume)
-    print(f"checkpoint: {args.out}/last ({sum(p.numel() for p in policy.parameters()):,} parameters)")
+    if os.environ.get("RANK", "0") == "0":
+        print(f"checkpoint: {args.out}/last ({sum(p.numel() for p in policy.parameters()):,} parameters)")
     return policy
 
 

@@ -19,6 +19,7 @@ import os
 import shutil
 from collections import defaultdict
 from dataclasses import asdict, dataclass
+from functools import partial
 from pathlib import Path
 
 import torch
@@ -29,7 +30,7 @@ from sidiff.data import DatasetError, load_buffer, make_buffer, save_buffer
 from sidiff.env import PegInHoleEnv
 from sidiff.teachers import InsertionTeacher, SearchTeacher
 
-__all__ = ["CollectConfig", "collect", "filter_episode"]
+__all__ = ["CollectConfig", "collect", "filter_episode", "make_env", "make_teacher"]
 
 
 @dataclass(frozen=True)
@@ -50,11 +51,16 @@ class CollectConfig:
     max_time: float = 6.0
     record: str | None = None
     record_worlds: int = 0
+    workers: int = 1
 
     def __post_init__(self) -> None:
         if self.search_trials < 0 or self.insertion_trials < 0 or self.num_envs < 1:
             raise ValueError(f"trial counts must be >= 0 and num_envs >= 1, got {self.search_trials}, "
                              f"{self.insertion_trials}, {self.num_envs}")
+        if not isinstance(self.workers, int) or self.workers < 1:
+            raise ValueError(f"workers must be a positive int, got {self.workers!r}")
+        if self.workers > 1 and self.record and self.record_worlds > 0:
+            raise ValueError("recording (record=...) needs the env in this process: use workers=1")
         if not self.max_duration > 0:
             raise ValueError(f"max_duration must be positive, got {self.max_duration!r}")
 
@@ -70,44 +76,83 @@ def filter_episode(kind: str, success: bool, duration: float, max_duration: floa
 
 
 def _episodes(collector, total_needed: int):
-    """Yield finished episodes (TensorDict [T]) from a collector's [env, time] batches."""
-    pending: dict[int, list[TensorDictBase]] = defaultdict(list)
+    """Yield finished episodes (TensorDict [T]) from a collector's [env, time] batches (or the
+    [worker, env, time] batches of a ``MultiSyncCollector`` with ``cat_results="stack"``)."""
+    pending: dict[tuple[int, int], list[TensorDictBase]] = defaultdict(list)
     finished = 0
     for batch in collector:
+        if batch.ndim == 3:
+            batch = batch.reshape(-1, batch.shape[-1])
         n, t = batch.batch_size
         for i in range(n):
             row = batch[i]
             traj = row["collector", "traj_ids"]
             done = row["next", "done"].reshape(t)
             for k in range(t):
-                tid = int(traj[k])
-                pending[tid].append(row[k])
+                key = (i, int(traj[k]))  # a trajectory is unique per row of the batch
+                pending[key].append(row[k])
                 if bool(done[k]):
-                    steps = pending.pop(tid)
+                    steps = pending.pop(key)
                     yield torch.stack(steps)
                     finished += 1
                     if finished >= total_needed:
                         return
 
 
-def _kind_setup(kind: str, cfg: CollectConfig, seed: int):
+def make_env(kind: str, cfg: CollectConfig, seed: int) -> PegInHoleEnv:
+    """The env of one collection ``kind`` ("search" or "insertion"); a module-level function, so
+    that ``functools.partial(make_env, ...)`` pickles into collector worker processes."""
     if kind == "search":
-        env = PegInHoleEnv(cfg.shape, num_envs=cfg.num_envs, seed=seed, schedule="search_only",
-                           max_offset=cfg.max_offset, switch_hold=cfg.hold, max_time=cfg.max_time)
-        policy = SearchTeacher(cfg.num_envs, randomized=cfg.randomized, hold=cfg.hold, seed=seed,
-                               tick_dt=env.decimation * env.sim.dt)
-    else:
-        env = PegInHoleEnv(cfg.shape, num_envs=cfg.num_envs, seed=seed, schedule="single_stage",
-                           max_offset=max(cfg.insertion_offset, 1e-9), max_time=cfg.max_time)
-        policy = InsertionTeacher(cfg.num_envs, tick_dt=env.decimation * env.sim.dt)
-    return env, policy
+        return PegInHoleEnv(cfg.shape, num_envs=cfg.num_envs, seed=seed, schedule="search_only",
+                            max_offset=cfg.max_offset, switch_hold=cfg.hold, max_time=cfg.max_time)
+    if kind == "insertion":
+        return PegInHoleEnv(cfg.shape, num_envs=cfg.num_envs, seed=seed, schedule="single_stage",
+                            max_offset=max(cfg.insertion_offset, 1e-9), max_time=cfg.max_time)
+    raise ValueError(f"unknown collection kind {kind!r}")
+
+
+def make_teacher(kind: str, cfg: CollectConfig, seed: int):
+    """The teacher of one collection ``kind``, with its own per-world state (one per worker)."""
+    from sidiff.config import load_scene_config  # noqa: PLC0415
+
+    ctl = load_scene_config().controller
+    tick = ctl.decimation * ctl.dt
+    if kind == "search":
+        return SearchTeacher(cfg.num_envs, randomized=cfg.randomized, hold=cfg.hold, seed=seed, tick_dt=tick)
+    if kind == "insertion":
+        return InsertionTeacher(cfg.num_envs, tick_dt=tick)
+    raise ValueError(f"unknown collection kind {kind!r}")
+
+
+def _make_collector(kind: str, cfg: CollectConfig, seed: int):
+    """``(collector, env or None)``: a ``Collector`` over one env in this process, or with
+    ``cfg.workers > 1`` a ``MultiSyncCollector`` with one env and one teacher per worker process,
+    each seeded apart (seed + 7919 * worker)."""
+    from torchrl.collectors import Collector, MultiSyncCollector  # noqa: PLC0415
+
+    frames = cfg.num_envs * 50
+    if cfg.workers == 1:
+        env = make_env(kind, cfg, seed)
+        if cfg.record and cfg.record_worlds > 0:
+            from sidiff.viz import EpisodeRecorder  # noqa: PLC0415
+
+            path = Path(cfg.record)
+            path = path.with_name(f"{path.stem}_{kind}{path.suffix or '.rrd'}")
+            worlds = list(range(min(cfg.record_worlds, cfg.num_envs)))
+            env.attach_recorder(EpisodeRecorder(path, env.sim, worlds=worlds))
+        return Collector(env, policy=make_teacher(kind, cfg, seed), frames_per_batch=frames, total_frames=-1), env
+    seeds = [seed + 7919 * w for w in range(cfg.workers)]
+    collector = MultiSyncCollector(
+        [partial(make_env, kind, cfg, s) for s in seeds],
+        policy_factory=[partial(make_teacher, kind, cfg, s) for s in seeds],
+        frames_per_batch=frames * cfg.workers, total_frames=-1, cat_results="stack",
+    )
+    return collector, None
 
 
 def collect(out_dir: str | Path, cfg: CollectConfig | None = None, *, progress: bool = True,
             save_every: int = 16) -> dict:
     """Collect into ``out_dir`` (created or resumed). Returns the summary dict (also in the sidecar)."""
-    from torchrl.collectors import Collector  # noqa: PLC0415
-
     cfg = cfg or CollectConfig()
     out = Path(out_dir)
     max_ticks = int(round(cfg.max_time / 0.01)) + 1
@@ -154,15 +199,7 @@ def collect(out_dir: str | Path, cfg: CollectConfig | None = None, *, progress: 
             continue
         # a fresh seed per resumed chunk, so a resumed run does not replay the trials it already ran
         seed = cfg.seed * 1000 + (0 if kind == "search" else 500) + int(state["trials"][kind])
-        env, policy = _kind_setup(kind, cfg, seed)
-        if cfg.record and cfg.record_worlds > 0:
-            from sidiff.viz import EpisodeRecorder  # noqa: PLC0415
-
-            path = Path(cfg.record)
-            path = path.with_name(f"{path.stem}_{kind}{path.suffix or '.rrd'}")
-            worlds = list(range(min(cfg.record_worlds, cfg.num_envs)))
-            env.attach_recorder(EpisodeRecorder(path, env.sim, worlds=worlds))
-        collector = Collector(env, policy=policy, frames_per_batch=cfg.num_envs * 50, total_frames=-1)
+        collector, env = _make_collector(kind, cfg, seed)
         bar = tqdm(total=target, initial=target - remaining, desc=f"{kind} trials", unit="ep", disable=not progress)
         since_save = 0
         try:
@@ -192,7 +229,7 @@ def collect(out_dir: str | Path, cfg: CollectConfig | None = None, *, progress: 
         finally:
             collector.shutdown()
             bar.close()
-            if env.recorder is not None:
+            if env is not None and env.recorder is not None:
                 env.recorder.close()
             save()
     summary = summarize(state["episodes"], rb)

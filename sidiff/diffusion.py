@@ -230,16 +230,40 @@ class ForceDiffusionPolicy(nn.Module):
         sch = self.schedule
         a = torch.randn(b, ACT_DIM, device=obs_n.device, generator=generator)
         if self.cfg.arch == "fc":
-            table, w_act, b_act = self.net.fused_step_tables()
+            table, w_act, b_act, layers = self._fused_fc()
             prepared = prepared + b_act
-            trunk = self.net.trunk
+            mish = torch.nn.functional.mish
+            (w1, b1), (w2, b2), (w3, b3) = layers
 
             def eps_at(a_k: torch.Tensor, k: int) -> torch.Tensor:
-                return trunk(torch.addmm(prepared + table[k], a_k, w_act.T))
+                # addmm on (in, out)-contiguous weights: at batch 1 on the CPU about 1.7x faster than
+                # nn.Linear's transposed view (docs/benchmarks.md)
+                h = mish(torch.addmm(prepared + table[k], a_k, w_act), inplace=True)
+                h = mish(torch.addmm(b1, h, w1), inplace=True)
+                h = mish(torch.addmm(b2, h, w2), inplace=True)
+                return torch.addmm(b3, h, w3)
         else:
             def eps_at(a_k: torch.Tensor, k: int) -> torch.Tensor:
                 return self.net.step(prepared, a_k, torch.full((b,), k, device=a_k.device, dtype=torch.long))
-        if sampler == "ddpm":
+        if sampler == "ddpm" and self.cfg.arch == "fc":
+            # Eight ops per step. Per chain: P[k] = prepared + T[k] for all k (small batches only) and
+            # the noise term Z[k] = sigma_k z_k - c_k b3, with c_k = coef_k / sqrt(alpha_k). Per step,
+            # a <- (a - coef_k eps) / sqrt(alpha_k) + sigma_k z_k with eps = h W3 + b3 is one add and
+            # one addmm: a <- addmm(Z[k] + a / sqrt(alpha_k), h, W3, alpha=-c_k).
+            inv_sqrt_alpha, coef, sigma = sch.host["inv_sqrt_alpha"], sch.host["coef_eps"], sch.host["sigma"]
+            z = torch.randn((self.cfg.steps, b, ACT_DIM), device=a.device, generator=generator)
+            c = (sch.coef_eps * sch.inv_sqrt_alpha)[:, None, None]
+            sig = sch.sigma.clone()
+            sig[0] = 0.0
+            noise = sig[:, None, None] * z - c * b3
+            pre = prepared[None] + table[:, None] if b <= 64 else None  # (steps, B, hidden): small batches only
+            for k in range(self.cfg.steps - 1, -1, -1):
+                h = mish(torch.addmm(pre[k] if pre is not None else prepared + table[k], a, w_act), inplace=True)
+                h = mish(torch.addmm(b1, h, w1), inplace=True)
+                h = mish(torch.addmm(b2, h, w2), inplace=True)
+                a = torch.addmm(torch.add(noise[k], a, alpha=inv_sqrt_alpha[k]), h, w3,
+                                alpha=-coef[k] * inv_sqrt_alpha[k])
+        elif sampler == "ddpm":
             # Python floats and one noise draw per chain keep the per-step work to the network.
             inv_sqrt_alpha, coef, sigma = sch.host["inv_sqrt_alpha"], sch.host["coef_eps"], sch.host["sigma"]
             z = torch.randn((self.cfg.steps, b, ACT_DIM), device=a.device, generator=generator)
@@ -263,6 +287,23 @@ class ForceDiffusionPolicy(nn.Module):
         else:
             raise ValueError(f"sampler must be 'ddpm' or 'ddim', got {sampler!r}")
         return a * self.act_std + self.act_mean
+
+    def _fused_fc(self):
+        """Inference tables of the FC net: ``fused_step_tables`` with the action weight as (6, hidden),
+        and the trunk's three layers as ((in, out)-contiguous weight, bias) pairs. Cached until a
+        parameter changes (its storage or version counter)."""
+        params = tuple(self.net.parameters())
+        key = tuple((p.data_ptr(), p._version) for p in params)
+        cache = getattr(self, "_fc_cache", None)
+        if cache is not None and cache[0] == key:
+            return cache[1]
+        with torch.no_grad():
+            table, w_act, b_act = self.net.fused_step_tables()
+            lins = [m for m in self.net.trunk if isinstance(m, nn.Linear)]
+            layers = tuple((m.weight.detach().T.contiguous(), m.bias.detach().clone()) for m in lins)
+            value = (table.detach(), w_act.detach().T.contiguous(), b_act.detach(), layers)
+        self._fc_cache = (key, value)
+        return value
 
     def forward(self, observation: torch.Tensor, mode: torch.Tensor | None = None) -> torch.Tensor:
         return self.sample(observation, mode).to(observation.dtype)

@@ -153,3 +153,25 @@ def test_fused_fc_sampling_equals_the_plain_network():
         plain = pol.net.step(prepared, a, torch.full((4,), k))
         fused = pol.net.trunk(prepared + c + table[k] + a @ w.T)
         assert torch.allclose(plain, fused, atol=1e-5)
+
+
+@pytest.mark.parametrize("batch", [3, 100])
+def test_fused_ddpm_chain_equals_the_textbook_chain(batch):
+    """The folded FC sampler (8 ops per step) against Eq. 8 written out with the plain network."""
+    pol = ForceDiffusionPolicy(DiffusionConfig(hidden_dim=64)).eval()
+    obs, mode = torch.randn(batch, 36), torch.arange(batch) % 2
+    fast = pol.sample(obs, mode, generator=torch.Generator().manual_seed(3))
+    g = torch.Generator().manual_seed(3)
+    sch = pol.schedule
+    obs_n, m = pol._inputs(obs, mode)
+    prepared = pol.net.prepare(pol.net.condition(obs_n, m))
+    a = torch.randn(batch, 6, generator=g)
+    z = torch.randn((sch.steps, batch, 6), generator=g)
+    with torch.no_grad():
+        for k in range(sch.steps - 1, -1, -1):
+            eps = pol.net.step(prepared, a, torch.full((batch,), k))
+            a = (a - sch.coef_eps[k] * eps) / sch.alphas[k].sqrt()
+            if k > 0:
+                a = a + sch.sigma[k] * z[k]
+    ref = a * pol.act_std + pol.act_mean
+    assert torch.allclose(fast, ref, atol=1e-4), (fast - ref).abs().max()

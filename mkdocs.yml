@@ -12,5 +12,6 @@ nav:
   - Teachers and collection: teachers.md
   - Policy, training, checkpoints: policy.md
   - Evaluation protocol: evaluation.md
+  - Scaling out (workers, DDP): distributed.md
   - Playback in Rerun: playback.md
   - Benchmarks: benchmarks.md

@@ -27,6 +27,34 @@ def _time(fn, sync, min_s: float = 1.0) -> float:
     return n / (time.perf_counter() - t0)
 
 
+def _bf16_row(policy, obs, mode, sampler, steps, label, sync) -> None:
+    """CUDA graph of the chain under bf16 autocast; prints its rate and the mean |F_ff| deviation
+    from the fp32 chain with the same noise draws [N, N m]."""
+    def chain(gen=None):
+        with torch.autocast("cuda", dtype=torch.bfloat16):
+            return policy.sample(obs, mode, sampler=sampler, steps=steps, validate=False, generator=gen)
+
+    with torch.no_grad():
+        def seeded():
+            return torch.Generator(obs.device).manual_seed(1)
+
+        ref = policy.sample(obs, mode, sampler=sampler, steps=steps, generator=seeded())
+        low = chain(seeded()).float()
+        dev = float((low - ref).abs().mean())
+        stream = torch.cuda.Stream()
+        stream.wait_stream(torch.cuda.current_stream())
+        with torch.cuda.stream(stream):
+            for _ in range(3):
+                chain()
+        torch.cuda.current_stream().wait_stream(stream)
+        graph = torch.cuda.CUDAGraph()
+        with torch.cuda.graph(graph):
+            chain()
+    rate = _time(graph.replay, sync)
+    b = obs.shape[0]
+    print(f"| {b} | {label} | CUDA graph + bf16 (mean dev. {dev:.4f} N) | {rate:,.1f} | {rate * b:,.0f} |")
+
+
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--device", default="cpu")
@@ -35,6 +63,8 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--threads", type=int, default=None)
     ap.add_argument("--ddim-steps", type=int, default=10)
     ap.add_argument("--tf32", action="store_true", help="allow TF32 matmuls on CUDA")
+    ap.add_argument("--bf16", action="store_true",
+                    help="also time the chain under bf16 autocast (CUDA), with its deviation from fp32 stated")
     args = ap.parse_args(argv)
     if args.tf32:
         torch.backends.cuda.matmul.allow_tf32 = True
@@ -73,6 +103,8 @@ def main(argv: list[str] | None = None) -> None:
                 rate = _time(graph.replay, sync)
                 assert out.shape == (b, 6)
                 print(f"| {b} | {label} | CUDA graph | {rate:,.1f} | {rate * b:,.0f} |")
+                if args.bf16:
+                    _bf16_row(policy, s_obs, s_mode, sampler, steps, label, sync)
 
 
 if __name__ == "__main__":

@@ -81,6 +81,11 @@ class DDPMSchedule(nn.Module):
                           "coef_eps": betas / (1 - abar).sqrt(), "inv_sqrt_alpha": alphas.rsqrt(),
                           "sigma": betas.sqrt()}.items():
             self.register_buffer(name, val.float(), persistent=False)
+        # Folded terms of the FC sampler: sigma without noise at the last step, coef / sqrt(alpha).
+        sigma_step = betas.sqrt()
+        sigma_step[0] = 0.0
+        self.register_buffer("sigma_step", sigma_step.float(), persistent=False)
+        self.register_buffer("coef_fold", (betas / (1 - abar).sqrt() * alphas.rsqrt()).float(), persistent=False)
         # Host copies for the sampling loop (no device sync per step, CUDA-graph capturable).
         self.host = {k: v.tolist() for k, v in {"inv_sqrt_alpha": alphas.rsqrt(), "coef_eps": betas / (1 - abar).sqrt(),
                                                 "sigma": betas.sqrt(), "sqrt_abar": abar.sqrt(),
@@ -252,10 +257,7 @@ class ForceDiffusionPolicy(nn.Module):
             # one addmm: a <- addmm(Z[k] + a / sqrt(alpha_k), h, W3, alpha=-c_k).
             inv_sqrt_alpha, coef, sigma = sch.host["inv_sqrt_alpha"], sch.host["coef_eps"], sch.host["sigma"]
             z = torch.randn((self.cfg.steps, b, ACT_DIM), device=a.device, generator=generator)
-            c = (sch.coef_eps * sch.inv_sqrt_alpha)[:, None, None]
-            sig = sch.sigma.clone()
-            sig[0] = 0.0
-            noise = sig[:, None, None] * z - c * b3
+            noise = sch.sigma_step[:, None, None] * z - sch.coef_fold[:, None, None] * b3
             pre = prepared[None] + table[:, None] if b <= 64 else None  # (steps, B, hidden): small batches only
             for k in range(self.cfg.steps - 1, -1, -1):
                 h = mish(torch.addmm(pre[k] if pre is not None else prepared + table[k], a, w_act), inplace=True)

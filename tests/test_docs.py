@@ -43,8 +43,10 @@ def test_tested_shell_blocks_run(page, code, tmp_path):
 
     for line in filter(None, (ln.strip() for ln in code.splitlines())):
         argv = shlex.split(line)
-        assert argv[0] == "python" and argv[1].startswith("recipes/"), line
-        argv = [sys.executable, str(ROOT / argv[1]), *argv[2:]]
+        launcher = argv[1:3] == ["-m", "torch.distributed.run"]  # torchrun, spelt so it uses this interpreter
+        script = next((a for a in argv if a.startswith("recipes/")), "")
+        assert argv[0] == "python" and (argv[1] == script or launcher), line
+        argv = [sys.executable, *(str(ROOT / a) if a == script else a for a in argv[1:])]
         out = subprocess.run(argv, cwd=tmp_path, capture_output=True, text=True, timeout=600)
         assert out.returncode == 0, f"{page.name}: {line}\n{out.stderr[-2000:]}"
 

@@ -68,8 +68,14 @@ def _graph_row(sim, f, n: int, steps: int, sync) -> str:
             for _ in range(3):
                 sim._step(f)
             sync()
-            with torch.cuda.graph(graph, stream=stream):
-                sim._step(f)
+            # torch opens the capture; Warp is told (external=True) so that it defers its frees
+            with torch.cuda.graph(graph, stream=stream, capture_error_mode="thread_local"):
+                wp.capture_begin(device=wp.device_from_torch(f.device), stream=wp.stream_from_torch(stream),
+                                 external=True)
+                try:
+                    sim._step(f)
+                finally:
+                    wp.capture_end(device=wp.device_from_torch(f.device), stream=wp.stream_from_torch(stream))
         torch.cuda.current_stream().wait_stream(stream)
         for _ in range(10):
             graph.replay()

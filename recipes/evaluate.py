@@ -22,13 +22,15 @@ from sidiff.placement import EVAL_DISTANCES, EVAL_REGIONS, evaluation_grid
 
 def _factory(method: str):
     """(make_policy(n), schedule) for a method name or a checkpoint folder."""
-    from sidiff.teachers import InsertionTeacher, SearchTeacher, StagedPolicy  # noqa: PLC0415
+    from sidiff.teachers import InsertionTeacher, PushDown, SearchTeacher, StagedPolicy  # noqa: PLC0415
 
     if method in ("teacher-d", "teacher-r"):
         rnd = method == "teacher-r"
         return (lambda n: StagedPolicy(SearchTeacher(n, randomized=rnd), InsertionTeacher(n))), "two_stage"
     if method == "insertion-teacher":
         return (lambda n: InsertionTeacher(n)), "single_stage"
+    if method == "push-down":
+        return (lambda n: PushDown(n)), "single_stage"
     from sidiff.checkpoint import load_checkpoint  # noqa: PLC0415
     from sidiff.diffusion import make_actor  # noqa: PLC0415
 
@@ -60,7 +62,8 @@ def _heatmap(res, distances, path: Path, title: str) -> None:
 
 def main(argv: list[str] | None = None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--method", action="append", help="teacher-d | teacher-r | insertion-teacher | checkpoint")
+    ap.add_argument("--method", action="append",
+                    help="teacher-d | teacher-r | insertion-teacher | push-down | checkpoint")
     ap.add_argument("--shape", action="append", help="shape spec name (repeatable; default cuboid)")
     ap.add_argument("--clearance", type=float, default=None, help="override [m]")
     ap.add_argument("--trials", type=int, default=3, help="trials per region and distance")

@@ -23,6 +23,8 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--offset-mm", type=float, default=0.0, help="x misalignment of odd worlds [mm]")
     ap.add_argument("--depth-mm", type=float, default=20.0, help="desired-pose shift into the hole [mm]")
     ap.add_argument("--seconds", type=float, default=2.0, help="simulated time [s]")
+    ap.add_argument("--push", type=float, default=3.0,
+                    help="feed-forward push into the hole [N] (the joint friction holds a few mm of spring error)")
     args = ap.parse_args(argv)
 
     t0 = time.perf_counter()
@@ -33,6 +35,7 @@ def main(argv: list[str] | None = None) -> dict:
     sim.reset(off)
     sim.shift_desired_along_z(-args.depth_mm * 1e-3)
     f_ff = torch.zeros(args.num_envs, 6, dtype=torch.float64)
+    f_ff[:, 2] = -args.push  # z_E points out of the hole
     steps = int(round(args.seconds / sim.dt))
     peak = torch.zeros(args.num_envs, dtype=torch.float64)
     t1 = time.perf_counter()

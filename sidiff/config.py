@@ -36,11 +36,17 @@ class RobotConfig:
     finger_opening: float = 0.0125
     finger_kp: float = 200.0
     finger_kd: float = 5.0
+    #: Coulomb friction of joints 1-7 [N m] (MuJoCo ``frictionloss``); the wrist-sensor wrench excludes it.
+    joint_friction: tuple[float, ...] = (0.0,) * 7
 
     def __post_init__(self) -> None:
         _positive("robot", armature=self.armature, finger_kp=self.finger_kp, finger_kd=self.finger_kd)
         if len(self.home_q) != 7:
             raise ValueError(f"robot.home_q needs 7 joint angles, got {len(self.home_q)}")
+        if len(self.joint_friction) != 7 or not all(
+                isinstance(v, (int, float)) and math.isfinite(v) and v >= 0 for v in self.joint_friction):
+            raise ValueError("robot.joint_friction needs 7 non-negative finite values [N m], "
+                             f"got {self.joint_friction!r}")
 
 
 @dataclass(frozen=True)

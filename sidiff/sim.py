@@ -5,9 +5,9 @@ Backend (docs/physics.md): Newton builds the model and ``SolverMuJoCo`` compiles
 the CPU, Newton's MuJoCo C backend simulates a single world per model, so this class keeps one
 ``MjData`` per world on the compiled ``MjModel`` and drives it with ``mj_step1``/``mj_step2``:
 positions, velocities and ``qfrc_bias`` (= C q_dot + g) are read at the start of the step, the
-controller's torques go into ``qfrc_applied``, and ``qfrc_constraint`` of the same step is the
-external joint torque. Newton's own ``SolverMuJoCo.step`` copies the whole state through Warp
-kernels twice per step (~0.6 ms on 2 cores), more than the physics itself.
+controller's torques go into ``qfrc_applied``, and ``qfrc_constraint`` of the same step, less the
+joints' friction-loss rows, is the external joint torque. Newton's own ``SolverMuJoCo.step`` copies
+the whole state through Warp kernels twice per step (~0.6 ms on 2 cores), more than the physics itself.
 
 Frames: B = robot base = world; E = EE frame (docs/frames.md): origin at the TCP, z_E pointing
 out of the hole (up) when the peg is aligned. Every wrench and twist is in E about the TCP.
@@ -116,6 +116,7 @@ class PegInHoleSim:
         m.opt.timestep = self.dt
         m.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_AUTORESET)  # we detect blow-ups per world
         self.mj_model = m
+        self._has_joint_friction = bool((m.dof_frictionloss > 0).any())
         self._arm_dof = self._dof_indices(self.info.arm_joint_labels)
         self._finger_dof = self._dof_indices(self.info.finger_joint_labels)
         if self._arm_dof != list(range(7)) or self._finger_dof != [7, 8]:
@@ -253,7 +254,7 @@ class PegInHoleSim:
             if step1:
                 mj.mj_step1(m, d)
             else:
-                self._cons[i] = d.qfrc_constraint
+                self._cons[i] = self._contact_torques(d)
             self._qpos[i] = d.qpos
             self._qvel[i] = d.qvel
             self._bias[i] = d.qfrc_bias
@@ -334,7 +335,17 @@ class PegInHoleSim:
         for i, d in enumerate(self.datas):
             d.qfrc_applied[:] = self._tau[i]
             mj.mj_step2(m, d)
-            self._cons[i] = d.qfrc_constraint
+            self._cons[i] = self._contact_torques(d)
+
+    def _contact_torques(self, d) -> np.ndarray:
+        """``qfrc_constraint`` without the joints' friction-loss rows: the joint torques of the contacts
+        alone, which is what a wrist sensor (or the Franka's link-side torque sensors) measures."""
+        if not self._has_joint_friction:
+            return d.qfrc_constraint
+        out = d.qfrc_constraint.copy()
+        rows = d.efc_type[: d.nefc] == self._mj.mjtConstraint.mjCNSTR_FRICTION_DOF
+        np.subtract.at(out, d.efc_id[: d.nefc][rows], d.efc_force[: d.nefc][rows])
+        return out
 
     def control_step(self, f_ff: torch.Tensor) -> Signals:
         """One 1 kHz step: Eq. 2 with the feed-forward wrench ``f_ff`` (num_envs, 6) [N, N m] in E

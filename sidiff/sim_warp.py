@@ -65,7 +65,16 @@ class PegInHoleSimWarp(PegInHoleSim):
         self._t_qpos = to_t(self._state.joint_q).view(n, nq)
         self._t_qvel = to_t(self._state.joint_qd).view(n, nv)
         self._t_bias = to_t(self._solver.mjw_data.qfrc_bias).view(n, nv)
-        self._t_cons = to_t(self._solver.mjw_data.qfrc_constraint).view(n, nv)
+        self._t_cons_all = to_t(self._solver.mjw_data.qfrc_constraint).view(n, nv)
+        self._t_cons = torch.zeros_like(self._t_cons_all)  # contact torques only (see _physics_end)
+        efc = self._solver.mjw_data.efc
+        self._has_joint_friction = bool((self._solver.mj_model.dof_frictionloss > 0).any())
+        if self._has_joint_friction:
+            self._efc_type = to_t(efc.type).view(n, -1)
+            self._efc_id = to_t(efc.id).view(n, -1).long() if to_t(efc.id).dtype != torch.int64 else to_t(efc.id)
+            self._efc_force = to_t(efc.force).view(n, -1)
+            self._nefc = to_t(self._solver.mjw_data.nefc).view(n, 1)
+            self._efc_row = torch.arange(self._efc_type.shape[1], device=self._efc_type.device)[None]
         self._t_tau = to_t(self._ctrl.joint_f).view(n, nv)
         self._finger_dof = [7, 8]
         self._finger_slice = slice(7, 9)
@@ -164,6 +173,12 @@ class PegInHoleSimWarp(PegInHoleSim):
         self._solver.step(self._state, self._state_next, self._ctrl, None, self.dt)
         self._wp.copy(self._state.joint_q, self._state_next.joint_q)
         self._wp.copy(self._state.joint_qd, self._state_next.joint_qd)
+        self._t_cons.copy_(self._t_cons_all)
+        if self._has_joint_friction:
+            # remove the friction-loss rows (FRICTION_DOF = 1): the wrist sensor sees contacts only
+            rows = (self._efc_type == 1) & (self._efc_row < self._nefc)
+            ids = torch.where(rows, self._efc_id.view(self._efc_type.shape).long(), 0)
+            self._t_cons.scatter_add_(1, ids, -torch.where(rows, self._efc_force, 0.0))
 
     def tcp_pose(self) -> tuple[torch.Tensor, torch.Tensor]:
         p, r, _ = self.kin.forward(self._t_qpos[:, :7])

@@ -19,7 +19,7 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
-__all__ = ["SearchParams", "SearchTeacher", "InsertionTeacher", "StagedPolicy", "TEACHER_D"]
+__all__ = ["SearchParams", "SearchTeacher", "InsertionTeacher", "StagedPolicy", "PushDown", "TEACHER_D"]
 
 
 @dataclass(frozen=True)
@@ -241,4 +241,27 @@ class StagedPolicy(TensorDictModuleBase):
         a_ins = self.insertion(td.copy())["action"]
         mode = td["mode"].reshape(-1, 1)
         td.set("action", torch.where(mode == 0, a_search, a_ins))
+        return td
+
+
+class PushDown(TensorDictModuleBase):
+    """The no-search, no-wiggle baseline of the calibration (SPEC.md section 6): a constant F_ff of
+    ``force`` [N] along -z_E (into the hole), whatever the observation. in_keys ``time``; out_key
+    ``action`` (num_envs, 6)."""
+
+    in_keys = ["time"]
+    out_keys = ["action"]
+
+    def __init__(self, num_envs: int, force: float = 7.0) -> None:
+        super().__init__()
+        if not (math.isfinite(force) and force > 0):
+            raise ValueError(f"force must be a positive number [N], got {force!r}")
+        self.num_envs = num_envs
+        self.force = float(force)
+
+    def forward(self, td: TensorDictBase) -> TensorDictBase:
+        n = td.batch_size[0]
+        act = torch.zeros(n, 6, dtype=torch.float32)
+        act[:, 2] = -self.force
+        td.set("action", act)
         return td

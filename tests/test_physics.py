@@ -23,14 +23,16 @@ def _run(sim, f_ff, steps=STEPS):
 
 @pytest.fixture(scope="module")
 def cuboid_run():
-    """World 0 aligned and pushed 20 mm down; 1: 3 mm off, F_ff = 0; 2: 3 mm off, pressed with 7 N;
-    3: 5 cm above the hole in free space."""
+    """World 0 aligned, desired pose 20 mm down plus a 3 N push (the joint friction holds a spring
+    error of a few mm); 1: 3 mm off, F_ff = 0; 2: 3 mm off, pressed with 7 N; 3: 5 cm above the hole
+    in free space."""
     sim = PegInHoleSim("cuboid", clearance=1e-4, num_envs=4)
     off = torch.tensor([[0.0, 0.0], [0.003, 0.0], [0.0, -0.003], [0.0, 0.0]], dtype=F64)
     sim.reset(off)
     sim.reset(off, mask=torch.tensor([False, False, False, True]), lift=0.05)
     sim.shift_desired_along_z(torch.tensor([-0.02, 0.0, 0.0, 0.0], dtype=F64))
     f = torch.zeros(4, 6, dtype=F64)
+    f[0, 2] = -3.0
     f[2, 2] = -7.0
     depth0, hist = _run(sim, f)
     return sim, depth0, hist
@@ -80,7 +82,9 @@ def test_hexagonal_prism_inserts_and_rests():
     sim = PegInHoleSim("hexagonal_prism", clearance=1e-4, num_envs=2)
     sim.reset(torch.tensor([[0.0, 0.0], [0.0, 0.003]], dtype=F64))
     sim.shift_desired_along_z(torch.tensor([-0.02, 0.0], dtype=F64))
-    d0, _ = _run(sim, torch.zeros(2, 6, dtype=F64))
+    f = torch.zeros(2, 6, dtype=F64)
+    f[0, 2] = -3.0  # a small push, as for the cuboid: the joint friction holds a few mm of spring error
+    d0, _ = _run(sim, f)
     d = sim.depth()
     assert float(d[0]) >= 0.015
     assert abs(float(d[1] - d0[1])) < 1e-3
@@ -159,3 +163,22 @@ def test_bad_actions_raise():
     bad[0, 2] = float("inf")
     with pytest.raises(ValueError, match="inf at world 0, axis 2"):
         sim.policy_step(bad)
+
+
+def test_joint_friction_is_felt_by_the_arm_but_not_by_the_wrist_sensor():
+    import dataclasses
+
+    from sidiff.config import RobotConfig, load_scene_config
+
+    cfg = load_scene_config()
+    fric = (0.8, 1.3, 1.0, 1.9, 1.3, 0.45, 0.85)
+    cfg = dataclasses.replace(cfg, robot=dataclasses.replace(cfg.robot, joint_friction=fric))
+    sim = PegInHoleSim("cuboid", num_envs=1, scene_cfg=cfg)
+    assert np.allclose(sim.mj_model.dof_frictionloss[:7], fric, atol=1e-6)
+    sim.reset(lift=0.05)  # free space
+    for _ in range(100):
+        sig = sim.control_step(torch.tensor([[1.0, 0.0, 0.0, 0.0, 0.0, 0.0]], dtype=F64))
+    assert np.abs(sim.datas[0].qfrc_constraint[:7]).max() > 0.1  # friction acts on the joints
+    assert float(sig.f_ext.abs().max()) < 1e-9                     # ... and is not an external wrench
+    with pytest.raises(ValueError, match="joint_friction"):
+        RobotConfig(joint_friction=(1.0, -1.0, 0, 0, 0, 0, 0))

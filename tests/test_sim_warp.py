@@ -10,6 +10,7 @@ def test_warp_backend_matches_the_physics_on_cpu():
     sim.reset(torch.tensor([[0.0, 0.0], [0.003, 0.0]], dtype=torch.float64))
     sim.shift_desired_along_z(torch.tensor([-0.02, 0.0]))
     f = torch.zeros(2, 6)
+    f[0, 2] = -5.0  # pushed in (the joint friction holds a few mm of spring error)
     f[1, 2] = -7.0
     for _ in range(300):
         sig = sim.control_step(f)

@@ -117,6 +117,7 @@ class PegInHoleSim:
         m.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_AUTORESET)  # we detect blow-ups per world
         self.mj_model = m
         self._has_joint_friction = bool((m.dof_frictionloss > 0).any())
+        self._friction_row = int(mujoco.mjtConstraint.mjCNSTR_FRICTION_DOF)
         self._arm_dof = self._dof_indices(self.info.arm_joint_labels)
         self._finger_dof = self._dof_indices(self.info.finger_joint_labels)
         if self._arm_dof != list(range(7)) or self._finger_dof != [7, 8]:
@@ -343,8 +344,9 @@ class PegInHoleSim:
         if not self._has_joint_friction:
             return d.qfrc_constraint
         out = d.qfrc_constraint.copy()
-        rows = d.efc_type[: d.nefc] == self._mj.mjtConstraint.mjCNSTR_FRICTION_DOF
-        np.subtract.at(out, d.efc_id[: d.nefc][rows], d.efc_force[: d.nefc][rows])
+        k = d.nefc
+        rows = d.efc_type[:k] == self._friction_row
+        out[d.efc_id[:k][rows]] -= d.efc_force[:k][rows]  # one friction-loss row per dof: ids are unique
         return out
 
     def control_step(self, f_ff: torch.Tensor) -> Signals:

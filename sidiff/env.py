@@ -41,7 +41,10 @@ class PegInHoleEnv(EnvBase):
 
     Args:
         shape: shape spec name (``envs/shapes``). clearance: override [m] (default: the spec's).
-        num_envs: worlds. device: ``"cpu"`` (MuJoCo C backend). seed: placement RNG seed.
+        num_envs: worlds. device: ``"cpu"`` or ``"cuda[:k]"``; the env's tensors live there. seed:
+            placement RNG seed.
+        backend: ``"auto"`` (MuJoCo C on the CPU, MuJoCo Warp on CUDA), ``"mujoco"`` or ``"warp"``
+            (MuJoCo Warp also runs on Warp's CPU device, slowly: how the tests check it).
         schedule: ``"two_stage"`` (SI-Diff: search until the z displacement reaches ``switch_depth``,
             then mode 1 with the desired pose shifted by ``-(insertion_depth - switch_depth)``) or
             ``"single_stage"`` (TacDiffusion baseline: mode 1 throughout, desired pose at
@@ -65,11 +68,14 @@ class PegInHoleEnv(EnvBase):
                  device: str | torch.device = "cpu", seed: int = 0, schedule: str = "two_stage",
                  switch_depth: float = 3.0e-3, max_time: float = 6.0, max_offset: float = 5.0e-3,
                  success_tolerance: float = 5.0e-4, decimation: int | None = None, switch_hold: float = 0.0,
-                 scene_cfg: SceneConfig | None = None) -> None:
+                 scene_cfg: SceneConfig | None = None, backend: str = "auto") -> None:
         device = torch.device(device)
-        if device.type != "cpu":
-            raise NotImplementedError(f"device {device}: PegInHoleEnv runs on the CPU (MuJoCo C) for now; "
-                                      "the MuJoCo Warp CUDA path is not built yet")
+        if backend == "auto":
+            backend = "mujoco" if device.type == "cpu" else "warp"
+        if backend not in ("mujoco", "warp"):
+            raise ValueError(f"backend must be 'auto', 'mujoco' or 'warp', got {backend!r}")
+        if backend == "mujoco" and device.type != "cpu":
+            raise ValueError(f"the MuJoCo C backend runs on the CPU, not on {device}; use backend='warp'")
         if schedule not in _SCHEDULES:
             raise ValueError(f"schedule must be one of {_SCHEDULES}, got {schedule!r}")
         if not isinstance(num_envs, int) or num_envs < 1:
@@ -82,7 +88,14 @@ class PegInHoleEnv(EnvBase):
         if decimation is not None and (not isinstance(decimation, int) or decimation < 1):
             raise ValueError(f"decimation must be a positive int, got {decimation!r}")
         super().__init__(device=device, batch_size=torch.Size([num_envs]))
-        self.sim = PegInHoleSim(shape, clearance=clearance, num_envs=num_envs, scene_cfg=scene_cfg)
+        self.backend = backend
+        if backend == "warp":
+            from sidiff.sim_warp import PegInHoleSimWarp  # noqa: PLC0415
+
+            self.sim = PegInHoleSimWarp(shape, clearance=clearance, num_envs=num_envs, device=str(device),
+                                        scene_cfg=scene_cfg)
+        else:
+            self.sim = PegInHoleSim(shape, clearance=clearance, num_envs=num_envs, scene_cfg=scene_cfg)
         spec = self.sim.spec
         if schedule == "two_stage" and switch_depth >= spec.insertion_depth:
             raise ValueError(f"switch_depth {switch_depth} m must be below the insertion depth "
@@ -97,17 +110,21 @@ class PegInHoleEnv(EnvBase):
         self.decimation = decimation or self.sim.cfg.controller.decimation
         self._rng = torch.Generator().manual_seed(seed)
         n = num_envs
-        self._mode = torch.full((n,), INSERTION if schedule == "single_stage" else SEARCH, dtype=torch.long)
-        self._start_z = torch.zeros(n, dtype=torch.float64)
-        self._z_prev = torch.zeros(n, dtype=torch.float64)
-        self._success = torch.zeros(n, dtype=torch.bool)
-        self._reached = torch.full((n,), float("inf"), dtype=torch.float64)  # time z first passed switch_depth
+        dev, fdt = self.sim.p_des.device, self.sim.p_des.dtype  # float64 on MuJoCo C, float32 on Warp
+        self._mode = torch.full((n,), INSERTION if schedule == "single_stage" else SEARCH, dtype=torch.long,
+                                device=dev)
+        self._start_z = torch.zeros(n, dtype=fdt, device=dev)
+        self._z_prev = torch.zeros(n, dtype=fdt, device=dev)
+        self._success = torch.zeros(n, dtype=torch.bool, device=dev)
+        self._reached = torch.full((n,), float("inf"), dtype=fdt, device=dev)  # time z first passed switch_depth
         self.recorder = None
         self._make_specs()
 
     def attach_recorder(self, recorder) -> None:
         """Log every step of the recorder's worlds (a :class:`sidiff.viz.EpisodeRecorder` on this env's
         sim) with outcomes, also when a collector drives the env. ``None`` detaches it."""
+        if recorder is not None and self.backend != "mujoco":
+            raise ValueError("recording needs the MuJoCo C backend (per-world MjData); this env uses MuJoCo Warp")
         if recorder is not None and recorder.sim is not self.sim:
             raise ValueError("the recorder must record this env's simulation (EpisodeRecorder(path, env.sim, ...))")
         self.recorder = recorder
@@ -147,7 +164,7 @@ class PegInHoleEnv(EnvBase):
         n = self.num_envs
         f32 = torch.float32
         if sig is None:
-            zeros = torch.zeros(n, 6, dtype=f32)
+            zeros = torch.zeros(n, 6, dtype=f32, device=self.sim.p_des.device)
             ext = inn = zeros
         else:
             ext, inn = sig.f_ext.to(f32), sig.f_in.to(f32)
@@ -168,7 +185,7 @@ class PegInHoleEnv(EnvBase):
         offsets = None
         if tensordict is not None:
             if "_reset" in tensordict.keys():
-                mask = tensordict["_reset"].reshape(n).to(torch.bool)
+                mask = tensordict["_reset"].reshape(n).to(self.sim.p_des.device, torch.bool)
             if "offset" in tensordict.keys():
                 offsets = tensordict["offset"]
                 if tuple(offsets.shape) != (n, 2) or not bool(torch.isfinite(offsets).all()):
@@ -180,7 +197,7 @@ class PegInHoleEnv(EnvBase):
                     raise ValueError(f"reset 'offset' beyond 20 mm for worlds {worlds}")
                 offsets = offsets.to(torch.float64)
         if mask is None:
-            mask = torch.ones(n, dtype=torch.bool)
+            mask = torch.ones(n, dtype=torch.bool, device=self.sim.p_des.device)
         if offsets is None:
             offsets = sample_offsets(n, self.max_offset, self._rng)
         self.sim.reset(offsets, mask=mask)
@@ -193,7 +210,7 @@ class PegInHoleEnv(EnvBase):
         self._success = self._success & ~mask
         self._reached = torch.where(mask, float("inf"), self._reached)
         out = self._obs_td(p[:, 2])
-        false = torch.zeros(n, 1, dtype=torch.bool)
+        false = torch.zeros(n, 1, dtype=torch.bool, device=self.sim.p_des.device)
         out.update({"done": false, "terminated": false.clone(), "truncated": false.clone()})
         return out
 
@@ -202,21 +219,20 @@ class PegInHoleEnv(EnvBase):
         n = self.num_envs
         if tuple(action.shape) != (n, 6):
             raise ValueError(f"action must have shape ({n}, 6), got {tuple(action.shape)}")
-        self.sim.policy_step(action.to(torch.float64), self.decimation)
+        self.sim.policy_step(action, self.decimation)  # validated there, cast to the sim's dtype
         p, _ = self.sim.tcp_pose()
         z = self._z_disp(p[:, 2])
         t = self.sim.time
         self._reached = torch.where(torch.isinf(self._reached) & (z >= self.switch_depth), t, self._reached)
         held = t - self._reached >= self.switch_hold - 1e-9
         if self.schedule == "two_stage":
-            switch = (self._mode == SEARCH) & held
-            if bool(switch.any()):
-                self.sim.shift_desired_along_z(-(self.sim.spec.insertion_depth - self.switch_depth), mask=switch)
-                self._mode = torch.where(switch, INSERTION, self._mode)
+            switch = (self._mode == SEARCH) & held  # masked updates: no host sync on the hot path
+            self.sim.shift_desired_along_z(-(self.sim.spec.insertion_depth - self.switch_depth), mask=switch)
+            self._mode = torch.where(switch, INSERTION, self._mode)
         reached = held if self.schedule == "search_only" else z >= self.success_depth
         newly = reached & ~self._success
         self._success = self._success | newly
-        reward = (z - self._z_prev) / self.sim.spec.insertion_depth + newly.to(torch.float64)
+        reward = (z - self._z_prev) / self.sim.spec.insertion_depth + newly.to(z.dtype)
         self._z_prev = z
         blown = self.sim.blown_up.clone()
         terminated = self._success.clone()

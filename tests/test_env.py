@@ -118,8 +118,10 @@ def test_bad_arguments_and_inputs():
         PegInHoleEnv(num_envs=0)
     with pytest.raises(ValueError, match="max_time"):
         PegInHoleEnv(max_time=-1.0)
-    with pytest.raises(NotImplementedError, match="cuda"):
-        PegInHoleEnv(device="cuda")
+    with pytest.raises(ValueError, match="cuda"):
+        PegInHoleEnv(device="cuda", backend="mujoco")
+    with pytest.raises(ValueError, match="'physx'"):
+        PegInHoleEnv(backend="physx")
     env = PegInHoleEnv("cuboid", num_envs=2, seed=0)
     with pytest.raises(ValueError, match=r"\(2, 2\)"):
         env.reset(TensorDict({"offset": torch.zeros(2, 3)}, [2]))
@@ -141,3 +143,22 @@ def test_diffusion_actor_drives_a_collector():
     batch = next(iter(collector))
     collector.shutdown()
     assert batch["action"].shape == (2, 2, 6) and bool(torch.isfinite(batch["action"]).all())
+
+
+def test_warp_backend_env_specs_partial_reset_and_stage_switch():
+    """The MuJoCo Warp path of the env (the CUDA one), on Warp's CPU device."""
+    env = PegInHoleEnv("cuboid", num_envs=2, backend="warp", seed=0)
+    check_env_specs(env)
+    td = env.reset(TensorDict({"offset": torch.zeros(2, 2, dtype=torch.float64)}, [2]))
+    assert td["observation"].dtype == torch.float32 and td["mode"].tolist() == [[0], [0]]
+    act = torch.zeros(2, 6)
+    act[:, 2] = -8.0
+    for _ in range(20):  # ~14 ticks to 3 mm, as on MuJoCo C
+        td = env.step(TensorDict({"action": act}, [2]))["next"]
+    assert td["mode"].tolist() == [[1], [1]]           # aligned: 3 mm reached, switched
+    assert float(td["z_disp"].min()) > 3e-3
+    before = td["z_disp"].clone()
+    env.reset(TensorDict({"_reset": torch.tensor([[True], [False]])}, [2]))
+    td = env.step(TensorDict({"action": act}, [2]))["next"]
+    assert float(td["z_disp"][0]) < 1e-3 and float(td["z_disp"][1]) >= float(before[1])  # world 1 untouched
+    assert td["mode"].tolist() == [[0], [1]]

@@ -17,31 +17,20 @@ import subprocess
 import sys
 import tempfile
 import time
-from functools import partial
 from pathlib import Path
 
 import torch
 
-from sidiff.collection import CollectConfig, make_env, make_teacher
+from sidiff.collection import CollectConfig, make_collector
 from sidiff.machine import machine_name
 
 ROOT = Path(__file__).resolve().parent.parent
 
 
 def collection_rate(workers: int, num_envs: int, batches: int) -> float:
-    """Env-steps/s of the insertion teacher over ``workers`` collector processes."""
-    from torchrl.collectors import Collector, MultiSyncCollector  # noqa: PLC0415
-
-    cfg = CollectConfig(num_envs=num_envs, workers=workers)
-    frames = num_envs * 50
-    if workers == 1:
-        env = make_env("insertion", cfg, 0)
-        col = Collector(env, policy=make_teacher("insertion", cfg, 0), frames_per_batch=frames, total_frames=-1)
-    else:
-        seeds = [7919 * w for w in range(workers)]
-        col = MultiSyncCollector([partial(make_env, "insertion", cfg, s) for s in seeds],
-                                 policy_factory=[partial(make_teacher, "insertion", cfg, s) for s in seeds],
-                                 frames_per_batch=frames * workers, total_frames=-1, cat_results="stack")
+    """Env-steps/s of the insertion teacher over ``workers`` collector processes (the collection
+    recipe's own collector: ``Collector`` for 1, ``MultiSyncCollector`` beyond)."""
+    col, _ = make_collector("insertion", CollectConfig(num_envs=num_envs, workers=workers), 0)
     it = iter(col)
     next(it)  # start-up and first batch untimed
     t = time.perf_counter()

@@ -30,7 +30,7 @@ from sidiff.data import DatasetError, load_buffer, make_buffer, save_buffer
 from sidiff.env import PegInHoleEnv
 from sidiff.teachers import InsertionTeacher, SearchTeacher
 
-__all__ = ["CollectConfig", "collect", "filter_episode", "make_env", "make_teacher"]
+__all__ = ["CollectConfig", "collect", "filter_episode", "make_collector", "make_env", "make_teacher"]
 
 
 @dataclass(frozen=True)
@@ -124,7 +124,7 @@ def make_teacher(kind: str, cfg: CollectConfig, seed: int):
     raise ValueError(f"unknown collection kind {kind!r}")
 
 
-def _make_collector(kind: str, cfg: CollectConfig, seed: int):
+def make_collector(kind: str, cfg: CollectConfig, seed: int):
     """``(collector, env or None)``: a ``Collector`` over one env in this process, or with
     ``cfg.workers > 1`` a ``MultiSyncCollector`` with one env and one teacher per worker process,
     each seeded apart (seed + 7919 * worker)."""
@@ -199,7 +199,7 @@ def collect(out_dir: str | Path, cfg: CollectConfig | None = None, *, progress: 
             continue
         # a fresh seed per resumed chunk, so a resumed run does not replay the trials it already ran
         seed = cfg.seed * 1000 + (0 if kind == "search" else 500) + int(state["trials"][kind])
-        collector, env = _make_collector(kind, cfg, seed)
+        collector, env = make_collector(kind, cfg, seed)
         bar = tqdm(total=target, initial=target - remaining, desc=f"{kind} trials", unit="ep", disable=not progress)
         since_save = 0
         try:

@@ -81,11 +81,10 @@ class DDPMSchedule(nn.Module):
                           "coef_eps": betas / (1 - abar).sqrt(), "inv_sqrt_alpha": alphas.rsqrt(),
                           "sigma": betas.sqrt()}.items():
             self.register_buffer(name, val.float(), persistent=False)
-        # Folded terms of the FC sampler: sigma without noise at the last step, coef / sqrt(alpha).
+        # sigma with no noise at the last step (k = 0), for the FC sampler's per-chain noise term
         sigma_step = betas.sqrt()
         sigma_step[0] = 0.0
         self.register_buffer("sigma_step", sigma_step.float(), persistent=False)
-        self.register_buffer("coef_fold", (betas / (1 - abar).sqrt() * alphas.rsqrt()).float(), persistent=False)
         # Host copies for the sampling loop (no device sync per step, CUDA-graph capturable).
         self.host = {k: v.tolist() for k, v in {"inv_sqrt_alpha": alphas.rsqrt(), "coef_eps": betas / (1 - abar).sqrt(),
                                                 "sigma": betas.sqrt(), "sqrt_abar": abar.sqrt(),
@@ -240,13 +239,15 @@ class ForceDiffusionPolicy(nn.Module):
             mish = torch.nn.functional.mish
             (w1, b1), (w2, b2), (w3, b3) = layers
 
-            def eps_at(a_k: torch.Tensor, k: int) -> torch.Tensor:
+            def hidden(first: torch.Tensor, a_k: torch.Tensor) -> torch.Tensor:
                 # addmm on (in, out)-contiguous weights: at batch 1 on the CPU about 1.7x faster than
                 # nn.Linear's transposed view (docs/benchmarks.md)
-                h = mish(torch.addmm(prepared + table[k], a_k, w_act), inplace=True)
+                h = mish(torch.addmm(first, a_k, w_act), inplace=True)
                 h = mish(torch.addmm(b1, h, w1), inplace=True)
-                h = mish(torch.addmm(b2, h, w2), inplace=True)
-                return torch.addmm(b3, h, w3)
+                return mish(torch.addmm(b2, h, w2), inplace=True)
+
+            def eps_at(a_k: torch.Tensor, k: int) -> torch.Tensor:
+                return torch.addmm(b3, hidden(prepared + table[k], a_k), w3)
         else:
             def eps_at(a_k: torch.Tensor, k: int) -> torch.Tensor:
                 return self.net.step(prepared, a_k, torch.full((b,), k, device=a_k.device, dtype=torch.long))
@@ -255,14 +256,12 @@ class ForceDiffusionPolicy(nn.Module):
             # the noise term Z[k] = sigma_k z_k - c_k b3, with c_k = coef_k / sqrt(alpha_k). Per step,
             # a <- (a - coef_k eps) / sqrt(alpha_k) + sigma_k z_k with eps = h W3 + b3 is one add and
             # one addmm: a <- addmm(Z[k] + a / sqrt(alpha_k), h, W3, alpha=-c_k).
-            inv_sqrt_alpha, coef, sigma = sch.host["inv_sqrt_alpha"], sch.host["coef_eps"], sch.host["sigma"]
+            inv_sqrt_alpha, coef = sch.host["inv_sqrt_alpha"], sch.host["coef_eps"]
             z = torch.randn((self.cfg.steps, b, ACT_DIM), device=a.device, generator=generator)
-            noise = sch.sigma_step[:, None, None] * z - sch.coef_fold[:, None, None] * b3
+            noise = sch.sigma_step[:, None, None] * z - (sch.coef_eps * sch.inv_sqrt_alpha)[:, None, None] * b3
             pre = prepared[None] + table[:, None] if b <= 64 else None  # (steps, B, hidden): small batches only
             for k in range(self.cfg.steps - 1, -1, -1):
-                h = mish(torch.addmm(pre[k] if pre is not None else prepared + table[k], a, w_act), inplace=True)
-                h = mish(torch.addmm(b1, h, w1), inplace=True)
-                h = mish(torch.addmm(b2, h, w2), inplace=True)
+                h = hidden(pre[k] if pre is not None else prepared + table[k], a)
                 a = torch.addmm(torch.add(noise[k], a, alpha=inv_sqrt_alpha[k]), h, w3,
                                 alpha=-coef[k] * inv_sqrt_alpha[k])
         elif sampler == "ddpm":

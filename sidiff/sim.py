@@ -35,7 +35,7 @@ from sidiff.kinematics import ArmKinematics
 from sidiff.scene import SceneInfo, build_model, tip_offset
 from sidiff.shapes import ShapeSpec, load_shape
 
-__all__ = ["PegInHoleSim", "Signals", "SimulationBlowUp", "OBS_KEYS"]
+__all__ = ["PegInHoleSim", "Signals", "SimulationBlowUp", "OBS_KEYS", "resolve_spec"]
 
 #: Names of the 18 values of one observation frame, in order (SPEC.md section 2).
 OBS_KEYS = (
@@ -45,6 +45,15 @@ OBS_KEYS = (
 )
 
 _EFFORT = (87.0, 87.0, 87.0, 87.0, 12.0, 12.0, 12.0)
+
+
+def resolve_spec(shape: str | ShapeSpec, cfg: SceneConfig, *, clearance: float | None = None,
+                 chamfer: float | None = None) -> ShapeSpec:
+    """The spec of ``shape`` (a name in ``envs/shapes`` or a :class:`ShapeSpec`) with the overrides;
+    a named spec without its own chamfer takes ``cfg.hole.chamfer``."""
+    if isinstance(shape, ShapeSpec):
+        return shape if clearance is None else shape.with_clearance(clearance)
+    return load_shape(shape, clearance=clearance, chamfer=chamfer, default_chamfer=cfg.hole.chamfer)
 
 
 class SimulationBlowUp(RuntimeWarning):
@@ -96,11 +105,7 @@ class PegInHoleSim:
         if not isinstance(num_envs, int) or num_envs < 1:
             raise ValueError(f"num_envs must be a positive int, got {num_envs!r}")
         self.cfg = scene_cfg or load_scene_config()
-        if isinstance(shape, ShapeSpec):
-            spec = shape if clearance is None else shape.with_clearance(clearance)
-        else:
-            spec = load_shape(shape, clearance=clearance, chamfer=chamfer, default_chamfer=self.cfg.hole.chamfer)
-        self.spec = spec
+        self.spec = spec = resolve_spec(shape, self.cfg, clearance=clearance, chamfer=chamfer)
         self.num_envs = num_envs
         self.seed = seed
         self.dt = self.cfg.controller.dt

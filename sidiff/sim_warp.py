@@ -18,8 +18,8 @@ from sidiff.config import SceneConfig, load_scene_config
 from sidiff.controller import LowPassFilter
 from sidiff.kinematics import ArmKinematics
 from sidiff.scene import build_model, tip_offset
-from sidiff.shapes import ShapeSpec, load_shape
-from sidiff.sim import _EFFORT, PegInHoleSim, Signals
+from sidiff.shapes import ShapeSpec
+from sidiff.sim import _EFFORT, PegInHoleSim, Signals, resolve_spec
 
 __all__ = ["PegInHoleSimWarp"]
 
@@ -31,22 +31,20 @@ class PegInHoleSimWarp(PegInHoleSim):
     def __init__(self, shape: str | ShapeSpec = "cuboid", *, clearance: float | None = None,
                  chamfer: float | None = None, num_envs: int = 1, seed: int = 0,
                  scene_cfg: SceneConfig | None = None, device: str = "cuda:0") -> None:
+        import mujoco  # noqa: PLC0415
         import newton  # noqa: PLC0415
         import warp as wp  # noqa: PLC0415
 
         if not isinstance(num_envs, int) or num_envs < 1:
             raise ValueError(f"num_envs must be a positive int, got {num_envs!r}")
         self.cfg = scene_cfg or load_scene_config()
-        if isinstance(shape, ShapeSpec):
-            spec = shape if clearance is None else shape.with_clearance(clearance)
-        else:
-            spec = load_shape(shape, clearance=clearance, chamfer=chamfer, default_chamfer=self.cfg.hole.chamfer)
-        self.spec, self.num_envs, self.seed = spec, num_envs, seed
+        self.spec = resolve_spec(shape, self.cfg, clearance=clearance, chamfer=chamfer)
+        self.num_envs, self.seed = num_envs, seed
         self.dt = self.cfg.controller.dt
         self._wp = wp
         self.device = torch.device(device)
         wp_device = str(self.device) if self.device.type == "cuda" else "cpu"
-        self.model, self.info = build_model(spec, self.cfg, num_worlds=num_envs, device=wp_device,
+        self.model, self.info = build_model(self.spec, self.cfg, num_worlds=num_envs, device=wp_device,
                                              separate_worlds=True)
         c = self.cfg.contact
         self._solver = newton.solvers.SolverMuJoCo(
@@ -66,12 +64,14 @@ class PegInHoleSimWarp(PegInHoleSim):
         self._t_qvel = to_t(self._state.joint_qd).view(n, nv)
         self._t_bias = to_t(self._solver.mjw_data.qfrc_bias).view(n, nv)
         self._t_cons_all = to_t(self._solver.mjw_data.qfrc_constraint).view(n, nv)
-        self._t_cons = torch.zeros_like(self._t_cons_all)  # contact torques only (see _physics_end)
         efc = self._solver.mjw_data.efc
         self._has_joint_friction = bool((self._solver.mj_model.dof_frictionloss > 0).any())
-        if self._has_joint_friction:
+        # contact torques only: qfrc_constraint itself, or a copy less the friction rows (_physics_end)
+        self._t_cons = torch.zeros_like(self._t_cons_all) if self._has_joint_friction else self._t_cons_all
+        self._friction_row = int(mujoco.mjtConstraint.mjCNSTR_FRICTION_DOF)  # MuJoCo Warp numbers them alike
+        if self._has_joint_friction:  # aliased views of MuJoCo Warp's constraint rows (int32 ids)
             self._efc_type = to_t(efc.type).view(n, -1)
-            self._efc_id = to_t(efc.id).view(n, -1).long() if to_t(efc.id).dtype != torch.int64 else to_t(efc.id)
+            self._efc_id = to_t(efc.id).view(n, -1)
             self._efc_force = to_t(efc.force).view(n, -1)
             self._nefc = to_t(self._solver.mjw_data.nefc).view(n, 1)
             self._efc_row = torch.arange(self._efc_type.shape[1], device=self._efc_type.device)[None]
@@ -88,7 +88,7 @@ class PegInHoleSimWarp(PegInHoleSim):
         self.effort = torch.tensor(_EFFORT, dtype=f32, device=dev)
         self.filter = LowPassFilter(ctl.filter_cutoff, self.dt, (n, 6), dtype=f32, device=dev)
         self.hole_pos = torch.tensor(self.cfg.hole.position, dtype=torch.float64)
-        self.tip_offset = tip_offset(spec, self.cfg)
+        self.tip_offset = tip_offset(self.spec, self.cfg)
         self.p_des = torch.zeros(n, 3, dtype=f32, device=dev)
         self.r_des = torch.eye(3, dtype=f32, device=dev).repeat(n, 1, 1)
         self._history = torch.zeros(ctl.history_steps + 1, n, 18, dtype=f32, device=dev)
@@ -173,11 +173,11 @@ class PegInHoleSimWarp(PegInHoleSim):
         self._solver.step(self._state, self._state_next, self._ctrl, None, self.dt)
         self._wp.copy(self._state.joint_q, self._state_next.joint_q)
         self._wp.copy(self._state.joint_qd, self._state_next.joint_qd)
-        self._t_cons.copy_(self._t_cons_all)
         if self._has_joint_friction:
-            # remove the friction-loss rows (FRICTION_DOF = 1): the wrist sensor sees contacts only
-            rows = (self._efc_type == 1) & (self._efc_row < self._nefc)
-            ids = torch.where(rows, self._efc_id.view(self._efc_type.shape).long(), 0)
+            self._t_cons.copy_(self._t_cons_all)
+            # remove the friction-loss rows: the wrist sensor sees contacts only (as PegInHoleSim)
+            rows = (self._efc_type == self._friction_row) & (self._efc_row < self._nefc)
+            ids = torch.where(rows, self._efc_id, 0).long()
             self._t_cons.scatter_add_(1, ids, -torch.where(rows, self._efc_force, 0.0))
 
     def tcp_pose(self) -> tuple[torch.Tensor, torch.Tensor]:

@@ -19,6 +19,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import torch
+import torch.distributed as dist
 from tqdm import tqdm
 
 from sidiff.checkpoint import load_checkpoint, save_checkpoint
@@ -46,8 +47,6 @@ def distributed_context(device: str) -> tuple[int, int, torch.device, bool]:
     dev = torch.device(device)
     if world <= 1:
         return 0, 1, dev, False
-    import torch.distributed as dist  # noqa: PLC0415
-
     rank = int(os.environ["RANK"])
     local = int(os.environ.get("LOCAL_RANK", rank))
     if dev.type == "cuda":
@@ -173,8 +172,6 @@ def train(data, out_dir: str | Path, policy_cfg: DiffusionConfig | None = None, 
         logging = (epoch + 1) % cfg.log_every == 0 or epoch + 1 == cfg.epochs
         saving = (epoch + 1) % cfg.save_every == 0 or epoch + 1 == cfg.epochs
         if logging and world > 1:
-            import torch.distributed as dist  # noqa: PLC0415
-
             dist.all_reduce(running)
             running /= world
         if logging and lead:
@@ -188,8 +185,6 @@ def train(data, out_dir: str | Path, policy_cfg: DiffusionConfig | None = None, 
         if saving:
             gens = [gen.get_state()]
             if world > 1:
-                import torch.distributed as dist  # noqa: PLC0415
-
                 gens = [None] * world
                 dist.all_gather_object(gens, gen.get_state())
             if lead:
@@ -203,16 +198,12 @@ def train(data, out_dir: str | Path, policy_cfg: DiffusionConfig | None = None, 
     if world > 1:
         _check_replicas(policy, world)
         if own_group:
-            import torch.distributed as dist  # noqa: PLC0415
-
             dist.destroy_process_group()
     return policy
 
 
 def _check_replicas(policy: torch.nn.Module, world: int) -> None:
     """Raise if the ranks' parameters differ (DDP keeps them equal; a mismatch is a bug)."""
-    import torch.distributed as dist  # noqa: PLC0415
-
     flat = torch.cat([p.detach().reshape(-1).double() for p in policy.parameters()])
     stats = torch.stack([flat.sum(), flat.square().sum()])
     low, high = stats.clone(), stats.clone()

@@ -28,8 +28,8 @@ def main(argv: list[str] | None = None) -> None:
     cuda = args.device.startswith("cuda")
     sync = torch.cuda.synchronize if cuda else (lambda: None)
     print(f"machine: {machine_name(args.device)}, torch {torch.__version__}, device {args.device}")
-    print("| worlds | policy ticks/s | env-steps/s (1 ms) |")
-    print("|---:|---:|---:|")
+    print("| worlds | policy ticks/s | env-steps/s (1 ms) | CUDA graph |")
+    print("|---:|---:|---:|---|")
     for n in args.num_envs:
         env = PegInHoleEnv(args.shape, num_envs=n, seed=0, device=args.device)
         env.reset()
@@ -42,7 +42,11 @@ def main(argv: list[str] | None = None) -> None:
             env.step(act)
         sync()
         rate = args.ticks / (time.perf_counter() - t)
-        print(f"| {n} | {rate:,.1f} | {rate * env.decimation * n:,.0f} |")
+        graph = getattr(env.sim, "graph_used", "off")
+        print(f"| {n} | {rate:,.1f} | {rate * env.decimation * n:,.0f} | {graph} |", flush=True)
+        del env
+        if cuda:
+            torch.cuda.empty_cache()
 
 
 if __name__ == "__main__":

@@ -166,15 +166,15 @@ class PegInHoleEnv(EnvBase):
         if sig is None:
             zeros = torch.zeros(n, 6, dtype=f32, device=self.sim.p_des.device)
             ext = inn = zeros
-        else:
-            ext, inn = sig.f_ext.to(f32), sig.f_in.to(f32)
+        else:  # copies: the sim updates its buffers in place (and a CUDA graph replays into them)
+            ext, inn = sig.f_ext.to(f32, copy=True), sig.f_in.to(f32, copy=True)
         return TensorDict({
             "observation": self.sim.observation().to(f32),
             "mode": self._mode[:, None].clone(),
             "z_disp": self._z_disp(tcp_z)[:, None].to(f32),
             "wrench_ext": ext, "wrench_in": inn, "wrench_res": inn + ext,
-            "wrench_ext_mean": self.sim.f_ext_mean.to(f32),
-            "time": self.sim.time[:, None].to(f32),
+            "wrench_ext_mean": self.sim.f_ext_mean.to(f32, copy=True),
+            "time": self.sim.time[:, None].to(f32, copy=True),
             "success": self._success[:, None].clone(),
         }, batch_size=self.batch_size)
 

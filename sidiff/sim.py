@@ -154,8 +154,7 @@ class PegInHoleSim:
         self.p_des = torch.zeros(n, 3, dtype=f64)
         self.r_des = torch.eye(3, dtype=f64).repeat(n, 1, 1)
         hist = ctl.history_steps + 1
-        self._history = torch.zeros(hist, n, 18, dtype=f64)
-        self._head = 0
+        self._history = torch.zeros(hist, n, 18, dtype=f64)  # oldest frame first, newest last
         self.time = torch.zeros(n, dtype=f64)
         self.blown_up = torch.zeros(n, dtype=torch.bool)
         self.blowup_events: list[tuple[int, float, str]] = []
@@ -242,9 +241,10 @@ class PegInHoleSim:
         """Desired TCP position (n, 3) [m] and E orientation (n, 3, 3) in B of Eq. 2."""
         m = (torch.ones(self.num_envs, dtype=torch.bool, device=self.p_des.device) if mask is None
              else mask.reshape(-1).to(self.p_des.device))
-        self.p_des = torch.where(m[:, None], p_des.to(self.p_des), self.p_des)
+        # in place: a captured CUDA graph (PegInHoleSimWarp) reads these very tensors
+        self.p_des.copy_(torch.where(m[:, None], p_des.to(self.p_des), self.p_des))
         if r_des is not None:
-            self.r_des = torch.where(m[:, None, None], r_des.to(self.r_des), self.r_des)
+            self.r_des.copy_(torch.where(m[:, None, None], r_des.to(self.r_des), self.r_des))
 
     def shift_desired_along_z(self, dz: float | torch.Tensor, mask: torch.Tensor | None = None) -> None:
         """Move the desired pose by ``dz`` [m] along z_E of the desired frame (negative = into the hole)."""
@@ -318,15 +318,25 @@ class PegInHoleSim:
     def _step(self, f_ff: torch.Tensor) -> Signals:
         """One 1 kHz control + physics step with an already validated ``f_ff`` of the sim's dtype."""
         self._physics_begin()
-        cmd, err, p, r, jac_e, twist, f_in = self._control(f_ff)
+        ctl = self._control(f_ff)
         self._physics_end()
+        return self._finish_step(f_ff, *ctl)
+
+    def _finish_step(self, f_ff: torch.Tensor, cmd: torch.Tensor, err: torch.Tensor, p: torch.Tensor,
+                     r: torch.Tensor, jac_e: torch.Tensor, twist: torch.Tensor, f_in: torch.Tensor) -> Signals:
+        """Sensing after the physics: external wrench, history, clock and :attr:`signals`."""
         f_ext, frame = self._frame(jac_e, f_in, twist)
-        self._head = (self._head + 1) % self._history.shape[0]
-        self._history[self._head] = frame
+        self._push_frame(frame)
         self.time += self.dt
         self.signals = Signals(f_ext=f_ext, f_in=f_in, twist=twist, command=cmd, f_ff=f_ff, error=err,
                                tcp_pos=p, rot=r)
         return self.signals
+
+    def _push_frame(self, frame: torch.Tensor) -> None:
+        """Shift the frame history by one step and store ``frame`` (num_envs, 18) as the newest. A shift
+        rather than a ring index: no Python state changes per step, so a CUDA graph can replay it."""
+        self._history[:-1] = self._history[1:].clone()
+        self._history[-1] = frame
 
     def _physics_begin(self) -> None:
         """Positions, velocities and C q_dot + g of every world into the ``_t_*`` views (MuJoCo C:
@@ -364,20 +374,22 @@ class PegInHoleSim:
         second-order low-pass filter. Returns the signals of the last step; ``f_ext_mean`` (num_envs, 6)
         holds the external wrench averaged over the tick, as a 1 kHz force reading integrates it."""
         f_ff = check_wrench(f_ff, self.num_envs).to(self.p_des)
-        steps = decimation or self.cfg.controller.decimation
-        total = torch.zeros_like(f_ff)
+        return self._tick(f_ff, decimation or self.cfg.controller.decimation)
+
+    def _tick(self, f_ff: torch.Tensor, steps: int) -> Signals:
+        """``steps`` filtered 1 kHz steps holding a validated ``f_ff``; state updated in place only."""
+        self.f_ext_mean.zero_()
         for _ in range(steps):
             sig = self._step(self.filter(f_ff))
-            total += sig.f_ext
-        self.f_ext_mean = total / steps
+            self.f_ext_mean += sig.f_ext
+        self.f_ext_mean /= steps
         return sig
 
     # -- observations -----------------------------------------------------------------------------
     def observation(self) -> torch.Tensor:
         """The 36-D model input (num_envs, 36): the 18 values of :data:`OBS_KEYS` now, then the same
         18 values ``history_steps`` ms earlier (SPEC.md section 2)."""
-        h = self._history.shape[0]
-        return torch.cat([self._history[self._head], self._history[(self._head + 1) % h]], dim=1)
+        return torch.cat([self._history[-1], self._history[0]], dim=1)
 
     def tcp_pose(self) -> tuple[torch.Tensor, torch.Tensor]:
         """Current TCP position (n, 3) [m] and E orientation (n, 3, 3) in B."""

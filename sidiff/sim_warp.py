@@ -7,15 +7,25 @@ Differences from the MuJoCo C path (docs/physics.md):
   inside ``step`` and there is no split step to read it at the current state.
 - Blow-ups are detected and the worlds reset on the device without a host sync; ``blown_up`` is set,
   no warning is raised (read ``blown_up`` when you want to know).
-- :meth:`capture` records one control+physics step into a CUDA graph where the device allows it.
+- On CUDA, :meth:`policy_step` replays a CUDA graph of the whole policy tick (``decimation`` filtered
+  control + physics steps) captured on the second call (the first runs eagerly and loads every
+  kernel). ``graph="whole"`` captures the tick into one torch graph with Warp joining the capture
+  (``wp.capture_begin(external=True)``); ``"split"`` replays, per 1 ms step, a torch graph of the
+  controller, a Warp graph of the physics and a torch graph of the sensing; ``"auto"`` tries them in
+  that order and falls back to eager stepping with a warning; ``"off"`` never captures. Every buffer
+  the graph touches is updated in place, so reading state between ticks is always current.
 """
 
 from __future__ import annotations
 
+import os
+import traceback
+import warnings
+
 import torch
 
 from sidiff.config import SceneConfig, load_scene_config
-from sidiff.controller import LowPassFilter
+from sidiff.controller import LowPassFilter, check_wrench
 from sidiff.kinematics import ArmKinematics
 from sidiff.scene import build_model, tip_offset
 from sidiff.shapes import ShapeSpec
@@ -26,17 +36,22 @@ __all__ = ["PegInHoleSimWarp"]
 
 class PegInHoleSimWarp(PegInHoleSim):
     """Same API as :class:`PegInHoleSim`, physics in MuJoCo Warp. Args as there, plus ``device``
-    (a Warp/torch device string, e.g. ``"cuda:0"``)."""
+    (a Warp/torch device string, e.g. ``"cuda:0"``) and ``graph`` (``"auto"``, ``"whole"``, ``"split"``
+    or ``"off"``: how :meth:`policy_step` uses CUDA graphs; ignored on the CPU)."""
+
+    GRAPH_MODES = ("auto", "whole", "split", "off")
 
     def __init__(self, shape: str | ShapeSpec = "cuboid", *, clearance: float | None = None,
                  chamfer: float | None = None, num_envs: int = 1, seed: int = 0,
-                 scene_cfg: SceneConfig | None = None, device: str = "cuda:0") -> None:
+                 scene_cfg: SceneConfig | None = None, device: str = "cuda:0", graph: str = "auto") -> None:
         import mujoco  # noqa: PLC0415
         import newton  # noqa: PLC0415
         import warp as wp  # noqa: PLC0415
 
         if not isinstance(num_envs, int) or num_envs < 1:
             raise ValueError(f"num_envs must be a positive int, got {num_envs!r}")
+        if graph not in self.GRAPH_MODES:
+            raise ValueError(f"graph must be one of {self.GRAPH_MODES}, got {graph!r}")
         self.cfg = scene_cfg or load_scene_config()
         self.spec = resolve_spec(shape, self.cfg, clearance=clearance, chamfer=chamfer)
         self.num_envs, self.seed = num_envs, seed
@@ -91,8 +106,7 @@ class PegInHoleSimWarp(PegInHoleSim):
         self.tip_offset = tip_offset(self.spec, self.cfg)
         self.p_des = torch.zeros(n, 3, dtype=f32, device=dev)
         self.r_des = torch.eye(3, dtype=f32, device=dev).repeat(n, 1, 1)
-        self._history = torch.zeros(ctl.history_steps + 1, n, 18, dtype=f32, device=dev)
-        self._head = 0
+        self._history = torch.zeros(ctl.history_steps + 1, n, 18, dtype=f32, device=dev)  # oldest first
         self.time = torch.zeros(n, dtype=f32, device=dev)
         self.blown_up = torch.zeros(n, dtype=torch.bool, device=dev)
         self.blowup_events = []
@@ -100,7 +114,10 @@ class PegInHoleSimWarp(PegInHoleSim):
         self.signals: Signals | None = None
         self.f_ext_mean = torch.zeros(n, 6, dtype=f32, device=dev)
         self._q_start_guess = None
-        self._graph = None
+        self.graph_mode = graph if self.device.type == "cuda" else "off"
+        self._f_hold = torch.zeros(n, 6, dtype=f32, device=dev)  # the tick's F_ff, read by the graphs
+        self._ticks: dict[int, object] = {}  # decimation -> replay function (or None: eager)
+        self._eager_ticks = 0
         self.reset()
 
     def _patch_contacts_warp(self) -> None:
@@ -170,15 +187,110 @@ class PegInHoleSimWarp(PegInHoleSim):
         self.blown_up |= bad
 
     def _physics_end(self) -> None:
+        self._solver_step()
+        self._contact_rows()
+
+    def _solver_step(self) -> None:
+        """One MuJoCo Warp step of every world (Warp work only: what a Warp graph can hold)."""
         self._solver.step(self._state, self._state_next, self._ctrl, None, self.dt)
         self._wp.copy(self._state.joint_q, self._state_next.joint_q)
         self._wp.copy(self._state.joint_qd, self._state_next.joint_qd)
+
+    def _contact_rows(self) -> None:
+        """Contact torques into ``_t_cons``: ``qfrc_constraint`` less the friction-loss rows, so the wrist
+        sensor sees contacts only (as PegInHoleSim)."""
         if self._has_joint_friction:
             self._t_cons.copy_(self._t_cons_all)
-            # remove the friction-loss rows: the wrist sensor sees contacts only (as PegInHoleSim)
             rows = (self._efc_type == self._friction_row) & (self._efc_row < self._nefc)
             ids = torch.where(rows, self._efc_id, 0).long()
             self._t_cons.scatter_add_(1, ids, -torch.where(rows, self._efc_force, 0.0))
+
+    # -- CUDA graphs --------------------------------------------------------------------------------
+    def policy_step(self, f_ff: torch.Tensor, decimation: int | None = None) -> Signals:
+        """As :meth:`PegInHoleSim.policy_step`; on CUDA the tick is a CUDA-graph replay (module docstring)."""
+        f_ff = check_wrench(f_ff, self.num_envs).to(self.p_des)
+        steps = decimation or self.cfg.controller.decimation
+        if self.graph_mode == "off":
+            return self._tick(f_ff, steps)
+        if steps not in self._ticks:
+            if self._eager_ticks == 0:  # the first tick runs eagerly: every kernel gets loaded
+                self._eager_ticks += 1
+                return self._tick(f_ff, steps)
+            self._ticks[steps] = self._capture(steps)
+        replay = self._ticks[steps]
+        if replay is None:
+            return self._tick(f_ff, steps)
+        self._f_hold.copy_(f_ff)
+        replay()
+        return self.signals
+
+    def _capture(self, steps: int):
+        """A replay function for a tick of ``steps`` steps, or ``None`` (eager) when no capture works."""
+        modes = ("whole", "split") if self.graph_mode == "auto" else (self.graph_mode,)
+        errors = []
+        for mode in modes:
+            try:
+                replay = self._capture_whole(steps) if mode == "whole" else self._capture_split(steps)
+                self.graph_used = mode
+                return replay
+            except Exception as exc:  # noqa: BLE001 - reported below, the sim falls back to eager steps
+                if os.environ.get("SIDIFF_DEBUG_GRAPH"):
+                    traceback.print_exc()
+                errors.append(f"{mode}: {type(exc).__name__}: {exc}")
+                torch.cuda.synchronize(self.device)
+        self.graph_used = "off"
+        warnings.warn("CUDA-graph capture failed, stepping eagerly (" + "; ".join(errors) + ")", stacklevel=3)
+        return None
+
+    def _capture_whole(self, steps: int):
+        """One torch graph holding the whole tick; Warp's launches join torch's capture."""
+        wp = self._wp
+        stream = torch.cuda.Stream(self.device)
+        stream.wait_stream(torch.cuda.current_stream(self.device))
+        wstream = wp.stream_from_torch(stream)
+        graph = torch.cuda.CUDAGraph()
+        with wp.ScopedStream(wstream), torch.cuda.graph(graph, stream=stream, capture_error_mode="thread_local"):
+            wp.capture_begin(stream=wstream, external=True)
+            try:
+                self._tick(self._f_hold, steps)
+            finally:
+                wgraph = wp.capture_end(stream=wstream)  # kept: Warp frees its capture's memory with it
+        torch.cuda.current_stream(self.device).wait_stream(stream)
+        self._graph_refs = (graph, wgraph, stream)
+        return graph.replay
+
+    def _capture_split(self, steps: int):
+        """Per 1 ms step: a torch graph of filter + controller, a Warp graph of the physics, a torch
+        graph of the sensing; replayed ``steps`` times on the current stream."""
+        wp = self._wp
+        stream = torch.cuda.Stream(self.device)
+        stream.wait_stream(torch.cuda.current_stream(self.device))
+        wstream = wp.stream_from_torch(stream)
+        pre, post = torch.cuda.CUDAGraph(), torch.cuda.CUDAGraph()
+        with torch.cuda.graph(pre, stream=stream, capture_error_mode="thread_local"):
+            u = self.filter(self._f_hold)
+            self._physics_begin()
+            ctl = self._control(u)
+        with wp.ScopedStream(wstream), wp.ScopedCapture(stream=wstream) as cap:
+            self._solver_step()
+        with torch.cuda.graph(post, stream=stream, capture_error_mode="thread_local"):
+            self._contact_rows()
+            self._finish_step(u, *ctl)
+            self.f_ext_mean += self.signals.f_ext
+        torch.cuda.current_stream(self.device).wait_stream(stream)
+        physics = cap.graph
+        self._graph_refs = (pre, post, physics, stream, u, ctl)
+
+        def replay() -> None:
+            cur = wp.stream_from_torch(torch.cuda.current_stream(self.device))
+            self.f_ext_mean.zero_()
+            for _ in range(steps):
+                pre.replay()
+                wp.capture_launch(physics, stream=cur)
+                post.replay()
+            self.f_ext_mean /= steps
+
+        return replay
 
     def tcp_pose(self) -> tuple[torch.Tensor, torch.Tensor]:
         p, r, _ = self.kin.forward(self._t_qpos[:, :7])

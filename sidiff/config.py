@@ -38,9 +38,17 @@ class RobotConfig:
     finger_kd: float = 5.0
     #: Coulomb friction of joints 1-7 [N m] (MuJoCo ``frictionloss``); the wrist-sensor wrench excludes it.
     joint_friction: tuple[float, ...] = (0.0,) * 7
+    #: Tilt compliance of the grasp about the TCP's x and y axes [N m/rad]; 0 = the peg is rigid in the hand.
+    grasp_stiffness: float = 0.0
+    grasp_damping: float = 0.05      # [N m s/rad]
+    grasp_armature: float = 1.0e-4   # [kg m^2]: keeps the stiff tilt spring stable at the 1 ms step
 
     def __post_init__(self) -> None:
         _positive("robot", armature=self.armature, finger_kp=self.finger_kp, finger_kd=self.finger_kd)
+        for name in ("grasp_stiffness", "grasp_damping", "grasp_armature"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
+                raise ValueError(f"robot.{name} must be a non-negative finite number, got {v!r}")
         if len(self.home_q) != 7:
             raise ValueError(f"robot.home_q needs 7 joint angles, got {len(self.home_q)}")
         if len(self.joint_friction) != 7 or not all(

@@ -93,14 +93,23 @@ def build_model(spec: ShapeSpec, cfg: SceneConfig, *, num_worlds: int = 1, devic
     )
     d = tip_offset(spec, cfg)
     centre = wp.transform((0.0, 0.0, d - 0.5 * spec.length), wp.quat_identity())
+    holder = tcp
+    rc = cfg.robot
+    if rc.grasp_stiffness > 0:  # the peg tilts in the fingers about the TCP's x and y axes
+        holder = robot.add_link(label="peg_body")
+        tilt = [newton.ModelBuilder.JointDofConfig(axis=ax, stiffness=rc.grasp_stiffness, damping=rc.grasp_damping,
+                                                   armature=rc.grasp_armature)
+                for ax in (newton.Axis.X, newton.Axis.Y)]
+        j = robot.add_joint_d6(tcp, holder, angular_axes=tilt, label="grasp", collision_filter_parent=True)
+        robot.joint_articulation[j] = robot.articulation_count - 1  # join the arm (its last joint is just before)
     if spec.kind == "box":
         hx, hy = spec.peg_half_widths()
-        peg = robot.add_shape_box(tcp, xform=centre, hx=hx, hy=hy, hz=0.5 * spec.length, cfg=shape_cfg, label="peg")
+        peg = robot.add_shape_box(holder, xform=centre, hx=hx, hy=hy, hz=0.5 * spec.length, cfg=shape_cfg, label="peg")
     elif spec.kind == "cylinder":
-        peg = robot.add_shape_cylinder(tcp, xform=centre, radius=spec.peg_half_widths()[0],
+        peg = robot.add_shape_cylinder(holder, xform=centre, radius=spec.peg_half_widths()[0],
                                        half_height=0.5 * spec.length, cfg=shape_cfg, label="peg")
     else:
-        peg = robot.add_shape_convex_hull(tcp, mesh=hull_mesh(_peg_vertices_tcp(spec, cfg)), cfg=shape_cfg,
+        peg = robot.add_shape_convex_hull(holder, mesh=hull_mesh(_peg_vertices_tcp(spec, cfg)), cfg=shape_cfg,
                                           label="peg")
 
     hole_cfg = newton.ModelBuilder.ShapeConfig(

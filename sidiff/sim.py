@@ -125,9 +125,12 @@ class PegInHoleSim:
         self._friction_row = int(mujoco.mjtConstraint.mjCNSTR_FRICTION_DOF)
         self._arm_dof = self._dof_indices(self.info.arm_joint_labels)
         self._finger_dof = self._dof_indices(self.info.finger_joint_labels)
-        if self._arm_dof != list(range(7)) or self._finger_dof != [7, 8]:
-            raise RuntimeError(f"expected arm dofs 0..6 and finger dofs 7, 8, got {self._arm_dof}, {self._finger_dof}")
-        self._finger_slice = slice(7, 9)
+        f0 = self._finger_dof[0]
+        if self._arm_dof != list(range(7)) or self._finger_dof != [f0, f0 + 1]:
+            raise RuntimeError(f"expected arm dofs 0..6 and two adjacent finger dofs, got {self._arm_dof}, "
+                               f"{self._finger_dof}")
+        self._finger_slice = slice(f0, f0 + 2)  # 7, 8; 9, 10 behind a compliant grasp's tilt dofs
+        self._finger_bias_slice = self._finger_slice  # qfrc_* share qpos' order here (not on MuJoCo Warp)
         self.datas = [mujoco.MjData(m) for _ in range(num_envs)]
         n, nv = num_envs, m.nv
         self._qpos = np.zeros((n, m.nq))
@@ -307,7 +310,7 @@ class PegInHoleSim:
         rc = self.cfg.robot
         fs = self._finger_slice  # a slice, not a list: no host-to-device index copy (CUDA-graph safe)
         self._t_tau[:, fs] = (rc.finger_kp * (rc.finger_opening - self._t_qpos[:, fs])
-                              - rc.finger_kd * self._t_qvel[:, fs] + self._t_bias[:, fs])
+                              - rc.finger_kd * self._t_qvel[:, fs] + self._t_bias[:, self._finger_bias_slice])
         return cmd, err, p, r, jac_e, twist, f_in
 
     def _frame(self, jac_e: torch.Tensor, f_in: torch.Tensor, twist: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

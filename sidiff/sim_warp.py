@@ -72,8 +72,10 @@ class PegInHoleSimWarp(PegInHoleSim):
         n = num_envs
         nq = self.model.joint_coord_count // n
         nv = self.model.joint_dof_count // n
-        if nq != 9 or nv != 9:
-            raise RuntimeError(f"expected 9 coordinates per world (7 arm + 2 fingers), got {nq}, {nv}")
+        grasp = 2 if self.cfg.robot.grasp_stiffness > 0 else 0
+        if nq != 9 + grasp or nv != 9 + grasp:
+            raise RuntimeError(f"expected {9 + grasp} coordinates per world (7 arm, 2 fingers, {grasp} grasp), "
+                               f"got {nq}, {nv}")
         to_t = wp.to_torch
         self._t_qpos = to_t(self._state.joint_q).view(n, nq)
         self._t_qvel = to_t(self._state.joint_qd).view(n, nv)
@@ -91,8 +93,15 @@ class PegInHoleSimWarp(PegInHoleSim):
             self._nefc = to_t(self._solver.mjw_data.nefc).view(n, 1)
             self._efc_row = torch.arange(self._efc_type.shape[1], device=self._efc_type.device)[None]
         self._t_tau = to_t(self._ctrl.joint_f).view(n, nv)
-        self._finger_dof = [7, 8]
+        # Newton's order (joint_q, joint_qd, joint_f: arm, fingers, grasp) and MuJoCo's (qfrc_*: the grasp's
+        # tilt dofs sit under the hand, before the fingers) agree on the arm only
         self._finger_slice = slice(7, 9)
+        mjm = self._solver.mj_model
+        f_mj = [int(mjm.jnt_dofadr[mujoco.mj_name2id(mjm, mujoco.mjtObj.mjOBJ_JOINT, lab.replace("/", "_"))])
+                for lab in self.info.finger_joint_labels]
+        if f_mj != [f_mj[0], f_mj[0] + 1]:
+            raise RuntimeError(f"expected two adjacent finger dofs in the MuJoCo model, got {f_mj}")
+        self._finger_bias_slice = slice(f_mj[0], f_mj[0] + 2)
         dev, f32 = self.device, torch.float32
         ctl = self.cfg.controller
         self.kin = ArmKinematics(dev, f32)
@@ -156,7 +165,7 @@ class PegInHoleSimWarp(PegInHoleSim):
             self._q_start_guess = self._kin64.inverse(self.start_pose(torch.zeros(1, 2, dtype=f64), lift), eye[None],
                                                       q_home)[0]
         q = self._kin64.inverse(p, eye.repeat(idx.numel(), 1, 1), self._q_start_guess.repeat(idx.numel(), 1))
-        full = torch.zeros(idx.numel(), 9, dtype=f64)
+        full = torch.zeros(idx.numel(), self._t_qpos.shape[1], dtype=f64)  # the grasp's tilt starts at 0
         full[:, :7] = q
         full[:, 7:] = self.cfg.robot.finger_opening
         dev_idx = idx.to(self.device)

@@ -32,3 +32,34 @@ def test_warp_backend_resets_a_blown_up_world_on_device():
     sim.control_step(f)
     assert sim.blown_up.tolist() == [False, True]
     assert bool(torch.isfinite(torch.from_numpy(sim.qpos())).all())
+
+
+def test_compliant_grasp_tilts_the_peg_alike_on_both_backends():
+    """robot.grasp_stiffness > 0: two passive tilt dofs between TCP and peg. MuJoCo orders them before the
+    fingers, Newton after; both sims must read the same physics out of their own order."""
+    import dataclasses
+
+    from sidiff.config import load_scene_config
+    from sidiff.sim import PegInHoleSim
+
+    cfg = load_scene_config()
+    cfg = dataclasses.replace(cfg, robot=dataclasses.replace(cfg.robot, grasp_stiffness=3.0))
+    off = torch.tensor([[0.0, 0.0], [0.003, 0.0]], dtype=torch.float64)
+    c_sim, w_sim = PegInHoleSim("cuboid", num_envs=2, scene_cfg=cfg), PegInHoleSimWarp(
+        "cuboid", num_envs=2, scene_cfg=cfg, device="cpu")
+    f = torch.zeros(2, 6)
+    f[:, 0] = 2.0
+    for sim in (c_sim, w_sim):
+        sim.reset(off)
+        sim.shift_desired_along_z(-0.02)
+        for _ in range(20):
+            sim.policy_step(f.to(sim.p_des.dtype))
+    qc, qw = c_sim.qpos(), w_sim.qpos()
+    assert qc.shape == qw.shape == (2, 11)
+    tilt_c, tilt_w = qc[:, 7:9], qw[:, 9:11]           # MuJoCo: tilt, fingers; Newton: fingers, tilt
+    assert abs(qc[1, 8]) > 0.01                         # the peg on the rim, pushed along x, tilts about y
+    assert abs(tilt_c - tilt_w).max() < 5e-3                 # of 0.02-0.03 rad (MuJoCo Warp: 1 ms old bias)
+    assert abs(qc[:, 9:11] - cfg.robot.finger_opening).max() < 1e-4   # the fingers still hold
+    assert abs(qw[:, 7:9] - cfg.robot.finger_opening).max() < 1e-4
+    assert abs(float(c_sim.depth()[0] - w_sim.depth()[0])) < 1e-3
+    assert float(c_sim.depth()[0]) > 0.004              # the aligned peg goes in

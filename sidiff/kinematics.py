@@ -137,24 +137,29 @@ class ArmKinematics:
         return torch.cat([rt @ jac[:, :3], rt @ jac[:, 3:]], dim=1)
 
     def inverse(self, p_target: torch.Tensor, r_target: torch.Tensor, q0: torch.Tensor, *,
-                iterations: int = 100, damping: float = 1e-4, tol: float = 1e-10) -> torch.Tensor:
+                iterations: int = 100, damping: float = 1e-4, tol: float = 1e-10, check: bool = True) -> torch.Tensor:
         """Damped least-squares IK for the pose of E.
 
         Args:
             p_target: TCP position in B (n, 3) [m]. r_target: orientation of E in B (n, 3, 3).
             q0: start configuration (n, 7) [rad].
+            check: stop early at ``tol`` and verify the result (host syncs). ``False`` runs exactly
+                ``iterations`` steps on the device and returns without looking (for GPU resets).
 
-        Returns: joint angles (n, 7) [rad]. Raises ``ValueError`` if a target is not reached to 1 um.
+        Returns: joint angles (n, 7) [rad]. Raises ``ValueError`` if ``check`` and a target is not
+        reached to 1 um.
         """
         q = q0.clone()
         eye6 = torch.eye(6, dtype=q.dtype, device=q.device)
         for _ in range(iterations):
             p, r, jac = self.forward(q)
             err = torch.cat([p_target - p, orientation_error(r_target, r)], dim=1)
-            if float(err.abs().max()) < tol:
+            if check and float(err.abs().max()) < tol:
                 break
             jjt = jac @ jac.transpose(1, 2) + damping * eye6
-            q = q + (jac.transpose(1, 2) @ torch.linalg.solve(jjt, err[:, :, None]))[..., 0]
+            q = q + (jac.transpose(1, 2) @ torch.linalg.solve_ex(jjt, err[:, :, None])[0])[..., 0]
+        if not check:
+            return q
         p, r, _ = self.forward(q)
         resid = torch.cat([p_target - p, orientation_error(r_target, r)], dim=1).abs().amax(dim=1)
         bad = torch.nonzero(resid > 1e-6).flatten().tolist()

@@ -105,7 +105,7 @@ class PegInHoleSimWarp(PegInHoleSim):
         dev, f32 = self.device, torch.float32
         ctl = self.cfg.controller
         self.kin = ArmKinematics(dev, f32)
-        self._kin64 = ArmKinematics("cpu", torch.float64)  # placement IK on the host, once per reset
+        self._kin64 = ArmKinematics("cpu", torch.float64)  # the centred start configuration, once
         self.stiffness = torch.tensor(ctl.stiffness, dtype=f32, device=dev)
         self.damping = torch.tensor(ctl.damping, dtype=f32, device=dev)
         self.q_home = torch.tensor(self.cfg.robot.home_q, dtype=f32, device=dev)
@@ -145,44 +145,49 @@ class PegInHoleSimWarp(PegInHoleSim):
     # -- placement --------------------------------------------------------------------------------
     def reset(self, offsets_xy: torch.Tensor | None = None, *, mask: torch.Tensor | None = None,
               lift: float = 1.0e-4) -> None:
-        """As :meth:`PegInHoleSim.reset`; IK runs on the host, the state is written on the device."""
+        """As :meth:`PegInHoleSim.reset`, on the sim's device without a host sync: masked writes, and an
+        IK of a fixed 12 damped least-squares steps in float32 from the centred start configuration
+        (solved once, on the host, in float64). Offsets within 20 mm converge to well under 1 um."""
         n = self.num_envs
-        f64 = torch.float64
+        dev, f32 = self.device, torch.float32
         if offsets_xy is None:
-            offsets_xy = torch.zeros(n, 2, dtype=f64)
-        offsets_xy = torch.as_tensor(offsets_xy).to("cpu", f64)
-        if tuple(offsets_xy.shape) != (n, 2) or not bool(torch.isfinite(offsets_xy).all()):
+            offsets_xy = torch.zeros(n, 2, dtype=f32, device=dev)
+        offsets_xy = torch.as_tensor(offsets_xy)
+        host_bad = offsets_xy.device.type == "cpu" and not bool(torch.isfinite(offsets_xy).all())  # free on the host
+        if tuple(offsets_xy.shape) != (n, 2) or host_bad:
             raise ValueError(f"offsets_xy must be a finite ({n}, 2) tensor [m], got shape {tuple(offsets_xy.shape)}")
-        mask = (torch.ones(n, dtype=torch.bool) if mask is None
-                else torch.as_tensor(mask).to("cpu", torch.bool).reshape(n))
-        idx = torch.nonzero(mask).flatten()
-        if idx.numel() == 0:
-            return
-        p = self.start_pose(offsets_xy[idx], lift)
-        eye = torch.eye(3, dtype=f64)
-        if self._q_start_guess is None:
-            q_home = torch.tensor(self.cfg.robot.home_q, dtype=f64)[None]
-            self._q_start_guess = self._kin64.inverse(self.start_pose(torch.zeros(1, 2, dtype=f64), lift), eye[None],
-                                                      q_home)[0]
-        q = self._kin64.inverse(p, eye.repeat(idx.numel(), 1, 1), self._q_start_guess.repeat(idx.numel(), 1))
-        full = torch.zeros(idx.numel(), self._t_qpos.shape[1], dtype=f64)  # the grasp's tilt starts at 0
+        offsets_xy = offsets_xy.to(dev, f32)
+        mask = (torch.ones(n, dtype=torch.bool, device=dev) if mask is None
+                else torch.as_tensor(mask).to(dev, torch.bool).reshape(n))
+        centre = self.start_pose(torch.zeros(1, 2, dtype=torch.float64), lift)  # host, a few flops
+        if self._q_start_guess is None:  # once, at construction
+            q_home = torch.tensor(self.cfg.robot.home_q, dtype=torch.float64)[None]
+            q0 = self._kin64.inverse(centre, torch.eye(3, dtype=torch.float64)[None], q_home)[0]
+            self._q_start_guess = q0.to(dev, f32)
+        # non-finite device offsets would poison the IK: such worlds start centred and are flagged as blown up
+        finite = torch.isfinite(offsets_xy).all(dim=1)
+        offsets_xy = torch.where(finite[:, None], offsets_xy, 0.0)
+        p = centre.to(dev, f32).expand(n, 3).clone()
+        p[:, :2] += offsets_xy
+        eye = torch.eye(3, dtype=f32, device=dev).expand(n, 3, 3)
+        q = self.kin.inverse(p, eye, self._q_start_guess.expand(n, 7), iterations=12, check=False)
+        full = torch.zeros(n, self._t_qpos.shape[1], dtype=f32, device=dev)  # the grasp's tilt starts at 0
         full[:, :7] = q
-        full[:, 7:] = self.cfg.robot.finger_opening
-        dev_idx = idx.to(self.device)
-        self._start_q[dev_idx] = full.to(self._start_q)
-        self._t_qpos[dev_idx] = full.to(self._t_qpos)
-        self._t_qvel[dev_idx] = 0.0
-        self._t_bias[dev_idx] = 0.0
-        self._t_cons[dev_idx] = 0.0
-        dmask = mask.to(self.device)
-        self.p_des[dev_idx] = p.to(self.p_des)
-        self.r_des[dev_idx] = eye.to(self.r_des)
-        self.filter.reset(mask=dmask)
-        self.time[dev_idx] = 0.0
-        self.blown_up[dev_idx] = False
+        full[:, self._finger_slice] = self.cfg.robot.finger_opening
+        m1 = mask[:, None]
+        self._start_q.copy_(torch.where(m1, full, self._start_q))
+        self._t_qpos.copy_(torch.where(m1, full, self._t_qpos))
+        for t in (self._t_qvel, self._t_bias, self._t_cons):
+            t.masked_fill_(m1, 0.0)
+        self.p_des.copy_(torch.where(m1, p, self.p_des))
+        self.r_des.copy_(torch.where(mask[:, None, None], eye, self.r_des))
+        self.filter.reset(mask=mask)
+        self.time.masked_fill_(mask, 0.0)
+        self.blown_up.copy_(torch.where(mask, ~finite, self.blown_up))
         # the first control step after a reset uses gravity-only bias from a zero-torque probe step
-        _, _, _, _, jac_e, twist, f_in = self._control(torch.zeros(n, 6, dtype=self.p_des.dtype, device=self.device))
-        self._history[:, dev_idx] = self._frame(jac_e, f_in, twist)[1][dev_idx]
+        _, _, _, _, jac_e, twist, f_in = self._control(torch.zeros(n, 6, dtype=f32, device=dev))
+        frame = self._frame(jac_e, f_in, twist)[1]
+        self._history.copy_(torch.where(m1[None], frame[None], self._history))
 
     # -- stepping ---------------------------------------------------------------------------------
     def _physics_begin(self) -> None:

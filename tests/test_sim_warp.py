@@ -63,3 +63,20 @@ def test_compliant_grasp_tilts_the_peg_alike_on_both_backends():
     assert abs(qw[:, 7:9] - cfg.robot.finger_opening).max() < 1e-4
     assert abs(float(c_sim.depth()[0] - w_sim.depth()[0])) < 1e-3
     assert float(c_sim.depth()[0]) > 0.004              # the aligned peg goes in
+
+
+def test_device_reset_places_only_masked_worlds_to_a_micrometre():
+    """The Warp sim's reset runs a fixed float32 IK on the sim's device (no host sync)."""
+    import pytest
+
+    sim = PegInHoleSimWarp("cuboid", num_envs=4, device="cpu")
+    off = torch.tensor([[0.0, 0.0], [5e-3, -5e-3], [0.02, 0.0], [0.0, 0.014]], dtype=torch.float64)
+    before = torch.from_numpy(sim.qpos())
+    sim.reset(off, mask=torch.tensor([True, True, True, False]))
+    p, r = sim.tcp_pose()
+    err = (p - sim.start_pose(off, 1e-4).float()).norm(dim=1)
+    assert float(err[:3].max()) < 1e-6                        # 20 mm off centre included
+    assert float((r[:3] - torch.eye(3)).abs().max()) < 1e-6
+    assert torch.equal(torch.from_numpy(sim.qpos())[3], before[3])   # the unmasked world is untouched
+    with pytest.raises(ValueError, match="finite"):
+        sim.reset(torch.full((4, 2), float("nan")))

@@ -45,6 +45,8 @@ class PegInHoleEnv(EnvBase):
             placement RNG seed.
         backend: ``"auto"`` (MuJoCo C on the CPU, MuJoCo Warp on CUDA), ``"mujoco"`` or ``"warp"``
             (MuJoCo Warp also runs on Warp's CPU device, slowly: how the tests check it).
+        graph: MuJoCo Warp on CUDA only: ``"auto"``, ``"whole"``, ``"split"`` or ``"off"``, how a step
+            uses CUDA graphs (:class:`~sidiff.sim_warp.PegInHoleSimWarp`).
         schedule: ``"two_stage"`` (SI-Diff: search until the z displacement reaches ``switch_depth``,
             then mode 1 with the desired pose shifted by ``-(insertion_depth - switch_depth)``) or
             ``"single_stage"`` (TacDiffusion baseline: mode 1 throughout, desired pose at
@@ -68,7 +70,7 @@ class PegInHoleEnv(EnvBase):
                  device: str | torch.device = "cpu", seed: int = 0, schedule: str = "two_stage",
                  switch_depth: float = 3.0e-3, max_time: float = 6.0, max_offset: float = 5.0e-3,
                  success_tolerance: float = 5.0e-4, decimation: int | None = None, switch_hold: float = 0.0,
-                 scene_cfg: SceneConfig | None = None, backend: str = "auto") -> None:
+                 scene_cfg: SceneConfig | None = None, backend: str = "auto", graph: str = "auto") -> None:
         device = torch.device(device)
         if backend == "auto":
             backend = "mujoco" if device.type == "cpu" else "warp"
@@ -93,7 +95,7 @@ class PegInHoleEnv(EnvBase):
             from sidiff.sim_warp import PegInHoleSimWarp  # noqa: PLC0415
 
             self.sim = PegInHoleSimWarp(shape, clearance=clearance, num_envs=num_envs, device=str(device),
-                                        scene_cfg=scene_cfg)
+                                        scene_cfg=scene_cfg, graph=graph)
         else:
             self.sim = PegInHoleSim(shape, clearance=clearance, num_envs=num_envs, scene_cfg=scene_cfg)
         spec = self.sim.spec

@@ -1,0 +1,69 @@
+"""PegInHoleEnv on CUDA (MuJoCo Warp with CUDA graphs). Needs a GPU: skipped where torch sees none (the
+CI machine); run on a lent card with ``python -m pytest -q tests/test_env_cuda.py``."""
+
+import pytest
+import torch
+from tensordict import TensorDict
+
+pytestmark = pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+
+
+def _env(graph: str, n: int = 8):
+    from sidiff.env import PegInHoleEnv
+
+    return PegInHoleEnv("cuboid", num_envs=n, device="cuda", seed=0, graph=graph)
+
+
+def test_cuda_env_specs():
+    from torchrl.envs.utils import check_env_specs
+
+    env = _env("auto", 4)
+    check_env_specs(env)
+    assert env.sim.graph_used in ("whole", "split")
+
+
+def test_graph_env_matches_eager_env_through_a_partial_reset():
+    n = 8
+    envs = [_env("auto", n), _env("off", n)]
+    off = torch.zeros(n, 2, dtype=torch.float64)
+    off[::2, 0] = 3e-3
+    act = torch.zeros(n, 6, device="cuda")
+    act[:, 2] = -5.0
+    act[:, 0] = 1.0
+    tds = [e.reset(TensorDict({"offset": off}, [n])) for e in envs]
+    for t in range(30):
+        if t == 15:  # reset the odd worlds only, at another offset
+            mask = torch.zeros(n, 1, dtype=torch.bool)
+            mask[1::2] = True
+            off2 = off.clone()
+            off2[1::2, 1] = -4e-3
+            kept = [e.sim.qpos()[::2].copy() for e in envs]
+            tds = [e.reset(TensorDict({"offset": off2, "_reset": mask.cuda()}, [n])) for e in envs]
+            for e, q in zip(envs, kept, strict=True):
+                assert (e.sim.qpos()[::2] == q).all()      # the unmasked worlds are untouched
+                p, _ = e.sim.tcp_pose()
+                start = e.sim.start_pose(off2, 1e-4).to(p)
+                assert float((p[1::2] - start[1::2]).norm(dim=1).max()) < 1e-5
+        outs = [e.step(td.set("action", act))["next"] for e, td in zip(envs, tds, strict=True)]
+        tds = outs
+    assert envs[0].sim.graph_used in ("whole", "split")
+    a, b = outs
+    assert float((a["observation"] - b["observation"]).abs().max()) < 0.05   # [N, N m, m/s]: float32 reorderings
+    assert float((a["z_disp"] - b["z_disp"]).abs().max()) < 1e-5
+    assert torch.equal(a["mode"], b["mode"])
+
+
+def test_collector_on_the_cuda_env():
+    from torchrl.collectors import Collector
+
+    env = _env("auto", 16)
+    coll = Collector(env, policy=None, frames_per_batch=16 * 20, total_frames=16 * 40)
+    batches = list(coll)
+    coll.shutdown()
+    assert len(batches) == 2
+    b = batches[-1]
+    for key in ("observation", "mode", "z_disp", "wrench_ext"):
+        assert b[key].device.type == "cuda"
+    assert b["observation"].shape == (16, 20, 36)
+    assert bool(torch.isfinite(b["next", "observation"]).all())
+    assert env.sim.graph_used in ("whole", "split")

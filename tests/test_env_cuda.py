@@ -38,7 +38,7 @@ def test_graph_env_matches_eager_env_through_a_partial_reset():
             off2 = off.clone()
             off2[1::2, 1] = -4e-3
             kept = [e.sim.qpos()[::2].copy() for e in envs]
-            tds = [e.reset(TensorDict({"offset": off2, "_reset": mask.cuda()}, [n])) for e in envs]
+            tds = [e.reset(TensorDict({"offset": off2, "_reset": mask}, [n], device="cuda")) for e in envs]
             for e, q in zip(envs, kept, strict=True):
                 assert (e.sim.qpos()[::2] == q).all()      # the unmasked worlds are untouched
                 p, _ = e.sim.tcp_pose()

@@ -126,7 +126,9 @@ class PegInHoleSimWarp(PegInHoleSim):
         self.graph_mode = graph if self.device.type == "cuda" else "off"
         self._f_hold = torch.zeros(n, 6, dtype=f32, device=dev)  # the tick's F_ff, read by the graphs
         self._ticks: dict[int, object] = {}  # decimation -> replay function (or None: eager)
-        self._eager_ticks = 0
+        self._warm = False  # the first tick runs eagerly: every kernel gets loaded before a capture
+        self._graph_refs: list[tuple] = []  # graphs, streams and their static tensors, kept alive
+        self.graph_used = "off"  # which capture the ticks replay: "whole", "split" or "off" (eager)
         self.reset()
 
     def _patch_contacts_warp(self) -> None:
@@ -227,8 +229,8 @@ class PegInHoleSimWarp(PegInHoleSim):
         if self.graph_mode == "off":
             return self._tick(f_ff, steps)
         if steps not in self._ticks:
-            if self._eager_ticks == 0:  # the first tick runs eagerly: every kernel gets loaded
-                self._eager_ticks += 1
+            if not self._warm:
+                self._warm = True
                 return self._tick(f_ff, steps)
             self._ticks[steps] = self._capture(steps)
         replay = self._ticks[steps]
@@ -256,12 +258,16 @@ class PegInHoleSimWarp(PegInHoleSim):
         warnings.warn("CUDA-graph capture failed, stepping eagerly (" + "; ".join(errors) + ")", stacklevel=3)
         return None
 
+    def _capture_stream(self):
+        """A side stream for capturing, ordered after the current one, as a torch and a Warp stream."""
+        stream = torch.cuda.Stream(self.device)
+        stream.wait_stream(torch.cuda.current_stream(self.device))
+        return stream, self._wp.stream_from_torch(stream)
+
     def _capture_whole(self, steps: int):
         """One torch graph holding the whole tick; Warp's launches join torch's capture."""
         wp = self._wp
-        stream = torch.cuda.Stream(self.device)
-        stream.wait_stream(torch.cuda.current_stream(self.device))
-        wstream = wp.stream_from_torch(stream)
+        stream, wstream = self._capture_stream()
         graph = torch.cuda.CUDAGraph()
         with wp.ScopedStream(wstream), torch.cuda.graph(graph, stream=stream, capture_error_mode="thread_local"):
             wp.capture_begin(stream=wstream, external=True)
@@ -270,16 +276,14 @@ class PegInHoleSimWarp(PegInHoleSim):
             finally:
                 wgraph = wp.capture_end(stream=wstream)  # kept: Warp frees its capture's memory with it
         torch.cuda.current_stream(self.device).wait_stream(stream)
-        self._graph_refs = (graph, wgraph, stream)
+        self._graph_refs.append((graph, wgraph, stream))
         return graph.replay
 
     def _capture_split(self, steps: int):
         """Per 1 ms step: a torch graph of filter + controller, a Warp graph of the physics, a torch
         graph of the sensing; replayed ``steps`` times on the current stream."""
         wp = self._wp
-        stream = torch.cuda.Stream(self.device)
-        stream.wait_stream(torch.cuda.current_stream(self.device))
-        wstream = wp.stream_from_torch(stream)
+        stream, wstream = self._capture_stream()
         pre, post = torch.cuda.CUDAGraph(), torch.cuda.CUDAGraph()
         with torch.cuda.graph(pre, stream=stream, capture_error_mode="thread_local"):
             u = self.filter(self._f_hold)
@@ -293,7 +297,7 @@ class PegInHoleSimWarp(PegInHoleSim):
             self.f_ext_mean += self.signals.f_ext
         torch.cuda.current_stream(self.device).wait_stream(stream)
         physics = cap.graph
-        self._graph_refs = (pre, post, physics, stream, u, ctl)
+        self._graph_refs.append((pre, post, physics, stream, u, ctl))
 
         def replay() -> None:
             cur = wp.stream_from_torch(torch.cuda.current_stream(self.device))

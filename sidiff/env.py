@@ -78,6 +78,8 @@ class PegInHoleEnv(EnvBase):
             raise ValueError(f"backend must be 'auto', 'mujoco' or 'warp', got {backend!r}")
         if backend == "mujoco" and device.type != "cpu":
             raise ValueError(f"the MuJoCo C backend runs on the CPU, not on {device}; use backend='warp'")
+        if graph not in ("auto", "whole", "split", "off"):
+            raise ValueError(f"graph must be 'auto', 'whole', 'split' or 'off', got {graph!r}")
         if schedule not in _SCHEDULES:
             raise ValueError(f"schedule must be one of {_SCHEDULES}, got {schedule!r}")
         if not isinstance(num_envs, int) or num_envs < 1:

@@ -122,6 +122,8 @@ def test_bad_arguments_and_inputs():
         PegInHoleEnv(device="cuda", backend="mujoco")
     with pytest.raises(ValueError, match="'physx'"):
         PegInHoleEnv(backend="physx")
+    with pytest.raises(ValueError, match="'bogus'"):
+        PegInHoleEnv(num_envs=2, graph="bogus")
     env = PegInHoleEnv("cuboid", num_envs=2, seed=0)
     with pytest.raises(ValueError, match=r"\(2, 2\)"):
         env.reset(TensorDict({"offset": torch.zeros(2, 3)}, [2]))

@@ -182,3 +182,7 @@ def test_joint_friction_is_felt_by_the_arm_but_not_by_the_wrist_sensor():
     assert float(sig.f_ext.abs().max()) < 1e-9                     # ... and is not an external wrench
     with pytest.raises(ValueError, match="joint_friction"):
         RobotConfig(joint_friction=(1.0, -1.0, 0, 0, 0, 0, 0))
+    with pytest.raises(ValueError, match="grasp_stiffness"):
+        RobotConfig(grasp_stiffness=float("nan"))
+    with pytest.raises(ValueError, match="grasp_damping"):
+        RobotConfig(grasp_damping=-0.1)

@@ -29,6 +29,7 @@ from torchrl.envs import EnvBase
 from sidiff.config import SceneConfig
 from sidiff.placement import sample_offsets
 from sidiff.sim import PegInHoleSim
+from sidiff.sim_warp import GRAPH_MODES, PegInHoleSimWarp
 
 __all__ = ["PegInHoleEnv", "SEARCH", "INSERTION"]
 
@@ -78,8 +79,8 @@ class PegInHoleEnv(EnvBase):
             raise ValueError(f"backend must be 'auto', 'mujoco' or 'warp', got {backend!r}")
         if backend == "mujoco" and device.type != "cpu":
             raise ValueError(f"the MuJoCo C backend runs on the CPU, not on {device}; use backend='warp'")
-        if graph not in ("auto", "whole", "split", "off"):
-            raise ValueError(f"graph must be 'auto', 'whole', 'split' or 'off', got {graph!r}")
+        if graph not in GRAPH_MODES:
+            raise ValueError(f"graph must be one of {GRAPH_MODES}, got {graph!r}")
         if schedule not in _SCHEDULES:
             raise ValueError(f"schedule must be one of {_SCHEDULES}, got {schedule!r}")
         if not isinstance(num_envs, int) or num_envs < 1:
@@ -94,8 +95,6 @@ class PegInHoleEnv(EnvBase):
         super().__init__(device=device, batch_size=torch.Size([num_envs]))
         self.backend = backend
         if backend == "warp":
-            from sidiff.sim_warp import PegInHoleSimWarp  # noqa: PLC0415
-
             self.sim = PegInHoleSimWarp(shape, clearance=clearance, num_envs=num_envs, device=str(device),
                                         scene_cfg=scene_cfg, graph=graph)
         else:

@@ -56,6 +56,28 @@ def resolve_spec(shape: str | ShapeSpec, cfg: SceneConfig, *, clearance: float |
     return load_shape(shape, clearance=clearance, chamfer=chamfer, default_chamfer=cfg.hole.chamfer)
 
 
+def mj_dof_indices(mj_model, labels: tuple[str, ...]) -> list[int]:
+    """MuJoCo dof addresses of the Newton joints ``labels`` in a compiled ``MjModel``."""
+    import mujoco  # noqa: PLC0415
+
+    out = []
+    for lab in labels:
+        name = lab.replace("/", "_")
+        jid = mujoco.mj_name2id(mj_model, mujoco.mjtObj.mjOBJ_JOINT, name)
+        if jid < 0:
+            raise RuntimeError(f"joint {name!r} not found in the compiled MuJoCo model")
+        out.append(int(mj_model.jnt_dofadr[jid]))
+    return out
+
+
+def finger_slice(dofs: list[int]) -> slice:
+    """The two finger dofs as a slice (a slice, not a list: no host-to-device index copy, CUDA-graph
+    safe); 7, 8, or 9, 10 behind a compliant grasp's tilt dofs in MuJoCo's order."""
+    if len(dofs) != 2 or dofs[1] != dofs[0] + 1:
+        raise RuntimeError(f"expected two adjacent finger dofs, got {dofs}")
+    return slice(dofs[0], dofs[0] + 2)
+
+
 class SimulationBlowUp(RuntimeWarning):
     """A world's state became non-finite or ran away; it was reset to its last start state."""
 
@@ -123,13 +145,11 @@ class PegInHoleSim:
         self.mj_model = m
         self._has_joint_friction = bool((m.dof_frictionloss > 0).any())
         self._friction_row = int(mujoco.mjtConstraint.mjCNSTR_FRICTION_DOF)
-        self._arm_dof = self._dof_indices(self.info.arm_joint_labels)
-        self._finger_dof = self._dof_indices(self.info.finger_joint_labels)
-        f0 = self._finger_dof[0]
-        if self._arm_dof != list(range(7)) or self._finger_dof != [f0, f0 + 1]:
-            raise RuntimeError(f"expected arm dofs 0..6 and two adjacent finger dofs, got {self._arm_dof}, "
-                               f"{self._finger_dof}")
-        self._finger_slice = slice(f0, f0 + 2)  # 7, 8; 9, 10 behind a compliant grasp's tilt dofs
+        self._arm_dof = mj_dof_indices(m, self.info.arm_joint_labels)
+        self._finger_dof = mj_dof_indices(m, self.info.finger_joint_labels)
+        if self._arm_dof != list(range(7)):
+            raise RuntimeError(f"expected arm dofs 0..6, got {self._arm_dof}")
+        self._finger_slice = finger_slice(self._finger_dof)
         self._finger_bias_slice = self._finger_slice  # qfrc_* share qpos' order here (not on MuJoCo Warp)
         self.datas = [mujoco.MjData(m) for _ in range(num_envs)]
         n, nv = num_envs, m.nv
@@ -177,17 +197,6 @@ class PegInHoleSim:
                 m.geom_solref[g] = (c.timeconst, c.dampratio)
                 m.geom_solimp[g] = c.solimp
                 m.geom_friction[g] = (c.friction, c.torsional_friction, c.rolling_friction)
-
-    def _dof_indices(self, labels: tuple[str, ...]) -> list[int]:
-        mj = self._mj
-        out = []
-        for lab in labels:
-            name = lab.replace("/", "_")
-            jid = mj.mj_name2id(self.mj_model, mj.mjtObj.mjOBJ_JOINT, name)
-            if jid < 0:
-                raise RuntimeError(f"joint {name!r} not found in the compiled MuJoCo model")
-            out.append(int(self.mj_model.jnt_dofadr[jid]))
-        return out
 
     # -- placement --------------------------------------------------------------------------------
     def start_pose(self, offsets_xy: torch.Tensor, lift: float | torch.Tensor = 0.0) -> torch.Tensor:

@@ -29,17 +29,18 @@ from sidiff.controller import LowPassFilter, check_wrench
 from sidiff.kinematics import ArmKinematics
 from sidiff.scene import build_model, tip_offset
 from sidiff.shapes import ShapeSpec
-from sidiff.sim import _EFFORT, PegInHoleSim, Signals, resolve_spec
+from sidiff.sim import _EFFORT, PegInHoleSim, Signals, finger_slice, mj_dof_indices, resolve_spec
 
-__all__ = ["PegInHoleSimWarp"]
+__all__ = ["GRAPH_MODES", "PegInHoleSimWarp"]
+
+#: How :meth:`PegInHoleSimWarp.policy_step` uses CUDA graphs (module docstring).
+GRAPH_MODES = ("auto", "whole", "split", "off")
 
 
 class PegInHoleSimWarp(PegInHoleSim):
     """Same API as :class:`PegInHoleSim`, physics in MuJoCo Warp. Args as there, plus ``device``
     (a Warp/torch device string, e.g. ``"cuda:0"``) and ``graph`` (``"auto"``, ``"whole"``, ``"split"``
     or ``"off"``: how :meth:`policy_step` uses CUDA graphs; ignored on the CPU)."""
-
-    GRAPH_MODES = ("auto", "whole", "split", "off")
 
     def __init__(self, shape: str | ShapeSpec = "cuboid", *, clearance: float | None = None,
                  chamfer: float | None = None, num_envs: int = 1, seed: int = 0,
@@ -50,8 +51,8 @@ class PegInHoleSimWarp(PegInHoleSim):
 
         if not isinstance(num_envs, int) or num_envs < 1:
             raise ValueError(f"num_envs must be a positive int, got {num_envs!r}")
-        if graph not in self.GRAPH_MODES:
-            raise ValueError(f"graph must be one of {self.GRAPH_MODES}, got {graph!r}")
+        if graph not in GRAPH_MODES:
+            raise ValueError(f"graph must be one of {GRAPH_MODES}, got {graph!r}")
         self.cfg = scene_cfg or load_scene_config()
         self.spec = resolve_spec(shape, self.cfg, clearance=clearance, chamfer=chamfer)
         self.num_envs, self.seed = num_envs, seed
@@ -96,12 +97,7 @@ class PegInHoleSimWarp(PegInHoleSim):
         # Newton's order (joint_q, joint_qd, joint_f: arm, fingers, grasp) and MuJoCo's (qfrc_*: the grasp's
         # tilt dofs sit under the hand, before the fingers) agree on the arm only
         self._finger_slice = slice(7, 9)
-        mjm = self._solver.mj_model
-        f_mj = [int(mjm.jnt_dofadr[mujoco.mj_name2id(mjm, mujoco.mjtObj.mjOBJ_JOINT, lab.replace("/", "_"))])
-                for lab in self.info.finger_joint_labels]
-        if f_mj != [f_mj[0], f_mj[0] + 1]:
-            raise RuntimeError(f"expected two adjacent finger dofs in the MuJoCo model, got {f_mj}")
-        self._finger_bias_slice = slice(f_mj[0], f_mj[0] + 2)
+        self._finger_bias_slice = finger_slice(mj_dof_indices(self._solver.mj_model, self.info.finger_joint_labels))
         dev, f32 = self.device, torch.float32
         ctl = self.cfg.controller
         self.kin = ArmKinematics(dev, f32)

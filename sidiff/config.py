@@ -61,6 +61,7 @@ class RobotConfig:
 class HoleConfig:
     position: tuple[float, float, float] = (0.5, 0.0, 0.2)
     chamfer: float = 1.0e-3
+    chamfer_angle: float = 45.0
     peg_grip_offset: float = 0.02
 
     def __post_init__(self) -> None:
@@ -68,6 +69,8 @@ class HoleConfig:
             raise ValueError(f"hole.position needs 3 coordinates, got {self.position!r}")
         if not (math.isfinite(self.chamfer) and self.chamfer >= 0):
             raise ValueError(f"hole.chamfer must be >= 0, got {self.chamfer!r}")
+        if not (math.isfinite(self.chamfer_angle) and 0.0 < self.chamfer_angle < 90.0):
+            raise ValueError(f"hole.chamfer_angle must lie in (0, 90) deg, got {self.chamfer_angle!r}")
 
 
 @dataclass(frozen=True)

@@ -33,6 +33,7 @@ SHAPES_DIR = Path(__file__).resolve().parent.parent / "envs" / "shapes"
 
 _KINDS = ("box", "prism", "cylinder")
 _MAX_CLEARANCE = 5.0e-3  # a "precision" hole with more than 5 mm of play is a typo, not a task
+_MIN_CHAMFER_ANGLE, _MAX_CHAMFER_ANGLE = 10.0, 80.0  # chamfer face from the hole axis [deg]
 
 
 class ShapeSpecError(ValueError):
@@ -49,7 +50,9 @@ class ShapeSpec:
         length: peg length along z [m].
         clearance: hole width minus peg width, per width ``(cx, cy)`` [m]; prisms and cylinders
             use ``cx`` across every pair of flats.
-        chamfer: width = depth of the 45-degree entrance chamfer of the hole [m].
+        chamfer: width of the hole's entrance chamfer, measured across the top surface [m].
+        chamfer_angle: angle of the chamfer face from the hole axis [deg]; 45 gives width = depth,
+            smaller is a steeper, deeper lead-in (depth = width / tan(angle), :attr:`chamfer_depth`).
         insertion_depth: depth counted as success in the two-stage protocol [m].
         single_stage_depth: desired-pose shift of the single-stage baseline [m].
         size: box widths ``(wx, wy)`` [m] (box only).
@@ -80,6 +83,7 @@ class ShapeSpec:
     hole_depth: float = 0.030
     wall_thickness: float = 0.030
     peg_inflation: float = 0.0
+    chamfer_angle: float = 45.0
 
     def __post_init__(self) -> None:
         if self.kind not in _KINDS:
@@ -111,10 +115,17 @@ class ShapeSpec:
         half = self.min_half_width
         if not math.isfinite(self.chamfer) or self.chamfer < 0.0:
             raise ShapeSpecError(f"shape {self.name!r}: chamfer must be >= 0, got {self.chamfer!r} m")
-        if self.chamfer >= min(self.wall_thickness, self.hole_depth) or self.chamfer >= half:
+        if not (math.isfinite(self.chamfer_angle) and _MIN_CHAMFER_ANGLE <= self.chamfer_angle <= _MAX_CHAMFER_ANGLE):
             raise ShapeSpecError(
-                f"shape {self.name!r}: chamfer {self.chamfer!r} m is larger than the hole "
-                f"(half width {half:.4g} m, wall {self.wall_thickness} m, depth {self.hole_depth} m)"
+                f"shape {self.name!r}: chamfer_angle must lie in [{_MIN_CHAMFER_ANGLE}, {_MAX_CHAMFER_ANGLE}] deg "
+                f"from the hole axis, got {self.chamfer_angle!r}"
+            )
+        depth = self.chamfer_depth
+        if self.chamfer >= self.wall_thickness or self.chamfer >= half or depth >= self.hole_depth:
+            raise ShapeSpecError(
+                f"shape {self.name!r}: chamfer {self.chamfer!r} m (depth {depth:.4g} m at {self.chamfer_angle} deg) "
+                f"is larger than the hole (half width {half:.4g} m, wall {self.wall_thickness} m, "
+                f"depth {self.hole_depth} m)"
             )
         if not 0.0 < self.insertion_depth < self.hole_depth:
             raise ShapeSpecError(
@@ -125,6 +136,11 @@ class ShapeSpec:
             raise ShapeSpecError(f"shape {self.name!r}: single_stage_depth {self.single_stage_depth!r} m is invalid")
         if self.insertion_depth >= self.length:
             raise ShapeSpecError(f"shape {self.name!r}: insertion_depth exceeds the peg length {self.length} m")
+
+    @property
+    def chamfer_depth(self) -> float:
+        """Depth of the entrance chamfer below the top surface [m]: width / tan(angle)."""
+        return self.chamfer / math.tan(math.radians(self.chamfer_angle))
 
     @property
     def min_half_width(self) -> float:
@@ -165,7 +181,7 @@ def available_shapes(directory: Path | None = None) -> list[str]:
 
 def load_shape(
     name: str, *, clearance: float | tuple[float, float] | None = None, chamfer: float | None = None,
-    directory: Path | None = None, default_chamfer: float | None = None,
+    directory: Path | None = None, default_chamfer: float | None = None, default_chamfer_angle: float | None = None,
 ) -> ShapeSpec:
     """Load the spec ``<directory>/<name>.toml``.
 
@@ -176,6 +192,7 @@ def load_shape(
             ``default_chamfer``, else the calibrated default of ``envs/scene.toml``.
         directory: where to look (default: the shipped ``envs/shapes``).
         default_chamfer: chamfer [m] for specs that set none (a scene config's ``hole.chamfer``).
+        default_chamfer_angle: chamfer angle [deg] for specs that set none (``hole.chamfer_angle``).
     """
     directory = directory or SHAPES_DIR
     path = directory / f"{name}.toml"
@@ -208,8 +225,17 @@ def load_shape(
 
             default_chamfer = load_scene_config().hole.chamfer
         chamfer = float(default_chamfer)
+    if "chamfer_angle" in raw:
+        angle = float(raw["chamfer_angle"])
+    else:
+        if default_chamfer_angle is None:
+            from sidiff.config import load_scene_config  # noqa: PLC0415
+
+            default_chamfer_angle = load_scene_config().hole.chamfer_angle
+        angle = float(default_chamfer_angle)
     known = {"name", "kind", "size", "sides", "flat_to_flat", "side", "diameter", "hole_sides", "length",
-             "clearance", "chamfer", "insertion_depth", "single_stage_depth", "hole_depth", "wall_thickness"}
+             "clearance", "chamfer", "chamfer_angle", "insertion_depth", "single_stage_depth", "hole_depth",
+             "wall_thickness"}
     unknown = set(raw) - known
     if unknown:
         raise ShapeSpecError(f"{path}: unknown keys {sorted(unknown)}")
@@ -220,6 +246,7 @@ def load_shape(
             length=float(raw["length"]),
             clearance=_as_pair(raw["clearance"] if clearance is None else clearance, name),
             chamfer=float(chamfer),
+            chamfer_angle=angle,
             insertion_depth=float(raw["insertion_depth"]),
             single_stage_depth=float(raw.get("single_stage_depth", raw["insertion_depth"])),
             hole_depth=float(raw.get("hole_depth", 0.030)),
@@ -284,13 +311,14 @@ def hole_wall_pieces(spec: ShapeSpec) -> list[np.ndarray]:
     """Convex pieces of the hole walls, each an array (10, 3) of vertices in the hole frame [m].
 
     Piece i spans edge i of :func:`hole_polygon` (mitred at the vertices), from z = -hole_depth to
-    z = 0, with the inner top edge cut by a 45-degree chamfer of width = depth ``spec.chamfer``.
+    z = 0, with the inner top edge cut by the entrance chamfer: ``spec.chamfer`` wide on the top surface,
+    ``spec.chamfer_depth`` deep (45 degrees from the axis: width = depth).
     The convex hull of each vertex set is the piece.
     """
     inner = hole_polygon(spec)
     outer = _offset_polygon(inner, spec.wall_thickness)
     top_inner = _offset_polygon(inner, spec.chamfer) if spec.chamfer > 0.0 else inner
-    zb, zt, zc = -spec.hole_depth, 0.0, -spec.chamfer
+    zb, zt, zc = -spec.hole_depth, 0.0, -spec.chamfer_depth
     pieces = []
     n = len(inner)
     for i in range(n):

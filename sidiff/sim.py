@@ -50,10 +50,11 @@ _EFFORT = (87.0, 87.0, 87.0, 87.0, 12.0, 12.0, 12.0)
 def resolve_spec(shape: str | ShapeSpec, cfg: SceneConfig, *, clearance: float | None = None,
                  chamfer: float | None = None) -> ShapeSpec:
     """The spec of ``shape`` (a name in ``envs/shapes`` or a :class:`ShapeSpec`) with the overrides;
-    a named spec without its own chamfer takes ``cfg.hole.chamfer``."""
+    a named spec without its own chamfer (angle) takes ``cfg.hole.chamfer`` (``cfg.hole.chamfer_angle``)."""
     if isinstance(shape, ShapeSpec):
         return shape if clearance is None else shape.with_clearance(clearance)
-    return load_shape(shape, clearance=clearance, chamfer=chamfer, default_chamfer=cfg.hole.chamfer)
+    return load_shape(shape, clearance=clearance, chamfer=chamfer, default_chamfer=cfg.hole.chamfer,
+                      default_chamfer_angle=cfg.hole.chamfer_angle)
 
 
 def mj_dof_indices(mj_model, labels: tuple[str, ...]) -> list[int]:

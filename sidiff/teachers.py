@@ -19,7 +19,12 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
-__all__ = ["SearchParams", "SearchTeacher", "InsertionTeacher", "StagedPolicy", "PushDown", "TEACHER_D"]
+__all__ = ["SearchParams", "SearchTeacher", "InsertionTeacher", "StagedPolicy", "PushDown", "TEACHER_D",
+           "SEARCH_LOOP_RATE"]
+
+#: Rate of Algorithm 1's control loop [Hz]: how often theta advances by d_theta. The paper does not
+#: give it; 500 Hz is the calibrated value (docs/teachers.md).
+SEARCH_LOOP_RATE = 500.0
 
 
 @dataclass(frozen=True)
@@ -42,6 +47,14 @@ TEACHER_D = SearchParams()
 _F64 = torch.float64
 
 
+def _follow(module: TensorDictModuleBase, names: tuple[str, ...], device: torch.device) -> None:
+    """Move the per-world state tensors ``names`` of ``module`` to ``device`` (the env's), once: a
+    teacher built on the CPU then runs beside a CUDA env without a host round trip per tick."""
+    if getattr(module, names[0]).device != device:
+        for name in names:
+            setattr(module, name, getattr(module, name).to(device))
+
+
 class SearchTeacher(TensorDictModuleBase):
     """Algorithm 1, batched: in_keys ``wrench_ext_mean`` (the f_ext,z reading, averaged over the tick),
     ``z_disp``, ``time``; out_key ``action``.
@@ -50,10 +63,10 @@ class SearchTeacher(TensorDictModuleBase):
         num_envs: worlds.
         randomized: Teacher-R (every world draws its parameters at reset, exactly as Algorithm 1)
             or Teacher-D (``params`` for every world).
-        iterations_per_tick: control-loop iterations of Algorithm 1 per policy tick; theta advances by
-            d_theta and f_z by at most d_f_z per iteration. The paper does not give the loop rate; it is
-            a calibrated value (docs/teachers.md).
-        tick_dt: policy tick [s] (decimation x 1 ms), for the 0.25 s hold.
+        loop_rate: rate of Algorithm 1's control loop [Hz]; theta advances by d_theta and f_z by at
+            most d_f_z per iteration, ``loop_rate * tick_dt`` iterations per policy tick (an integer).
+            The paper does not give it; the default is the calibrated :data:`SEARCH_LOOP_RATE`.
+        tick_dt: policy tick [s] (decimation x 1 ms), for the 0.25 s hold and the loop rate.
         z_max: stop depth [m] (3 mm). hold: time the last F_ff is held after z >= z_max [s] (0.25).
         d_f_z: f_z increment per iteration [N] (2e-3). dead_band: [N] (0.05).
         seed: RNG seed of Teacher-R's draws.
@@ -63,15 +76,18 @@ class SearchTeacher(TensorDictModuleBase):
     out_keys = ["action"]
 
     def __init__(self, num_envs: int, *, randomized: bool = True, params: SearchParams = TEACHER_D,
-                 iterations_per_tick: int = 10, tick_dt: float = 0.01, z_max: float = 3.0e-3, hold: float = 0.25,
-                 d_f_z: float = 2.0e-3, dead_band: float = 0.05, seed: int = 0) -> None:
+                 loop_rate: float = SEARCH_LOOP_RATE, tick_dt: float = 0.01, z_max: float = 3.0e-3,
+                 hold: float = 0.25, d_f_z: float = 2.0e-3, dead_band: float = 0.05, seed: int = 0) -> None:
         super().__init__()
-        if iterations_per_tick < 1:
-            raise ValueError(f"iterations_per_tick must be >= 1, got {iterations_per_tick}")
+        per_tick = float(loop_rate) * float(tick_dt)
+        if not (math.isfinite(per_tick) and per_tick >= 1.0 - 1e-9 and abs(per_tick - round(per_tick)) < 1e-6):
+            raise ValueError(f"loop_rate {loop_rate!r} Hz x tick_dt {tick_dt!r} s must be a whole number >= 1 "
+                             f"of iterations per tick, got {per_tick!r}")
         self.num_envs = num_envs
         self.randomized = randomized
         self.params = params
-        self.iterations_per_tick = int(iterations_per_tick)
+        self.loop_rate = float(loop_rate)
+        self.iterations_per_tick = int(round(per_tick))
         self.tick_dt = float(tick_dt)
         self.z_max = float(z_max)
         self.hold = float(hold)
@@ -86,6 +102,8 @@ class SearchTeacher(TensorDictModuleBase):
         self.stop_time = z()
         self.last = torch.zeros(n, 6, dtype=_F64)
         self.reset()
+
+    _STATE = ("p_s", "d_x", "d_y", "a", "b", "c", "theta", "d_theta", "f_z", "stopped", "stop_time", "last")
 
     def draw(self, n: int) -> dict[str, torch.Tensor]:
         """Parameters for ``n`` worlds: Algorithm 1's distributions (Teacher-R) or ``params``."""
@@ -106,13 +124,14 @@ class SearchTeacher(TensorDictModuleBase):
 
     def reset(self, mask: torch.Tensor | None = None, params: dict[str, torch.Tensor] | None = None) -> None:
         """Initialise the worlds in ``mask`` (default all) with fresh (or the given) parameters."""
-        mask = torch.ones(self.num_envs, dtype=torch.bool) if mask is None else mask.reshape(-1).bool()
+        dev = self.theta.device
+        mask = torch.ones(self.num_envs, dtype=torch.bool, device=dev) if mask is None else mask.reshape(-1).bool()
         k = int(mask.sum())
         if k == 0:
             return
         p = params if params is not None else self.draw(k)
         for name, val in p.items():
-            getattr(self, name)[mask] = torch.as_tensor(val, dtype=_F64).reshape(-1).expand(k)
+            getattr(self, name)[mask] = torch.as_tensor(val, dtype=_F64).to(dev).reshape(-1).expand(k)
         self.f_z[mask] = self.c[mask]
         self.stopped[mask] = False
         self.stop_time[mask] = 0.0
@@ -131,7 +150,7 @@ class SearchTeacher(TensorDictModuleBase):
         down = f_ext_z < -self.c - self.dead_band
         f_z = self.f_z + self.d_f_z * up.to(_F64) - self.d_f_z * down.to(_F64)
         self.f_z = torch.where(active, f_z, self.f_z)
-        f = torch.zeros(self.num_envs, 6, dtype=_F64)
+        f = torch.zeros(self.num_envs, 6, dtype=_F64, device=th.device)
         f[:, 0], f[:, 1], f[:, 2] = fx, fy, self.f_z
         self.last = torch.where(active[:, None], f, self.last)
         self.theta = torch.where(active, th + self.d_theta, th)
@@ -139,6 +158,7 @@ class SearchTeacher(TensorDictModuleBase):
 
     def forward(self, td: TensorDictBase) -> TensorDictBase:
         time = td["time"].reshape(-1).to(_F64)
+        _follow(self, self._STATE, time.device)
         starting = time < 0.5 * self.tick_dt
         if bool(starting.any()):
             self.reset(starting)
@@ -196,12 +216,16 @@ class InsertionTeacher(TensorDictModuleBase):
         self.ref_speed = torch.full((n,), float("nan"), dtype=_F64)
         self.prev_speed = torch.zeros(n, dtype=_F64)
 
+    _STATE = ("active", "t0", "peak", "ref_speed", "prev_speed", "amp", "freq", "phase")
+
     def reset(self, mask: torch.Tensor | None = None) -> None:
-        mask = torch.ones(self.num_envs, dtype=torch.bool) if mask is None else mask.reshape(-1).bool()
+        dev = self.active.device
+        mask = torch.ones(self.num_envs, dtype=torch.bool, device=dev) if mask is None else mask.reshape(-1).bool()
         self.active[mask] = False
 
     def forward(self, td: TensorDictBase) -> TensorDictBase:
         time = td["time"].reshape(-1).to(_F64)
+        _follow(self, self._STATE, time.device)
         self.reset(time < 0.5 * self.tick_dt)
         ins = td["mode"].reshape(-1) == 1
         start = ins & ~self.active
@@ -261,7 +285,7 @@ class PushDown(TensorDictModuleBase):
 
     def forward(self, td: TensorDictBase) -> TensorDictBase:
         n = td.batch_size[0]
-        act = torch.zeros(n, 6, dtype=torch.float32)
+        act = torch.zeros(n, 6, dtype=torch.float32, device=td["time"].device)
         act[:, 2] = -self.force
         td.set("action", act)
         return td

@@ -89,6 +89,12 @@ def test_placement_geometry():
         assert math.atan2(y, x) % (2 * math.pi) == pytest.approx((r - 1) * math.pi / 4)
     with pytest.raises(ValueError, match="9"):
         region_offset(9, 0.003)
+    with pytest.raises(ValueError, match="30"):
+        region_offset(1, 0.003, angle=30.0)
+    # the 3 trials of region 2 at 2 mm spread over its sector: 45 deg -15, 0, +15
+    ang = [math.degrees(math.atan2(float(y), float(x))) for x, y in grid[12:15]]
+    assert ang == pytest.approx([30.0, 45.0, 60.0])
+    assert torch.equal(evaluation_grid(1)[0], torch.tensor([0.002, 0.0], dtype=torch.float64))
     s = sample_offsets(5000, 0.005, torch.Generator().manual_seed(0))
     assert float(s.norm(dim=1).max()) <= 0.005
     assert 0.45 < float((s.norm(dim=1) < 0.005 / math.sqrt(2)).float().mean()) < 0.55  # uniform over the disk

@@ -67,3 +67,24 @@ def test_collector_on_the_cuda_env():
     assert b["observation"].shape == (16, 20, 36)
     assert bool(torch.isfinite(b["next", "observation"]).all())
     assert env.sim.graph_used in ("whole", "split")
+
+
+def test_teachers_follow_the_cuda_env_and_match_the_cpu_ones():
+    """Teachers built on the CPU move their per-world state to the env's device on the first tick; on
+    the same observations they give the actions of CPU twins."""
+    from sidiff.teachers import InsertionTeacher, SearchTeacher, StagedPolicy
+
+    n = 8
+    env = _env("auto", n)
+    off = torch.zeros(n, 2, dtype=torch.float64)
+    off[:, 0] = 3e-3
+    gpu = StagedPolicy(SearchTeacher(n, randomized=True, seed=3), InsertionTeacher(n))
+    cpu = StagedPolicy(SearchTeacher(n, randomized=True, seed=3), InsertionTeacher(n))
+    td = env.reset(TensorDict({"offset": off}, [n]))
+    for _ in range(40):
+        a_cpu = cpu(td.clone().cpu())["action"]
+        td = gpu(td)
+        assert td["action"].device.type == "cuda"
+        assert torch.allclose(td["action"].cpu(), a_cpu, atol=1e-5)
+        td = env.step(td)["next"]
+    assert gpu.search.theta.device.type == "cuda" and gpu.insertion.active.device.type == "cuda"

@@ -75,7 +75,7 @@ def test_wider_peg_never_enters():
     sim.shift_desired_along_z(-0.02)
     d0 = float(sim.depth()[0])
     _run(sim, torch.zeros(1, 6, dtype=F64))
-    assert float(sim.depth()[0]) - d0 <= spec.chamfer + 2e-4
+    assert float(sim.depth()[0]) - d0 <= spec.chamfer_depth + 2e-4
 
 
 def test_hexagonal_prism_inserts_and_rests():
@@ -111,7 +111,7 @@ def test_built_hole_opening_matches_spec(name):
         mid = m.geom_dataid[g]
         start, count = m.mesh_vertadr[mid], m.mesh_vertnum[mid]
         verts = d.geom_xpos[g] + m.mesh_vert[start:start + count] @ d.geom_xmat[g].reshape(3, 3).T - hole
-        below = verts[verts[:, 2] < -spec.chamfer - 1e-6]
+        below = verts[verts[:, 2] < -spec.chamfer_depth - 1e-6]
         measured.append(float((below[:, :2] @ normals[k]).min()))
     peg = spec.peg_half_widths()
     if spec.kind == "box":

@@ -63,3 +63,29 @@ def test_new_shape_is_a_file(tmp_path):
                                           'clearance = 2e-4\ninsertion_depth = 0.02\nchamfer = 5e-4\n')
     with pytest.raises(ShapeSpecError, match="flat_to_flat"):
         load_shape("broken", directory=tmp_path)
+
+
+def test_chamfer_angle_sets_the_lead_in_depth(tmp_path):
+    (tmp_path / "steep.toml").write_text(
+        'name = "steep"\nkind = "box"\nsize = [0.035, 0.025]\nlength = 0.06\nclearance = 1e-4\n'
+        'insertion_depth = 0.02\nchamfer = 2e-3\nchamfer_angle = 26.565051177\n')
+    spec = load_shape("steep", directory=tmp_path)
+    assert spec.chamfer_depth == pytest.approx(4e-3)
+    for piece in hole_wall_pieces(spec):
+        # the chamfer's lower edge (vertices 4, 5) lies chamfer_depth below the top, on the bore
+        assert piece[4:6, 2] == pytest.approx([-4e-3, -4e-3])
+    assert load_shape("cuboid", chamfer=1e-3, default_chamfer_angle=45.0).chamfer_depth == pytest.approx(1e-3)
+
+
+@pytest.mark.parametrize("angle", [0.0, 5.0, 85.0, float("nan")])
+def test_bad_chamfer_angle_names_the_value(tmp_path, angle):
+    (tmp_path / "bad.toml").write_text(
+        'name = "bad"\nkind = "box"\nsize = [0.035, 0.025]\nlength = 0.06\nclearance = 1e-4\n'
+        f'insertion_depth = 0.02\nchamfer = 2e-3\nchamfer_angle = {angle}\n')
+    with pytest.raises(ShapeSpecError, match=f"chamfer_angle .*{angle}"):
+        load_shape("bad", directory=tmp_path)
+
+
+def test_chamfer_deeper_than_the_hole():
+    with pytest.raises(ShapeSpecError, match="depth"):
+        load_shape("cuboid", chamfer=9e-3, default_chamfer_angle=10.0)

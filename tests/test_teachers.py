@@ -1,5 +1,6 @@
 import math
 
+import pytest
 import torch
 from tensordict import TensorDict
 
@@ -35,7 +36,7 @@ def test_search_teacher_reproduces_algorithm1():
     params = SearchParams(p_s=-1, d_x=1, d_y=-1, a=-0.12, b=-0.18, c=-6.5, theta=-45.0, d_theta=-0.03)
     readings = [0.0, 3.0, 6.5, 6.56, 8.0, 6.44, 7.0] * 5
     ref = _algorithm1(params, readings)
-    teacher = SearchTeacher(1, randomized=False, params=params, iterations_per_tick=1, tick_dt=0.001)
+    teacher = SearchTeacher(1, randomized=False, params=params, loop_rate=1000.0, tick_dt=0.001)
     for k, f in enumerate(readings):
         td = teacher(_td(1, f, 0.0, 0.001 * (k + 1)))
         fx, fy, fz = (float(v) for v in td["action"][0, :3])
@@ -49,7 +50,7 @@ def test_eight_trajectory_families():
         for d_x in (-1, 1):
             for d_y in (-1, 1):
                 p = SearchParams(p_s=p_s, d_x=d_x, d_y=d_y)
-                t = SearchTeacher(1, randomized=False, params=p, iterations_per_tick=1)
+                t = SearchTeacher(1, randomized=False, params=p, loop_rate=100.0)
                 f = [t.iterate(torch.tensor([7.0], dtype=torch.float64), torch.tensor([True]))[0, :2].clone()
                      for _ in range(200)]
                 start = (math.copysign(1, float(f[0][0])), math.copysign(1, float(f[0][1])))
@@ -69,8 +70,16 @@ def test_teacher_r_draws_within_algorithm1_ranges_and_teacher_d_is_fixed():
     assert torch.all(d.c == -7.0) and torch.all(d.theta == -50.0) and torch.all(d.d_theta == -5.5e-3)
 
 
+def test_loop_rate_must_give_whole_iterations_per_tick():
+    assert SearchTeacher(1).iterations_per_tick == 5  # the calibrated 500 Hz at a 100 Hz policy tick
+    with pytest.raises(ValueError, match="250"):
+        SearchTeacher(1, loop_rate=250.0)
+    with pytest.raises(ValueError, match="50"):
+        SearchTeacher(1, loop_rate=50.0)
+
+
 def test_stop_at_z_max_holds_last_action():
-    t = SearchTeacher(2, randomized=False, iterations_per_tick=10)
+    t = SearchTeacher(2, randomized=False, loop_rate=1000.0)
     a0 = t(_td(2, 7.0, 0.0, 0.01))["action"].clone()
     a1 = t(_td(2, 7.0, 0.001, 0.02))["action"].clone()
     a2 = t(_td(2, 7.0, 0.0031, 0.02))["action"].clone()  # z reached 3 mm: the loop stops

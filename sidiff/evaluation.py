@@ -75,9 +75,9 @@ def run_trials(make_policy: Callable[[int], Callable], offsets: torch.Tensor, *,
         while not bool(done.all()):
             td = policy(td)
             out = env.step(td)["next"]
-            d = out["done"].reshape(-1) & ~done
-            ok |= d & out["success"].reshape(-1)
-            t_end = torch.where(d, out["time"].reshape(-1).to(torch.float64), t_end)
+            d = out["done"].reshape(-1).cpu() & ~done  # bookkeeping on the CPU, whatever the env's device
+            ok |= d & out["success"].reshape(-1).cpu()
+            t_end = torch.where(d, out["time"].reshape(-1).to("cpu", torch.float64), t_end)
             done |= d
             td = out
         t_end = torch.where(ok, t_end, torch.full_like(t_end, env.max_time))

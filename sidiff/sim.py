@@ -57,6 +57,17 @@ def resolve_spec(shape: str | ShapeSpec, cfg: SceneConfig, *, clearance: float |
                       default_chamfer_angle=cfg.hole.chamfer_angle)
 
 
+def make_mujoco_solver(model, **kwargs):
+    """``newton.solvers.SolverMuJoCo(model, **kwargs)``, silencing Newton's warning that the joint order is
+    not depth-first: with a compliant grasp the peg's tilt joint comes after the fingers, and the sims read
+    MuJoCo's own state only (neither Newton's FK nor its body poses), so the order cannot diverge them."""
+    import newton  # noqa: PLC0415
+
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message="Joint order is not in depth-first")
+        return newton.solvers.SolverMuJoCo(model, **kwargs)
+
+
 def mj_dof_indices(mj_model, labels: tuple[str, ...]) -> list[int]:
     """MuJoCo dof addresses of the Newton joints ``labels`` in a compiled ``MjModel``."""
     import mujoco  # noqa: PLC0415
@@ -123,7 +134,6 @@ class PegInHoleSim:
                  chamfer: float | None = None, num_envs: int = 1, seed: int = 0,
                  scene_cfg: SceneConfig | None = None) -> None:
         import mujoco  # noqa: PLC0415
-        import newton  # noqa: PLC0415
 
         if not isinstance(num_envs, int) or num_envs < 1:
             raise ValueError(f"num_envs must be a positive int, got {num_envs!r}")
@@ -135,7 +145,7 @@ class PegInHoleSim:
         self._mj = mujoco
         self.model, self.info = build_model(spec, self.cfg, num_worlds=1, device="cpu")
         c = self.cfg.contact
-        self._solver = newton.solvers.SolverMuJoCo(
+        self._solver = make_mujoco_solver(
             self.model, use_mujoco_cpu=True, cone=c.cone, iterations=c.iterations, ls_iterations=c.ls_iterations,
             enable_multiccd=True,
         )

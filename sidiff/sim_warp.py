@@ -29,7 +29,15 @@ from sidiff.controller import LowPassFilter, check_wrench
 from sidiff.kinematics import ArmKinematics
 from sidiff.scene import build_model, tip_offset
 from sidiff.shapes import ShapeSpec
-from sidiff.sim import _EFFORT, PegInHoleSim, Signals, finger_slice, mj_dof_indices, resolve_spec
+from sidiff.sim import (
+    _EFFORT,
+    PegInHoleSim,
+    Signals,
+    finger_slice,
+    make_mujoco_solver,
+    mj_dof_indices,
+    resolve_spec,
+)
 
 __all__ = ["GRAPH_MODES", "PegInHoleSimWarp"]
 
@@ -46,7 +54,6 @@ class PegInHoleSimWarp(PegInHoleSim):
                  chamfer: float | None = None, num_envs: int = 1, seed: int = 0,
                  scene_cfg: SceneConfig | None = None, device: str = "cuda:0", graph: str = "auto") -> None:
         import mujoco  # noqa: PLC0415
-        import newton  # noqa: PLC0415
         import warp as wp  # noqa: PLC0415
 
         if not isinstance(num_envs, int) or num_envs < 1:
@@ -63,7 +70,7 @@ class PegInHoleSimWarp(PegInHoleSim):
         self.model, self.info = build_model(self.spec, self.cfg, num_worlds=num_envs, device=wp_device,
                                              separate_worlds=True)
         c = self.cfg.contact
-        self._solver = newton.solvers.SolverMuJoCo(
+        self._solver = make_mujoco_solver(
             self.model, use_mujoco_cpu=False, separate_worlds=True, cone=c.cone, iterations=c.iterations,
             ls_iterations=c.ls_iterations, enable_multiccd=True,
         )

@@ -8,10 +8,21 @@ from tensordict import TensorDict
 pytestmark = pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
 
 
-def _env(graph: str, n: int = 8):
+def _env(graph: str, n: int = 8, **kwargs):
     from sidiff.env import PegInHoleEnv
 
-    return PegInHoleEnv("cuboid", num_envs=n, device="cuda", seed=0, graph=graph)
+    return PegInHoleEnv("cuboid", num_envs=n, device="cuda", seed=0, graph=graph, **kwargs)
+
+
+def _rigid_grasp():
+    """The scene with the peg rigid in the hand: fewer contact modes, so float32 reorderings between a
+    graph and an eager run stay at their own size instead of being amplified by the peg's tilt."""
+    import dataclasses
+
+    from sidiff.config import load_scene_config
+
+    cfg = load_scene_config()
+    return dataclasses.replace(cfg, robot=dataclasses.replace(cfg.robot, grasp_stiffness=0.0))
 
 
 def test_cuda_env_specs():
@@ -24,7 +35,7 @@ def test_cuda_env_specs():
 
 def test_graph_env_matches_eager_env_through_a_partial_reset():
     n = 8
-    envs = [_env("auto", n), _env("off", n)]
+    envs = [_env("auto", n, scene_cfg=_rigid_grasp()), _env("off", n, scene_cfg=_rigid_grasp())]
     off = torch.zeros(n, 2, dtype=torch.float64)
     off[::2, 0] = 3e-3
     act = torch.zeros(n, 6, device="cuda")

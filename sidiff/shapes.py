@@ -219,20 +219,15 @@ def load_shape(
         kw.update(diameter=float(raw.get("diameter", 0.0)), hole_sides=int(raw.get("hole_sides", 128)))
     if chamfer is None and "chamfer" in raw:
         chamfer = float(raw["chamfer"])
-    if chamfer is None:
-        if default_chamfer is None:
-            from sidiff.config import load_scene_config  # noqa: PLC0415
+    angle = float(raw["chamfer_angle"]) if "chamfer_angle" in raw else default_chamfer_angle
+    if (chamfer is None and default_chamfer is None) or angle is None:  # the scene's calibrated defaults
+        from sidiff.config import load_scene_config  # noqa: PLC0415
 
-            default_chamfer = load_scene_config().hole.chamfer
-        chamfer = float(default_chamfer)
-    if "chamfer_angle" in raw:
-        angle = float(raw["chamfer_angle"])
-    else:
-        if default_chamfer_angle is None:
-            from sidiff.config import load_scene_config  # noqa: PLC0415
-
-            default_chamfer_angle = load_scene_config().hole.chamfer_angle
-        angle = float(default_chamfer_angle)
+        hole = load_scene_config().hole
+        default_chamfer = hole.chamfer if default_chamfer is None else default_chamfer
+        angle = hole.chamfer_angle if angle is None else angle
+    chamfer = float(default_chamfer if chamfer is None else chamfer)
+    angle = float(angle)
     known = {"name", "kind", "size", "sides", "flat_to_flat", "side", "diameter", "hole_sides", "length",
              "clearance", "chamfer", "chamfer_angle", "insertion_depth", "single_stage_depth", "hole_depth",
              "wall_thickness"}

@@ -17,6 +17,7 @@ __all__ = [
     "SafetyConfig",
     "SceneConfig",
     "SCENE_FILE",
+    "CHAMFER_ANGLE_RANGE",
     "load_scene_config",
 ]
 
@@ -57,6 +58,10 @@ class RobotConfig:
                              f"got {self.joint_friction!r}")
 
 
+#: Allowed angle of a chamfer face from the hole axis [deg] (here and in every shape spec).
+CHAMFER_ANGLE_RANGE = (10.0, 80.0)
+
+
 @dataclass(frozen=True)
 class HoleConfig:
     position: tuple[float, float, float] = (0.5, 0.0, 0.2)
@@ -69,8 +74,9 @@ class HoleConfig:
             raise ValueError(f"hole.position needs 3 coordinates, got {self.position!r}")
         if not (math.isfinite(self.chamfer) and self.chamfer >= 0):
             raise ValueError(f"hole.chamfer must be >= 0, got {self.chamfer!r}")
-        if not (math.isfinite(self.chamfer_angle) and 0.0 < self.chamfer_angle < 90.0):
-            raise ValueError(f"hole.chamfer_angle must lie in (0, 90) deg, got {self.chamfer_angle!r}")
+        lo, hi = CHAMFER_ANGLE_RANGE
+        if not (math.isfinite(self.chamfer_angle) and lo <= self.chamfer_angle <= hi):
+            raise ValueError(f"hole.chamfer_angle must lie in [{lo}, {hi}] deg, got {self.chamfer_angle!r}")
 
 
 @dataclass(frozen=True)

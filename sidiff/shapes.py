@@ -16,6 +16,8 @@ from pathlib import Path
 
 import numpy as np
 
+from sidiff.config import CHAMFER_ANGLE_RANGE, load_scene_config
+
 __all__ = [
     "ShapeSpec",
     "ShapeSpecError",
@@ -33,7 +35,7 @@ SHAPES_DIR = Path(__file__).resolve().parent.parent / "envs" / "shapes"
 
 _KINDS = ("box", "prism", "cylinder")
 _MAX_CLEARANCE = 5.0e-3  # a "precision" hole with more than 5 mm of play is a typo, not a task
-_MIN_CHAMFER_ANGLE, _MAX_CHAMFER_ANGLE = 10.0, 80.0  # chamfer face from the hole axis [deg]
+_MIN_CHAMFER_ANGLE, _MAX_CHAMFER_ANGLE = CHAMFER_ANGLE_RANGE
 
 
 class ShapeSpecError(ValueError):
@@ -221,8 +223,6 @@ def load_shape(
         chamfer = float(raw["chamfer"])
     angle = float(raw["chamfer_angle"]) if "chamfer_angle" in raw else default_chamfer_angle
     if (chamfer is None and default_chamfer is None) or angle is None:  # the scene's calibrated defaults
-        from sidiff.config import load_scene_config  # noqa: PLC0415
-
         hole = load_scene_config().hole
         default_chamfer = hole.chamfer if default_chamfer is None else default_chamfer
         angle = hole.chamfer_angle if angle is None else angle
@@ -307,7 +307,7 @@ def hole_wall_pieces(spec: ShapeSpec) -> list[np.ndarray]:
 
     Piece i spans edge i of :func:`hole_polygon` (mitred at the vertices), from z = -hole_depth to
     z = 0, with the inner top edge cut by the entrance chamfer: ``spec.chamfer`` wide on the top surface,
-    ``spec.chamfer_depth`` deep (45 degrees from the axis: width = depth).
+    ``spec.chamfer_depth`` deep (at 45 degrees from the axis, width = depth).
     The convex hull of each vertex set is the piece.
     """
     inner = hole_polygon(spec)

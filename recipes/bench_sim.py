@@ -20,7 +20,7 @@ from sidiff.sim import PegInHoleSim
 
 def _make(shape: str, n: int, device: str, graph: str):
     if device.startswith("cuda"):
-        from sidiff.sim_warp import PegInHoleSimWarp  # noqa: PLC0415
+        from sidiff.sim import PegInHoleSimWarp  # noqa: PLC0415
 
         sim = PegInHoleSimWarp(shape, num_envs=n, device=device, graph=graph)
     else:

@@ -14,6 +14,7 @@ from __future__ import annotations
 import argparse
 import os
 
+from sidiff.cli import add_config_args, config_from_args
 from sidiff.data import load_buffer, synthetic_two_mode
 from sidiff.diffusion import DiffusionConfig
 from sidiff.training import TrainConfig, train
@@ -25,24 +26,17 @@ def main(argv: list[str] | None = None):
     src.add_argument("--data", help="replay buffer folder written by the collection recipe")
     src.add_argument("--synthetic", type=int, metavar="N", help="train on N samples of the synthetic two-mode set")
     ap.add_argument("--out", required=True, help="output folder (checkpoints, train_log.jsonl)")
-    ap.add_argument("--arch", choices=["fc", "transformer"], default="fc")
-    ap.add_argument("--epochs", type=int, default=2000)
-    ap.add_argument("--batch-size", type=int, default=4096)
-    ap.add_argument("--lr", type=float, default=1e-3)
-    ap.add_argument("--bbs-ratio", type=float, default=0.5, help="share of search samples per batch")
-    ap.add_argument("--no-bbs", action="store_true", help="ablation: uniform batches")
-    ap.add_argument("--no-mode-embedding", action="store_true", help="ablation: no mode token")
-    ap.add_argument("--device", default="cpu")
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--save-every", type=int, default=50, help="epochs between checkpoints")
-    ap.add_argument("--no-resume", action="store_true")
+    ap.add_argument("--no-bbs", action="store_true", help="ablation: uniform batches (= --no-balanced)")
+    ap.add_argument("--no-mode-embedding", action="store_true", help="ablation: no mode token (= --no-use-mode)")
+    ap.add_argument("--no-resume", action="store_true", help="start over instead of resuming OUT/last")
+    add_config_args(ap, TrainConfig, group="training")
+    add_config_args(ap, DiffusionConfig, group="policy", exclude=("num_modes",))
     args = ap.parse_args(argv)
 
-    data = load_buffer(args.data) if args.data else synthetic_two_mode(args.synthetic, seed=args.seed)
-    pcfg = DiffusionConfig(arch=args.arch, use_mode=not args.no_mode_embedding)
-    tcfg = TrainConfig(epochs=args.epochs, batch_size=args.batch_size, lr=args.lr, balanced=not args.no_bbs,
-                       bbs_ratio=args.bbs_ratio, seed=args.seed, device=args.device, save_every=args.save_every)
-    prov = {"data": args.data or f"synthetic_two_mode({args.synthetic}, seed={args.seed})", "seed": args.seed}
+    pcfg = config_from_args(DiffusionConfig, args, **({"use_mode": False} if args.no_mode_embedding else {}))
+    tcfg = config_from_args(TrainConfig, args, **({"balanced": False} if args.no_bbs else {}))
+    data = load_buffer(args.data) if args.data else synthetic_two_mode(args.synthetic, seed=tcfg.seed)
+    prov = {"data": args.data or f"synthetic_two_mode({args.synthetic}, seed={tcfg.seed})", "seed": tcfg.seed}
     policy = train(data, args.out, pcfg, tcfg, provenance=prov, resume=not args.no_resume)
     if os.environ.get("RANK", "0") == "0":
         print(f"checkpoint: {args.out}/last ({sum(p.numel() for p in policy.parameters()):,} parameters)")

@@ -19,11 +19,16 @@ _LAZY = {
     "load_scene_config": "sidiff.config",
     "ArmKinematics": "sidiff.kinematics",
     "LowPassFilter": "sidiff.controller",
+    "TaskConfig": "sidiff.config",
+    "load_task_config": "sidiff.config",
     "PegInHoleSim": "sidiff.sim",
+    "PegInHoleSimWarp": "sidiff.sim",
+    "make_sim": "sidiff.sim",
     "SimulationBlowUp": "sidiff.sim",
-    "OBS_KEYS": "sidiff.sim",
+    "OBS_KEYS": "sidiff.layout",
     "PegInHoleEnv": "sidiff.env",
-    "PegInHoleSimWarp": "sidiff.sim_warp",
+    "make_policy": "sidiff.policies",
+    "RerunRecorder": "sidiff.viz",
     "ForceDiffusionPolicy": "sidiff.diffusion",
     "DiffusionConfig": "sidiff.diffusion",
     "BalancedModeSampler": "sidiff.sampler",
@@ -31,21 +36,23 @@ _LAZY = {
 
 __all__ = [
     "ShapeSpec", "ShapeSpecError", "load_shape", "available_shapes", "SceneConfig", "load_scene_config",
-    "ArmKinematics", "LowPassFilter", "PegInHoleSim", "SimulationBlowUp", "OBS_KEYS", "PegInHoleEnv",
-    "PegInHoleSimWarp",
+    "TaskConfig", "load_task_config", "ArmKinematics", "LowPassFilter", "PegInHoleSim", "PegInHoleSimWarp",
+    "make_sim", "SimulationBlowUp", "OBS_KEYS", "PegInHoleEnv", "make_policy", "RerunRecorder",
     "ForceDiffusionPolicy", "DiffusionConfig", "BalancedModeSampler", "__version__",
 ]
 
 if TYPE_CHECKING:  # pragma: no cover
-    from sidiff.config import SceneConfig, load_scene_config
+    from sidiff.config import SceneConfig, TaskConfig, load_scene_config, load_task_config
     from sidiff.controller import LowPassFilter
     from sidiff.diffusion import DiffusionConfig, ForceDiffusionPolicy
     from sidiff.env import PegInHoleEnv
     from sidiff.kinematics import ArmKinematics
+    from sidiff.layout import OBS_KEYS
+    from sidiff.policies import make_policy
     from sidiff.sampler import BalancedModeSampler
     from sidiff.shapes import ShapeSpec, ShapeSpecError, available_shapes, load_shape
-    from sidiff.sim import OBS_KEYS, PegInHoleSim, SimulationBlowUp
-    from sidiff.sim_warp import PegInHoleSimWarp
+    from sidiff.sim import PegInHoleSim, PegInHoleSimWarp, SimulationBlowUp, make_sim
+    from sidiff.viz import RerunRecorder
 
 
 def __getattr__(name: str):

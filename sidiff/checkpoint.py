@@ -12,7 +12,7 @@ import torch
 
 from sidiff.diffusion import DiffusionConfig, ForceDiffusionPolicy
 
-__all__ = ["FORMAT_VERSION", "CheckpointError", "save_checkpoint", "load_checkpoint", "code_revision"]
+__all__ = ["FORMAT_VERSION", "CheckpointError", "save_checkpoint", "load_checkpoint", "read_config", "code_revision"]
 
 FORMAT_VERSION = 1
 
@@ -50,11 +50,8 @@ def save_checkpoint(path: str | Path, policy: ForceDiffusionPolicy, *, train: di
     return path
 
 
-def load_checkpoint(path: str | Path, device: str | torch.device = "cpu") -> tuple[ForceDiffusionPolicy, dict]:
-    """Load a checkpoint folder strictly; returns ``(policy, config_dict)``."""
-    from safetensors.torch import load_file  # noqa: PLC0415
-
-    path = Path(path)
+def _meta(path: Path) -> tuple[dict, DiffusionConfig]:
+    """``(config_dict, policy config)`` of a checkpoint folder, checked."""
     cfg_file, weights = path / "config.json", path / "model.safetensors"
     if not cfg_file.is_file() or not weights.is_file():
         raise CheckpointError(f"{path} is not a sidiff checkpoint (needs config.json and model.safetensors)")
@@ -69,6 +66,21 @@ def load_checkpoint(path: str | Path, device: str | torch.device = "cpu") -> tup
         cfg = DiffusionConfig(**meta["policy"])
     except (KeyError, TypeError) as exc:
         raise CheckpointError(f"{path}: bad policy config ({exc})") from exc
+    return meta, cfg
+
+
+def read_config(path: str | Path) -> DiffusionConfig:
+    """The policy config of a checkpoint folder, without loading its weights."""
+    return _meta(Path(path))[1]
+
+
+def load_checkpoint(path: str | Path, device: str | torch.device = "cpu") -> tuple[ForceDiffusionPolicy, dict]:
+    """Load a checkpoint folder strictly; returns ``(policy, config_dict)``."""
+    from safetensors.torch import load_file  # noqa: PLC0415
+
+    path = Path(path)
+    meta, cfg = _meta(path)
+    weights = path / "model.safetensors"
     policy = ForceDiffusionPolicy(cfg)
     try:
         tensors = load_file(str(weights))

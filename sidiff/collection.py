@@ -3,9 +3,10 @@
 tick, to a TensorDict replay buffer on disk (schema in :mod:`sidiff.data`).
 
 Search demonstrations: ``schedule="search_only"`` with Algorithm 1 (Teacher-R by default), placed in
-contact within ``max_offset`` of the hole; kept when the search succeeds (3 mm reached and held
-0.25 s) within ``max_duration`` (2.5 s). Insertion demonstrations: ``schedule="single_stage"`` with the
-wiggle teacher from near-aligned starts; kept when they succeed.
+contact within ``task.max_offset`` of the hole; kept when the search succeeds (``task.switch_depth``
+reached and held ``task.search_hold``) within ``max_duration`` (2.5 s). Insertion demonstrations:
+``schedule="single_stage"`` with the wiggle teacher from near-aligned starts (within
+``task.insertion_offset``); kept when they succeed. The task is one :class:`~sidiff.config.TaskConfig`.
 
 The output folder holds the buffer and ``sidiff_buffer.json`` with per-episode records (kind, success,
 duration, kept) and the trial counters; collecting again into the same folder resumes: trials already
@@ -14,18 +15,21 @@ run are neither lost nor repeated.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import shutil
 from collections import defaultdict
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from functools import partial
 from pathlib import Path
 
 import torch
 from tensordict import TensorDict, TensorDictBase
+from torchrl.envs import TransformedEnv
 from tqdm import tqdm
 
+from sidiff.config import TaskConfig, load_scene_config, load_task_config
 from sidiff.data import DatasetError, load_buffer, make_buffer, save_buffer
 from sidiff.env import PegInHoleEnv
 from sidiff.teachers import InsertionTeacher, SearchTeacher
@@ -36,22 +40,20 @@ __all__ = ["CollectConfig", "collect", "filter_episode", "make_collector", "make
 @dataclass(frozen=True)
 class CollectConfig:
     """What to collect. Counts are trials (attempts), as in the paper: 300 search trials, 1,500
-    insertion demonstrations."""
+    insertion demonstrations. ``max_duration``: search demonstrations finished later are dropped [s].
+    ``task``: offsets, hold and cut-off (``envs/task.toml``)."""
 
     shape: str = "cuboid"
     search_trials: int = 300
     insertion_trials: int = 1500
     num_envs: int = 16
-    max_offset: float = 5.0e-3
-    insertion_offset: float = 2.0e-4
     max_duration: float = 2.5
-    hold: float = 0.25
     randomized: bool = True
     seed: int = 0
-    max_time: float = 6.0
     record: str | None = None
     record_worlds: int = 0
     workers: int = 1
+    task: TaskConfig = field(default_factory=load_task_config)
 
     def __post_init__(self) -> None:
         if self.search_trials < 0 or self.insertion_trials < 0 or self.num_envs < 1:
@@ -103,29 +105,31 @@ def make_env(kind: str, cfg: CollectConfig, seed: int) -> PegInHoleEnv:
     """The env of one collection ``kind`` ("search" or "insertion"); a module-level function, so
     that ``functools.partial(make_env, ...)`` pickles into collector worker processes."""
     if kind == "search":
-        return PegInHoleEnv(cfg.shape, num_envs=cfg.num_envs, seed=seed, schedule="search_only",
-                            max_offset=cfg.max_offset, switch_hold=cfg.hold, max_time=cfg.max_time)
+        return PegInHoleEnv(cfg.shape, num_envs=cfg.num_envs, seed=seed, schedule="search_only", task=cfg.task)
     if kind == "insertion":
-        return PegInHoleEnv(cfg.shape, num_envs=cfg.num_envs, seed=seed, schedule="single_stage",
-                            max_offset=max(cfg.insertion_offset, 1e-9), max_time=cfg.max_time)
+        task = dataclasses.replace(cfg.task, max_offset=max(cfg.task.insertion_offset, 1e-9))
+        return PegInHoleEnv(cfg.shape, num_envs=cfg.num_envs, seed=seed, schedule="single_stage", task=task)
     raise ValueError(f"unknown collection kind {kind!r}")
 
 
-def make_teacher(kind: str, cfg: CollectConfig, seed: int):
-    """The teacher of one collection ``kind``, with its own per-world state (one per worker)."""
-    from sidiff.config import load_scene_config  # noqa: PLC0415
+def _tick() -> float:
+    """The env's tick: the scene config's decimation x dt (the envs here use the scene's decimation)."""
+    return load_scene_config().controller.tick
 
-    ctl = load_scene_config().controller
-    tick = ctl.decimation * ctl.dt
+
+def make_teacher(kind: str, cfg: CollectConfig, seed: int):
+    """The teacher of one collection ``kind``, with its own per-world state (one per worker), at the envs'
+    tick and with the config's task."""
     if kind == "search":
-        return SearchTeacher(cfg.num_envs, randomized=cfg.randomized, hold=cfg.hold, seed=seed, tick_dt=tick)
+        return SearchTeacher(cfg.num_envs, randomized=cfg.randomized, task=cfg.task, seed=seed, tick_dt=_tick())
     if kind == "insertion":
-        return InsertionTeacher(cfg.num_envs, tick_dt=tick)
+        return InsertionTeacher(cfg.num_envs, tick_dt=_tick())
     raise ValueError(f"unknown collection kind {kind!r}")
 
 
 def make_collector(kind: str, cfg: CollectConfig, seed: int):
-    """``(collector, env or None)``: a ``Collector`` over one env in this process, or with
+    """``(collector, env or None)``: a ``Collector`` over one env in this process (a ``TransformedEnv`` with a
+    :class:`~sidiff.viz.RerunRecorder` when ``cfg.record``), or with
     ``cfg.workers > 1`` a ``MultiSyncCollector`` with one env and one teacher per worker process,
     each seeded apart (seed + 7919 * worker)."""
     from torchrl.collectors import Collector, MultiSyncCollector  # noqa: PLC0415
@@ -134,12 +138,11 @@ def make_collector(kind: str, cfg: CollectConfig, seed: int):
     if cfg.workers == 1:
         env = make_env(kind, cfg, seed)
         if cfg.record and cfg.record_worlds > 0:
-            from sidiff.viz import EpisodeRecorder  # noqa: PLC0415
+            from sidiff.viz import RerunRecorder  # noqa: PLC0415
 
             path = Path(cfg.record)
             path = path.with_name(f"{path.stem}_{kind}{path.suffix or '.rrd'}")
-            worlds = list(range(min(cfg.record_worlds, cfg.num_envs)))
-            env.attach_recorder(EpisodeRecorder(path, env.sim, worlds=worlds))
+            env = TransformedEnv(env, RerunRecorder(path, worlds=list(range(min(cfg.record_worlds, cfg.num_envs)))))
         return Collector(env, policy=make_teacher(kind, cfg, seed), frames_per_batch=frames, total_frames=-1), env
     seeds = [seed + 7919 * w for w in range(cfg.workers)]
     collector = MultiSyncCollector(
@@ -155,7 +158,7 @@ def collect(out_dir: str | Path, cfg: CollectConfig | None = None, *, progress: 
     """Collect into ``out_dir`` (created or resumed). Returns the summary dict (also in the sidecar)."""
     cfg = cfg or CollectConfig()
     out = Path(out_dir)
-    max_ticks = int(round(cfg.max_time / 0.01)) + 1
+    max_ticks = int(round(cfg.task.max_time / _tick())) + 1
     capacity = max(1, (cfg.search_trials + cfg.insertion_trials) * max_ticks)
     state = {"config": asdict(cfg), "episodes": [], "trials": {"search": 0, "insertion": 0}}
     scratch = out.with_name(out.name + ".scratch")  # live memmaps; the saved buffer is ``out``
@@ -229,8 +232,8 @@ def collect(out_dir: str | Path, cfg: CollectConfig | None = None, *, progress: 
         finally:
             collector.shutdown()
             bar.close()
-            if env is not None and env.recorder is not None:
-                env.recorder.close()
+            if isinstance(env, TransformedEnv):
+                env.transform.close()
             save()
     summary = summarize(state["episodes"], rb)
     state["summary"] = summary

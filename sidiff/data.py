@@ -1,7 +1,7 @@
 """Demonstration buffers: the TensorDict replay buffer on disk and its schema check.
 
-Schema (flat, one item per control step): ``observation`` (36,) float32 in SPEC order (docs/frames.md),
-``action`` (6,) float32 = F_ff [N, N m] in E, ``mode`` () int64 (0 search, 1 insertion),
+Schema (flat, one item per control step): ``observation`` (36,) float32 in the order of :mod:`sidiff.layout`
+(docs/frames.md), ``action`` (6,) float32 = F_ff [N, N m] in E, ``mode`` () int64 (0 search, 1 insertion),
 ``episode`` () int64, ``time`` () float32 [s].
 """
 
@@ -12,11 +12,13 @@ from pathlib import Path
 import torch
 from tensordict import TensorDict
 
+from sidiff.layout import ACT_DIM, OBS_DIM
+
 __all__ = ["SCHEMA", "DatasetError", "make_buffer", "save_buffer", "load_buffer", "synthetic_two_mode"]
 
 FORMAT_VERSION = 1
 
-SCHEMA = {"observation": ((36,), torch.float32), "action": ((6,), torch.float32), "mode": ((), torch.int64),
+SCHEMA = {"observation": ((OBS_DIM,), torch.float32), "action": ((ACT_DIM,), torch.float32), "mode": ((), torch.int64),
           "episode": ((), torch.int64), "time": ((), torch.float32)}
 
 
@@ -111,12 +113,12 @@ def synthetic_two_mode(n: int, *, seed: int = 0, noise: float = 0.05) -> TensorD
     """A two-mode dataset whose action depends on the observation differently in each mode:
     mode 0: a = [2 o0, -o1, 3, 0, 0, 0]; mode 1: a = [-2 o0, o1, -3, o2, 0, 0] (+ noise)."""
     g = torch.Generator().manual_seed(seed)
-    obs = torch.randn(n, 36, generator=g)
+    obs = torch.randn(n, OBS_DIM, generator=g)
     mode = (torch.arange(n) % 2).long()
     a0 = torch.stack([2 * obs[:, 0], -obs[:, 1], torch.full((n,), 3.0), 0 * obs[:, 0], 0 * obs[:, 0],
                       0 * obs[:, 0]], 1)
     a1 = torch.stack([-2 * obs[:, 0], obs[:, 1], torch.full((n,), -3.0), obs[:, 2], 0 * obs[:, 0],
                       0 * obs[:, 0]], 1)
-    act = torch.where(mode[:, None] == 0, a0, a1) + noise * torch.randn(n, 6, generator=g)
+    act = torch.where(mode[:, None] == 0, a0, a1) + noise * torch.randn(n, ACT_DIM, generator=g)
     return TensorDict({"observation": obs, "action": act, "mode": mode, "episode": torch.arange(n) // 100,
                        "time": torch.zeros(n)}, batch_size=[n])

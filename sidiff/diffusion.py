@@ -21,11 +21,10 @@ from dataclasses import asdict, dataclass
 import torch
 from torch import nn
 
+from sidiff.layout import ACT_DIM, FRAME_DIM, NUM_MODES, OBS_DIM
+
 __all__ = ["DiffusionConfig", "DDPMSchedule", "NoiseEstimator", "ForceDiffusionPolicy", "make_actor"]
 
-OBS_DIM = 36
-FRAME_DIM = 18
-ACT_DIM = 6
 
 
 @dataclass(frozen=True)
@@ -49,7 +48,7 @@ class DiffusionConfig:
     beta_start: float = 1.0e-4
     beta_end: float = 0.02
     use_mode: bool = True
-    num_modes: int = 2
+    num_modes: int = NUM_MODES
     layers: int = 2
     heads: int = 4
 
@@ -170,7 +169,8 @@ class NoiseEstimator(nn.Module):
 class ForceDiffusionPolicy(nn.Module):
     """DDPM over F_ff with observation/action normalisation.
 
-    Inputs: observation (B, 36) in SPEC order, mode (B,) or (B, 1) int64. Output: F_ff (B, 6) [N, N m].
+    Inputs: observation (B, 36) in the order of :mod:`sidiff.layout`, mode (B,) or (B, 1) int64.
+    Output: F_ff (B, 6) [N, N m].
     """
 
     def __init__(self, cfg: DiffusionConfig | None = None) -> None:

@@ -1,13 +1,15 @@
-"""The evaluation protocol (paper Sec. IV-B): trials at given placements, a 6 s cut-off, success
-rate and average times."""
+"""The evaluation protocol (paper Sec. IV-B; ``envs/task.toml`` ``[protocol]``): trials at given placements,
+the task's cut-off, success rate and average times."""
 
 from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
+from pathlib import Path
 
 import torch
 from tensordict import TensorDict
+from torchrl.envs import TransformedEnv
 from tqdm import tqdm
 
 from sidiff.env import PegInHoleEnv
@@ -39,17 +41,28 @@ class TrialResults:
         return float(self.time[self.success].mean()) if bool(self.success.any()) else float("nan")
 
 
-def run_trials(make_policy: Callable[[int], Callable], offsets: torch.Tensor, *, shape: str = "cuboid",
-               clearance: float | None = None, num_envs: int = 32, schedule: str = "two_stage",
-               progress: bool = True, record: str | None = None, record_worlds: int = 0,
+def run_trials(policy: str | Path | Callable[[int], Callable], offsets: torch.Tensor, *, shape: str = "cuboid",
+               clearance: float | None = None, num_envs: int = 32, schedule: str | None = None,
+               progress: bool = True, record: str | Path | None = None, record_worlds: int = 0, seed: int = 0,
                **env_kwargs) -> TrialResults:
-    """Run one trial per row of ``offsets`` (T, 2) [m], ``num_envs`` at a time.
+    """Run one trial per row of ``offsets`` (T, 2) [m], ``num_envs`` at a time, until each ends (success,
+    the task's cut-off or a blow-up).
 
     Args:
-        make_policy: ``make_policy(num_envs)`` returns a fresh TensorDict policy (teacher state is per
-            world); it is called once per batch of trials.
-        record: ``.rrd`` path: record the first ``record_worlds`` trials to Rerun.
+        policy: a method of the policy registry (:mod:`sidiff.policies`: a name or a checkpoint folder), or
+            ``make_policy(num_envs)`` returning a fresh TensorDict policy. Either is built once per batch of
+            trials (teacher state is per world).
+        schedule: the env's schedule (default: the registry's for a method name, else ``"two_stage"``).
+        record: ``.rrd`` path: record the first ``record_worlds`` trials to Rerun
+            (:class:`sidiff.viz.RerunRecorder`).
+        seed: seed of a randomized teacher's draws (the same for every batch).
+        env_kwargs: more :class:`~sidiff.env.PegInHoleEnv` arguments (``device``, ``task``, ``max_time``, ...).
     """
+    from sidiff.policies import make_policy, policy_schedule  # noqa: PLC0415
+
+    named = isinstance(policy, (str, Path))
+    if schedule is None:
+        schedule = policy_schedule(policy) if named else "two_stage"
     total = offsets.shape[0]
     succ = torch.zeros(total, dtype=torch.bool)
     times = torch.zeros(total, dtype=torch.float64)
@@ -58,34 +71,33 @@ def run_trials(make_policy: Callable[[int], Callable], offsets: torch.Tensor, *,
     for start in range(0, total, num_envs):
         chunk = offsets[start:start + num_envs]
         n = chunk.shape[0]
-        if env is None or env.num_envs != n:
+        if env is None or env.num_envs != n or (start > 0 and isinstance(env, TransformedEnv)):
+            if env is not None:
+                env.close()
             env = PegInHoleEnv(shape, clearance=clearance, num_envs=n, schedule=schedule, **env_kwargs)
-        policy = make_policy(n)
-        td = env.reset(TensorDict({"offset": chunk.to(torch.float64)}, [n]))
-        if record and start == 0 and record_worlds > 0:
-            from sidiff.viz import EpisodeRecorder  # noqa: PLC0415
+            if record and start == 0 and record_worlds > 0:
+                from sidiff.viz import RerunRecorder  # noqa: PLC0415
 
-            env.attach_recorder(EpisodeRecorder(record, env.sim, worlds=list(range(min(record_worlds, n)))))
-        elif env.recorder is not None:
-            env.recorder.close()
-            env.attach_recorder(None)
+                env = TransformedEnv(env, RerunRecorder(record, worlds=list(range(min(record_worlds, n)))))
+        base = env.base_env if isinstance(env, TransformedEnv) else env
+        pol = make_policy(policy, base, seed=seed) if named else policy(n)
+        td = env.reset(TensorDict({"offset": chunk.to(torch.float64)}, [n]))
         done = torch.zeros(n, dtype=torch.bool)
         ok = torch.zeros(n, dtype=torch.bool)
-        t_end = torch.full((n,), env.max_time, dtype=torch.float64)
+        t_end = torch.full((n,), base.max_time, dtype=torch.float64)
         while not bool(done.all()):
-            td = policy(td)
+            td = pol(td)
             out = env.step(td)["next"]
             d = out["done"].reshape(-1).cpu() & ~done  # bookkeeping on the CPU, whatever the env's device
             ok |= d & out["success"].reshape(-1).cpu()
             t_end = torch.where(d, out["time"].reshape(-1).to("cpu", torch.float64), t_end)
             done |= d
             td = out
-        t_end = torch.where(ok, t_end, torch.full_like(t_end, env.max_time))
+        t_end = torch.where(ok, t_end, torch.full_like(t_end, base.max_time))
         succ[start:start + n] = ok
         times[start:start + n] = t_end
         bar.update(n)
     bar.close()
-    if env is not None and env.recorder is not None:
-        env.recorder.close()
-        env.attach_recorder(None)
+    if env is not None:
+        env.close()
     return TrialResults(offsets=offsets, success=succ, time=times)

@@ -10,13 +10,14 @@ All lengths are metres.
 from __future__ import annotations
 
 import math
+import os
 import tomllib
 from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
 
-from sidiff.config import CHAMFER_ANGLE_RANGE, load_scene_config
+from sidiff.config import CHAMFER_ANGLE_RANGE, ENVS_DIR, load_scene_config
 
 __all__ = [
     "ShapeSpec",
@@ -28,10 +29,12 @@ __all__ = [
     "hole_polygon",
     "hole_wall_pieces",
     "convex_hull_triangles",
+    "resolve_spec",
+    "shape_dirs",
 ]
 
 #: Folder holding the shipped shape specs (one ``<name>.toml`` per peg).
-SHAPES_DIR = Path(__file__).resolve().parent.parent / "envs" / "shapes"
+SHAPES_DIR = ENVS_DIR / "shapes"
 
 _KINDS = ("box", "prism", "cylinder")
 _MAX_CLEARANCE = 5.0e-3  # a "precision" hole with more than 5 mm of play is a typo, not a task
@@ -176,9 +179,37 @@ def _as_pair(value, name: str) -> tuple[float, float]:
     return vals
 
 
+#: Environment variable with extra shape folders (``os.pathsep``-separated), searched after the shipped one.
+SHAPES_PATH_ENV = "SIDIFF_SHAPES_PATH"
+
+
+def shape_dirs() -> list[Path]:
+    """Folders searched for ``<name>.toml``: the shipped ``envs/shapes``, then those of ``$SIDIFF_SHAPES_PATH``."""
+    extra = [Path(p) for p in os.environ.get(SHAPES_PATH_ENV, "").split(os.pathsep) if p]
+    return [SHAPES_DIR, *extra]
+
+
 def available_shapes(directory: Path | None = None) -> list[str]:
-    """Names of the specs in ``directory`` (default: the shipped ``envs/shapes``)."""
-    return sorted(p.stem for p in (directory or SHAPES_DIR).glob("*.toml"))
+    """Names of the specs in ``directory`` (default: every folder of :func:`shape_dirs`)."""
+    dirs = [directory] if directory is not None else shape_dirs()
+    return sorted({p.stem for d in dirs for p in Path(d).glob("*.toml")})
+
+
+def _find_spec(name: str, directory: Path | None) -> Path:
+    """The spec file of ``name``: a path to a ``.toml`` file, or ``<dir>/<name>.toml`` in the first folder
+    of :func:`shape_dirs` (or ``directory``) that has it."""
+    if name.endswith(".toml") or os.sep in name:
+        path = Path(name)
+        if not path.is_file():
+            raise ShapeSpecError(f"shape spec file {str(path)!r} does not exist")
+        return path
+    for d in ([directory] if directory is not None else shape_dirs()):
+        path = Path(d) / f"{name}.toml"
+        if path.is_file():
+            return path
+    where = str(directory) if directory is not None else ", ".join(str(d) for d in shape_dirs())
+    raise ShapeSpecError(f"unknown shape {name!r} (searched {where}); available: "
+                         f"{', '.join(available_shapes(directory))}")
 
 
 def load_shape(
@@ -196,12 +227,13 @@ def load_shape(
         default_chamfer: chamfer [m] for specs that set none (a scene config's ``hole.chamfer``).
         default_chamfer_angle: chamfer angle [deg] for specs that set none (``hole.chamfer_angle``).
     """
-    directory = directory or SHAPES_DIR
-    path = directory / f"{name}.toml"
-    if not path.is_file():
-        raise ShapeSpecError(f"unknown shape {name!r}; available: {', '.join(available_shapes(directory))}")
-    with path.open("rb") as fh:
-        raw = tomllib.load(fh)
+    path = _find_spec(name, directory)
+    name = path.stem
+    try:
+        with path.open("rb") as fh:
+            raw = tomllib.load(fh)
+    except tomllib.TOMLDecodeError as exc:
+        raise ShapeSpecError(f"{path}: not valid TOML ({exc})") from exc
     if raw.get("name", name) != name:
         raise ShapeSpecError(f"{path}: name {raw.get('name')!r} does not match the file name {name!r}")
     kind = raw.get("kind")
@@ -339,3 +371,17 @@ def convex_hull_triangles(vertices: np.ndarray) -> np.ndarray:
         if np.dot(np.cross(b - a, c - a), a - centre) < 0:
             t[[1, 2]] = t[[2, 1]]
     return tris
+
+
+def resolve_spec(shape: str | ShapeSpec, cfg=None, *, clearance: float | None = None,
+                 chamfer: float | None = None) -> ShapeSpec:
+    """The spec of ``shape`` (a name in ``envs/shapes``, a path to a spec file, or a :class:`ShapeSpec`) with
+    the overrides; a named spec without its own chamfer (angle) takes the scene config's ``hole.chamfer``
+    (``hole.chamfer_angle``). ``cfg``: a :class:`~sidiff.config.SceneConfig` (default: the shipped one)."""
+    if isinstance(shape, ShapeSpec):
+        return shape if clearance is None else shape.with_clearance(clearance)
+    if not isinstance(shape, (str, Path)):
+        raise ShapeSpecError(f"shape must be a spec name, a spec file path or a ShapeSpec, got {shape!r}")
+    cfg = cfg or load_scene_config()
+    return load_shape(str(shape), clearance=clearance, chamfer=chamfer, default_chamfer=cfg.hole.chamfer,
+                      default_chamfer_angle=cfg.hole.chamfer_angle)

@@ -8,6 +8,11 @@
 A teacher keeps per-world state and re-initialises a world when it sees the start of a trial
 (``time`` below half a tick) or, for the insertion teacher, the start of the insertion stage. Signs
 follow docs/frames.md: F_ff,z < 0 presses, the measured f_ext,z > 0 when pressing.
+
+The tick: a teacher's ``tick_dt`` must be the env's (``env.tick_dt``; the policy registry,
+:mod:`sidiff.policies`, passes it). Left ``None`` it is the scene config's ``decimation x dt``; the first
+two ticks a teacher sees are checked against it, and a mismatch (an env stepping at another decimation)
+raises instead of running Algorithm 1 at a fraction of its calibrated loop rate.
 """
 
 from __future__ import annotations
@@ -19,6 +24,9 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
+from sidiff import layout as L
+from sidiff.config import TaskConfig, load_scene_config, load_task_config
+
 __all__ = ["SearchParams", "SearchTeacher", "InsertionTeacher", "StagedPolicy", "PushDown", "TEACHER_D",
            "SEARCH_LOOP_RATE"]
 
@@ -29,8 +37,8 @@ SEARCH_LOOP_RATE = 500.0
 
 @dataclass(frozen=True)
 class SearchParams:
-    """Parameters of Algorithm 1 for one world (Teacher-D's footnote values by default; c = 7.0 of the
-    footnote is read as -7.0, SPEC.md section 2)."""
+    """Parameters of Algorithm 1 for one world (Teacher-D's footnote values by default; the footnote's
+    c = 7.0 is read as -7.0: in sidiff's signs F_ff,z < 0 presses, docs/frames.md)."""
 
     p_s: int = 1
     d_x: int = 1
@@ -44,7 +52,43 @@ class SearchParams:
 
 TEACHER_D = SearchParams()
 
+_V_Z = L.obs_index("v_z")  # the insertion speed's column in the observation
+
 _F64 = torch.float64
+
+
+def _default_tick(tick_dt: float | None) -> float:
+    """``tick_dt`` [s], or the shipped scene's ``decimation x dt`` when ``None``."""
+    if tick_dt is None:
+        return load_scene_config().controller.tick
+    if (isinstance(tick_dt, bool) or not isinstance(tick_dt, (int, float))
+            or not (math.isfinite(tick_dt) and tick_dt > 0)):
+        raise ValueError(f"tick_dt must be a positive number of seconds, got {tick_dt!r}")
+    return float(tick_dt)
+
+
+class _TickCheck:
+    """Checks, once, that the ``time`` a teacher sees advances by its ``tick_dt`` per call (one host sync)."""
+
+    def __init__(self, owner: str, tick_dt: float) -> None:
+        self.owner, self.tick_dt = owner, tick_dt
+        self.prev: torch.Tensor | None = None
+        self.done = False
+
+    def __call__(self, time: torch.Tensor) -> None:
+        if self.done:
+            return
+        if self.prev is not None and self.prev.shape == time.shape:
+            dt = time - self.prev
+            moved = dt > 0
+            if bool(moved.any()):
+                self.done = True
+                seen = float(dt[moved].median())
+                if abs(seen - self.tick_dt) > 1e-3 * self.tick_dt + 1e-6:
+                    raise ValueError(f"{self.owner} was built for a tick of {self.tick_dt * 1e3:g} ms but its "
+                                     f"observations advance by {seen * 1e3:.4g} ms per call: build it with "
+                                     "tick_dt=env.tick_dt (or through sidiff.policies.make_policy)")
+        self.prev = time.clone()
 
 
 def _follow(module: TensorDictModuleBase, names: tuple[str, ...], device: torch.device) -> None:
@@ -66,8 +110,11 @@ class SearchTeacher(TensorDictModuleBase):
         loop_rate: rate of Algorithm 1's control loop [Hz]; theta advances by d_theta and f_z by at
             most d_f_z per iteration, ``loop_rate * tick_dt`` iterations per policy tick (an integer).
             The paper does not give it; the default is the calibrated :data:`SEARCH_LOOP_RATE`.
-        tick_dt: policy tick [s] (decimation x 1 ms), for the 0.25 s hold and the loop rate.
-        z_max: stop depth [m] (3 mm). hold: time the last F_ff is held after z >= z_max [s] (0.25).
+        tick_dt: policy tick [s] (the env's ``tick_dt``; ``None``: the scene config's), for the hold and
+            the loop rate.
+        task: the task config (default ``envs/task.toml``): ``z_max`` defaults to its ``switch_depth``,
+            ``hold`` to its ``search_hold``.
+        z_max: stop depth [m]. hold: time the last F_ff is held after z >= z_max [s].
         d_f_z: f_z increment per iteration [N] (2e-3). dead_band: [N] (0.05).
         seed: RNG seed of Teacher-R's draws.
     """
@@ -76,9 +123,14 @@ class SearchTeacher(TensorDictModuleBase):
     out_keys = ["action"]
 
     def __init__(self, num_envs: int, *, randomized: bool = True, params: SearchParams = TEACHER_D,
-                 loop_rate: float = SEARCH_LOOP_RATE, tick_dt: float = 0.01, z_max: float = 3.0e-3,
-                 hold: float = 0.25, d_f_z: float = 2.0e-3, dead_band: float = 0.05, seed: int = 0) -> None:
+                 loop_rate: float = SEARCH_LOOP_RATE, tick_dt: float | None = None,
+                 task: TaskConfig | None = None, z_max: float | None = None, hold: float | None = None,
+                 d_f_z: float = 2.0e-3, dead_band: float = 0.05, seed: int = 0) -> None:
         super().__init__()
+        task = task or load_task_config()
+        tick_dt = _default_tick(tick_dt)
+        z_max = task.switch_depth if z_max is None else z_max
+        hold = task.search_hold if hold is None else hold
         per_tick = float(loop_rate) * float(tick_dt)
         if not (math.isfinite(per_tick) and per_tick >= 1.0 - 1e-9 and abs(per_tick - round(per_tick)) < 1e-6):
             raise ValueError(f"loop_rate {loop_rate!r} Hz x tick_dt {tick_dt!r} s must be a whole number >= 1 "
@@ -93,6 +145,7 @@ class SearchTeacher(TensorDictModuleBase):
         self.hold = float(hold)
         self.d_f_z = float(d_f_z)
         self.dead_band = float(dead_band)
+        self._tick_check = _TickCheck("SearchTeacher", self.tick_dt)
         self._gen = torch.Generator().manual_seed(seed)
         n = num_envs
         z = lambda: torch.zeros(n, dtype=_F64)  # noqa: E731
@@ -159,6 +212,7 @@ class SearchTeacher(TensorDictModuleBase):
     def forward(self, td: TensorDictBase) -> TensorDictBase:
         time = td["time"].reshape(-1).to(_F64)
         _follow(self, self._STATE, time.device)
+        self._tick_check(time)
         starting = time < 0.5 * self.tick_dt
         if bool(starting.any()):
             self.reset(starting)
@@ -166,7 +220,7 @@ class SearchTeacher(TensorDictModuleBase):
         newly = ~self.stopped & (z >= self.z_max)
         self.stop_time = torch.where(newly, time, self.stop_time)
         self.stopped = self.stopped | newly
-        f_ext_z = td["wrench_ext_mean"][..., 2].reshape(-1).to(_F64)
+        f_ext_z = td[L.WRENCH_EXT_MEAN][..., 2].reshape(-1).to(_F64)
         for _ in range(self.iterations_per_tick):
             self.iterate(f_ext_z, ~self.stopped)
         td.set("action", self.last.to(torch.float32))
@@ -188,7 +242,7 @@ class InsertionTeacher(TensorDictModuleBase):
     The env moves the desired pose 1.7 cm down at the stage switch.
 
     Args (6-vectors over x, y, z, rx, ry, rz; z entries unused): amplitudes [N, N m], frequencies [Hz],
-    phases [rad]; push [N]; stuck_ratio; tick_dt [s].
+    phases [rad]; push [N]; stuck_ratio; tick_dt [s] (the env's ``tick_dt``; ``None``: the scene config's).
     """
 
     in_keys = ["wrench_res", "observation", "mode", "time"]
@@ -197,7 +251,7 @@ class InsertionTeacher(TensorDictModuleBase):
     def __init__(self, num_envs: int, *, amplitudes=(5.0, 5.0, 0.0, 0.5, 0.5, 0.3),
                  frequencies=(1.2, 1.2, 0.0, 1.2, 1.2, 1.2),
                  phases=(0.0, math.pi / 2, math.pi / 2, math.pi / 2, 0.0, 0.0),
-                 push: float = 8.0, stuck_ratio: float = 1.0, tick_dt: float = 0.01) -> None:
+                 push: float = 8.0, stuck_ratio: float = 1.0, tick_dt: float | None = None) -> None:
         super().__init__()
         self.num_envs = num_envs
         self.amp = torch.tensor(amplitudes, dtype=_F64)
@@ -208,7 +262,8 @@ class InsertionTeacher(TensorDictModuleBase):
         self.amp[2] = 0.0
         self.push = float(push)
         self.stuck_ratio = float(stuck_ratio)
-        self.tick_dt = float(tick_dt)
+        self.tick_dt = _default_tick(tick_dt)
+        self._tick_check = _TickCheck("InsertionTeacher", self.tick_dt)
         n = num_envs
         self.active = torch.zeros(n, dtype=torch.bool)
         self.t0 = torch.zeros(n, dtype=_F64)
@@ -226,15 +281,16 @@ class InsertionTeacher(TensorDictModuleBase):
     def forward(self, td: TensorDictBase) -> TensorDictBase:
         time = td["time"].reshape(-1).to(_F64)
         _follow(self, self._STATE, time.device)
+        self._tick_check(time)
         self.reset(time < 0.5 * self.tick_dt)
-        ins = td["mode"].reshape(-1) == 1
+        ins = td["mode"].reshape(-1) == L.INSERTION
         start = ins & ~self.active
         self.t0 = torch.where(start, time, self.t0)
         self.peak = torch.where(start, 0.0, self.peak)
         self.ref_speed = torch.where(start, float("nan"), self.ref_speed)
         self.active = self.active | start
         f_res = td["wrench_res"][..., 2].reshape(-1).to(_F64).abs()
-        speed = td["observation"][..., 14].reshape(-1).to(_F64).abs()
+        speed = td[L.OBSERVATION][..., _V_Z].reshape(-1).to(_F64).abs()
         no_ref = torch.isnan(self.ref_speed)
         past_peak = no_ref & (f_res < self.peak) & (self.peak > 0)
         self.ref_speed = torch.where(past_peak & self.active, self.prev_speed, self.ref_speed)
@@ -264,12 +320,12 @@ class StagedPolicy(TensorDictModuleBase):
         a_search = self.search(td.copy())["action"]
         a_ins = self.insertion(td.copy())["action"]
         mode = td["mode"].reshape(-1, 1)
-        td.set("action", torch.where(mode == 0, a_search, a_ins))
+        td.set("action", torch.where(mode == L.SEARCH, a_search, a_ins))
         return td
 
 
 class PushDown(TensorDictModuleBase):
-    """The no-search, no-wiggle baseline of the calibration (SPEC.md section 6): a constant F_ff of
+    """The no-search, no-wiggle baseline of the calibration (docs/teachers.md): a constant F_ff of
     ``force`` [N] along -z_E (into the hole), whatever the observation. in_keys ``time``; out_key
     ``action`` (num_envs, 6)."""
 

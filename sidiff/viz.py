@@ -7,6 +7,11 @@ tick), ``world/env_i/peg``, ``world/env_i/hole/<piece>`` (static), and time seri
 ``sim_time`` [s] (time within the trial) and ``tick`` (policy ticks since the recording started, monotonic
 across the episodes of a collector run). Frames: world = robot base B; wrenches/velocities in E (docs/frames.md).
 
+Two ways to record: :class:`RerunRecorder`, a TorchRL ``Transform`` on a ``TransformedEnv`` (as
+``torchrl.record.VideoRecorder`` is), which logs every step of the env it wraps, also under a collector;
+or :class:`EpisodeRecorder` driven by hand on a sim. Both work on either physics backend: they read the
+body poses through :meth:`sidiff.sim.PhysicsBackend.body_poses`.
+
 View with ``rerun FILE.rrd`` (or ``rerun FILE.rrd --web-viewer``).
 """
 
@@ -17,13 +22,16 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from tensordict import TensorDictBase
+from torchrl.envs import Transform
 
+from sidiff import layout as L
 from sidiff.kinematics import panda_urdf_path
 from sidiff.shapes import convex_hull_triangles, hole_wall_pieces, peg_polygon
 
-__all__ = ["EpisodeRecorder"]
+__all__ = ["EpisodeRecorder", "RerunRecorder"]
 
-_AXES6 = ("x", "y", "z", "rx", "ry", "rz")
+_AXES6 = L.ACTION_AXES
 _VEL6 = ("x", "y", "z", "wx", "wy", "wz")
 
 
@@ -82,14 +90,8 @@ class EpisodeRecorder:
 
     # -- static content ---------------------------------------------------------------------------
     def _body_map(self) -> dict[str, int]:
-        import mujoco  # noqa: PLC0415
-
-        m = self.sim.mj_model
-        names = {}
-        for b in range(1, m.nbody):
-            name = mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_BODY, b) or ""
-            names[name.removeprefix("panda_")] = b
-        return names
+        """link name -> row of the backend's :meth:`body_poses`."""
+        return {name.removeprefix("panda_"): k for k, name in enumerate(self.sim.backend.body_names())}
 
     def _log_static(self) -> None:
         import trimesh  # noqa: PLC0415
@@ -99,7 +101,7 @@ class EpisodeRecorder:
         rr_log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
         visuals = _urdf_visuals()
         spec = self.sim.spec
-        hole = self.sim.hole_pos.numpy()
+        hole = self.sim.hole_pos.numpy()  # float64 host tensor on every backend
         for w in self.worlds:
             base = f"world/env_{w}"
             for link, (mesh_path, origin) in visuals.items():
@@ -137,20 +139,22 @@ class EpisodeRecorder:
         rec.set_time("tick", sequence=self._tick)  # monotonic across the episodes of a collector run
         rec.set_time("sim_time", duration=float(t))
         sig = self.sim.signals
+        pos, quat = self.sim.backend.body_poses()
         for w in self.worlds:
-            d = self.sim.datas[w]
             base = f"world/env_{w}"
             for link, b in self._bodies.items():
-                q = d.xquat[b]  # wxyz
+                q = quat[w, b]  # wxyz
                 xyzw = [q[1], q[2], q[3], q[0]]
-                rec.log(f"{base}/robot/{link}", rr.Transform3D(translation=d.xpos[b], quaternion=xyzw))
-            p_tcp, r_e = sig.tcp_pos[w].numpy(), sig.rot[w].numpy()
+                rec.log(f"{base}/robot/{link}", rr.Transform3D(translation=pos[w, b], quaternion=xyzw))
+            p_tcp = sig.tcp_pos[w].detach().to("cpu", torch.float64).numpy()
+            r_e = sig.rot[w].detach().to("cpu", torch.float64).numpy()
             tip = p_tcp - self.sim.tip_offset * r_e[:, 2]
             rec.log(f"{base}/peg", rr.Transform3D(translation=tip, mat3x3=r_e))
             for name, vals, labels in (("f_ff", sig.f_ff, _AXES6), ("f_ext", sig.f_ext, _AXES6),
                                        ("f_in", sig.f_in, _AXES6), ("velocity", sig.twist, _VEL6)):
+                row = vals[w].detach().cpu().tolist()
                 for j, lab in enumerate(labels):
-                    rec.log(f"plots/env_{w}/{name}/{lab}", rr.Scalars(float(vals[w, j])))
+                    rec.log(f"plots/env_{w}/{name}/{lab}", rr.Scalars(float(row[j])))
             if mode is not None:
                 rec.log(f"plots/env_{w}/mode", rr.Scalars(float(mode.reshape(-1)[w])))
             if z_disp is not None:
@@ -167,3 +171,68 @@ class EpisodeRecorder:
     def close(self) -> None:
         self.rec.flush()
         self.rec.disconnect()
+
+
+class RerunRecorder(Transform):
+    """Record the worlds ``worlds`` of the :class:`~sidiff.env.PegInHoleEnv` under this transform to ``path``.
+
+    Usage: ``env = TransformedEnv(PegInHoleEnv(...), RerunRecorder("out.rrd", worlds=[0]))``; every
+    ``env.step`` (by hand, ``env.rollout`` or a TorchRL collector) logs one tick, and a world's outcome is
+    logged once when its trial ends. The file is opened at the first reset or step; :meth:`close` (or
+    closing the env) flushes it.
+
+    Args:
+        path: output ``.rrd`` file. worlds: indices of the worlds to record (default: world 0).
+        application_id: Rerun application id.
+    """
+
+    def __init__(self, path: str | Path, worlds: list[int] | None = None, *, application_id: str = "sidiff") -> None:
+        super().__init__(in_keys=[], out_keys=[])
+        self.path = Path(path)
+        self.worlds = list(worlds or [0])
+        self.application_id = application_id
+        self.recorder: EpisodeRecorder | None = None
+        self._logged: torch.Tensor | None = None  # worlds whose outcome of the current trial is logged
+
+    def _sim(self):
+        env = self.parent
+        base = getattr(env, "base_env", env)
+        sim = getattr(base, "sim", None)
+        if sim is None:
+            raise RuntimeError("RerunRecorder must sit on a TransformedEnv over a PegInHoleEnv")
+        return sim
+
+    def _open(self) -> EpisodeRecorder:
+        if self.recorder is None:
+            sim = self._sim()
+            self.recorder = EpisodeRecorder(self.path, sim, self.worlds, application_id=self.application_id)
+            self._logged = torch.zeros(sim.num_envs, dtype=torch.bool)
+        return self.recorder
+
+    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
+        self._open()
+        t = tensordict_reset[L.TIME].reshape(-1).detach().cpu()
+        self._logged &= t > 0  # a world at time 0 starts a new trial
+        return tensordict_reset
+
+    def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
+        rec = self._open()
+        time = next_tensordict[L.TIME].reshape(-1).detach().cpu()
+        rec.log_tick(float(time[self.worlds[0]]), mode=next_tensordict[L.MODE].detach().cpu(),
+                     z_disp=next_tensordict[L.Z_DISP].detach().cpu())
+        done = next_tensordict["done"].reshape(-1).detach().cpu()
+        success = next_tensordict[L.SUCCESS].reshape(-1).detach().cpu()
+        for w in self.worlds:
+            if bool(done[w]) and not bool(self._logged[w]):
+                rec.log_outcome(float(time[w]), w, bool(success[w]))
+                self._logged[w] = True
+        return next_tensordict
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        return tensordict
+
+    def close(self) -> None:
+        """Flush and close the file (a later step opens a new recording at the same path)."""
+        if self.recorder is not None:
+            self.recorder.close()
+            self.recorder = None

@@ -95,7 +95,7 @@ def test_built_hole_opening_matches_spec(name):
     """Measured from the compiled MuJoCo geometry: every inner wall face lies at the hole
     polygon's apothem, so the opening equals peg size + clearance to within 1 um."""
     sim = PegInHoleSim(name, num_envs=1)
-    spec, m = sim.spec, sim.mj_model
+    spec, m = sim.spec, sim.backend.mj_model
     d = mujoco.MjData(m)
     mujoco.mj_forward(m, d)
     hole = np.asarray(sim.cfg.hole.position)
@@ -145,7 +145,7 @@ def test_blow_up_is_detected_and_isolated():
     sim.reset()
     f = torch.zeros(2, 6, dtype=F64)
     sim.control_step(f)
-    sim.datas[1].qvel[2] = float("nan")
+    sim.backend.datas[1].qvel[2] = float("nan")
     with pytest.warns(SimulationBlowUp, match="world 1"):
         sim.control_step(f)
     assert sim.blown_up.tolist() == [False, True]
@@ -174,11 +174,11 @@ def test_joint_friction_is_felt_by_the_arm_but_not_by_the_wrist_sensor():
     fric = (0.8, 1.3, 1.0, 1.9, 1.3, 0.45, 0.85)
     cfg = dataclasses.replace(cfg, robot=dataclasses.replace(cfg.robot, joint_friction=fric))
     sim = PegInHoleSim("cuboid", num_envs=1, scene_cfg=cfg)
-    assert np.allclose(sim.mj_model.dof_frictionloss[:7], fric, atol=1e-6)
+    assert np.allclose(sim.backend.mj_model.dof_frictionloss[:7], fric, atol=1e-6)
     sim.reset(lift=0.05)  # free space
     for _ in range(100):
         sig = sim.control_step(torch.tensor([[1.0, 0.0, 0.0, 0.0, 0.0, 0.0]], dtype=F64))
-    assert np.abs(sim.datas[0].qfrc_constraint[:7]).max() > 0.1  # friction acts on the joints
+    assert np.abs(sim.backend.datas[0].qfrc_constraint[:7]).max() > 0.1  # friction acts on the joints
     assert float(sig.f_ext.abs().max()) < 1e-9                     # ... and is not an external wrench
     with pytest.raises(ValueError, match="joint_friction"):
         RobotConfig(joint_friction=(1.0, -1.0, 0, 0, 0, 0, 0))

@@ -2,7 +2,7 @@
 
 import torch
 
-from sidiff.sim_warp import PegInHoleSimWarp
+from sidiff.sim import PegInHoleSimWarp
 
 
 def test_warp_backend_matches_the_physics_on_cpu():
@@ -28,7 +28,7 @@ def test_warp_backend_resets_a_blown_up_world_on_device():
     sim.reset()
     f = torch.zeros(2, 6)
     sim.control_step(f)
-    sim._t_qvel[1, 3] = float("nan")
+    sim.backend.qd_raw[1, 3] = float("nan")
     sim.control_step(f)
     assert sim.blown_up.tolist() == [False, True]
     assert bool(torch.isfinite(torch.from_numpy(sim.qpos())).all())
@@ -36,7 +36,8 @@ def test_warp_backend_resets_a_blown_up_world_on_device():
 
 def test_compliant_grasp_tilts_the_peg_alike_on_both_backends():
     """robot.grasp_stiffness > 0: two passive tilt dofs between TCP and peg. MuJoCo orders them before the
-    fingers, Newton after; both sims must read the same physics out of their own order."""
+    fingers, Newton after; both backends must read the same physics out of their own order, and qpos() gives
+    one layout on both: arm, fingers, tilt."""
     import dataclasses
 
     from sidiff.config import load_scene_config
@@ -56,10 +57,10 @@ def test_compliant_grasp_tilts_the_peg_alike_on_both_backends():
             sim.policy_step(f.to(sim.p_des.dtype))
     qc, qw = c_sim.qpos(), w_sim.qpos()
     assert qc.shape == qw.shape == (2, 11)
-    tilt_c, tilt_w = qc[:, 7:9], qw[:, 9:11]           # MuJoCo: tilt, fingers; Newton: fingers, tilt
-    assert abs(qc[1, 8]) > 0.01                         # the peg on the rim, pushed along x, tilts about y
+    tilt_c, tilt_w = qc[:, 9:11], qw[:, 9:11]          # one layout on both backends: arm, fingers, tilt
+    assert abs(qc[1, 10]) > 0.01                        # the peg on the rim, pushed along x, tilts about y
     assert abs(tilt_c - tilt_w).max() < 5e-3                 # of 0.02-0.03 rad (MuJoCo Warp: 1 ms old bias)
-    assert abs(qc[:, 9:11] - cfg.robot.finger_opening).max() < 1e-4   # the fingers still hold
+    assert abs(qc[:, 7:9] - cfg.robot.finger_opening).max() < 1e-4   # the fingers still hold
     assert abs(qw[:, 7:9] - cfg.robot.finger_opening).max() < 1e-4
     assert abs(float(c_sim.depth()[0] - w_sim.depth()[0])) < 1e-3
     assert float(c_sim.depth()[0]) > 0.004              # the aligned peg goes in

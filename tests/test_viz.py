@@ -9,7 +9,7 @@ from tensordict import TensorDict
 
 from sidiff.env import PegInHoleEnv
 from sidiff.teachers import InsertionTeacher
-from sidiff.viz import EpisodeRecorder
+from sidiff.viz import EpisodeRecorder, RerunRecorder
 
 
 def _rerun_entities(path) -> Counter:
@@ -47,19 +47,28 @@ def test_recording_reloads_with_entities_and_series(tmp_path):
 
 def test_env_recorder_follows_a_collector(tmp_path):
     from torchrl.collectors import Collector
+    from torchrl.envs import TransformedEnv
 
-    env = PegInHoleEnv("cuboid", num_envs=2, schedule="single_stage", max_time=0.05)
-    rec = EpisodeRecorder(tmp_path / "c.rrd", env.sim, worlds=[1])
-    env.attach_recorder(rec)
+    env = TransformedEnv(PegInHoleEnv("cuboid", num_envs=2, schedule="single_stage", max_time=0.05),
+                         RerunRecorder(tmp_path / "c.rrd", worlds=[1]))
     collector = Collector(env, policy=InsertionTeacher(2), frames_per_batch=24, total_frames=24)
     list(collector)
     collector.shutdown()
-    rec.close()
+    env.transform.close()
     rows = _rerun_entities(tmp_path / "c.rrd")
     assert rows["/world/env_1/peg"] == 12 and "/world/env_0/peg" not in rows
     assert rows["/events/env_1"] >= 2  # 5-tick trials: two outcomes marked in 12 ticks
-    import pytest
 
-    other = PegInHoleEnv("cuboid", num_envs=1)
-    with pytest.raises(ValueError, match="this env's simulation"):
-        other.attach_recorder(rec)
+
+def test_recorder_transform_on_the_warp_backend(tmp_path):
+    """Recording reads body poses through the backend protocol: MuJoCo Warp (on Warp's CPU device) too."""
+    from torchrl.envs import TransformedEnv
+
+    env = TransformedEnv(PegInHoleEnv("cuboid", num_envs=2, backend="warp", schedule="single_stage", max_time=0.05),
+                         RerunRecorder(tmp_path / "w.rrd", worlds=[0, 1]))
+    env.rollout(3, InsertionTeacher(2, tick_dt=env.base_env.tick_dt))
+    env.transform.close()
+    rows = _rerun_entities(tmp_path / "w.rrd")
+    for w in (0, 1):
+        assert rows[f"/world/env_{w}/robot/panda_link7"] == 3 and rows[f"/world/env_{w}/peg"] == 3
+        assert rows[f"/plots/env_{w}/f_ext/z"] == 3

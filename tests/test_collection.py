@@ -1,9 +1,11 @@
+import dataclasses
 import json
 
 import pytest
 
 import sidiff.collection as coll
 from sidiff.collection import CollectConfig, collect, filter_episode
+from sidiff.config import load_task_config
 from sidiff.data import SCHEMA, load_buffer
 
 
@@ -18,11 +20,13 @@ def test_filter_rules():
 
 
 def _cfg(**kw):
-    base = dict(search_trials=2, insertion_trials=2, num_envs=2, max_offset=2e-4, max_time=1.5)
+    task = dataclasses.replace(load_task_config(), max_offset=2e-4, max_time=1.5)
+    base = dict(search_trials=2, insertion_trials=2, num_envs=2, task=task)
     base.update(kw)
     return CollectConfig(**base)
 
 
+@pytest.mark.slow
 def test_tiny_collection_reloads_with_schema_and_counts(tmp_path):
     summary = collect(tmp_path / "demos", _cfg(), progress=False)
     rb = load_buffer(tmp_path / "demos")
@@ -42,6 +46,7 @@ def test_tiny_collection_reloads_with_schema_and_counts(tmp_path):
     assert sorted(set(data["episode"].tolist())) == [e["id"] for e in kept]
 
 
+@pytest.mark.slow
 def test_resume_after_interrupt_loses_and_repeats_nothing(tmp_path, monkeypatch):
     calls = {"n": 0}
     real = coll.filter_episode

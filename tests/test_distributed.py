@@ -7,6 +7,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
 import torch
 
 from sidiff.checkpoint import load_checkpoint
@@ -49,6 +50,7 @@ def _torchrun(args, tmp_path):
     return res
 
 
+@pytest.mark.slow
 def test_ddp_training_two_gloo_ranks_checkpoints_once_and_resumes(tmp_path):
     out = tmp_path / "ddp"
     args = ["--synthetic", "2048", "--out", str(out), "--epochs", "2", "--batch-size", "256", "--save-every", "1"]
@@ -65,8 +67,14 @@ def test_ddp_training_two_gloo_ranks_checkpoints_once_and_resumes(tmp_path):
     assert torch.load(out / "last" / "trainer.pt", weights_only=False)["epoch"] == 3
 
 
+@pytest.mark.slow
 def test_multisync_collection_two_workers(tmp_path):
-    cfg = CollectConfig(search_trials=0, insertion_trials=4, num_envs=1, workers=2, max_time=1.0)
+    import dataclasses
+
+    from sidiff.config import load_task_config
+
+    cfg = CollectConfig(search_trials=0, insertion_trials=4, num_envs=1, workers=2,
+                        task=dataclasses.replace(load_task_config(), max_time=1.0))
     summary = collect(tmp_path / "demos", cfg, progress=False)
     assert summary["insertion"]["trials"] == 4
     meta = json.loads((tmp_path / "demos" / "sidiff_buffer.json").read_text())

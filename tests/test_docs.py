@@ -35,6 +35,7 @@ TESTED = [(p, code) for p in PAGES
           for code in re.findall(r"<!-- tested -->\n```bash\n(.*?)```", p.read_text(), re.S)]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(("page", "code"), TESTED, ids=[p.name for p, _ in TESTED])
 def test_tested_shell_blocks_run(page, code, tmp_path):
     import shlex

@@ -153,6 +153,7 @@ def test_diffusion_actor_drives_a_collector():
     assert batch["action"].shape == (2, 2, 6) and bool(torch.isfinite(batch["action"]).all())
 
 
+@pytest.mark.slow
 def test_warp_backend_env_specs_partial_reset_and_stage_switch():
     """The MuJoCo Warp path of the env (the CUDA one), on Warp's CPU device."""
     env = PegInHoleEnv("cuboid", num_envs=2, backend="warp", seed=0)

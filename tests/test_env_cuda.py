@@ -5,7 +5,7 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-pytestmark = pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+pytestmark = pytest.mark.gpu
 
 
 def _env(graph: str, n: int = 8, **kwargs):

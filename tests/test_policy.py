@@ -112,6 +112,7 @@ def _conditional_error(policy, use_mode, swap=False):
     return float((pred - target).abs()[:, :4].mean())
 
 
+@pytest.mark.slow
 def test_mode_prompt_is_learned_and_swaps_behaviour(tmp_path):
     data = synthetic_two_mode(8000, seed=0)
     cfg = TrainConfig(epochs=60, batch_size=512, lr=2e-3, save_every=1000, seed=0)

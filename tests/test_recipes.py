@@ -4,6 +4,8 @@ import importlib.util
 import json
 from pathlib import Path
 
+import pytest
+
 RECIPES = Path(__file__).resolve().parent.parent / "recipes"
 
 
@@ -19,6 +21,7 @@ def test_insert_recipe():
     assert float(out["depth"][0]) > 0.01
 
 
+@pytest.mark.slow
 def test_collect_then_train_recipes(tmp_path):
     summary = _load("collect").main(["--out", str(tmp_path / "demos"), "--search-trials", "0",
                                      "--insertion-trials", "2", "--num-envs", "2", "--max-time", "1.0",
@@ -37,12 +40,14 @@ def test_train_recipe_synthetic(tmp_path):
     assert (tmp_path / "toy" / "last" / "model.safetensors").is_file()
 
 
+@pytest.mark.slow
 def test_playback_recipe(tmp_path):
     out = _load("playback").main(["--policy", "insertion", "--offset-mm", "0", "0", "--seconds", "0.3",
                                   "--out", str(tmp_path / "pb.rrd")])
     assert (tmp_path / "pb.rrd").stat().st_size > 10_000 and out.endswith("pb.rrd")
 
 
+@pytest.mark.slow
 def test_evaluate_recipe(tmp_path):
     res = _load("evaluate").main(["--method", "insertion-teacher", "--trials", "1", "--distances-mm", "0",
                                   "--max-time", "0.5", "--num-envs", "8", "--out", str(tmp_path), "--record", "2"])

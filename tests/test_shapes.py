@@ -89,3 +89,39 @@ def test_bad_chamfer_angle_names_the_value(tmp_path, angle):
 def test_chamfer_deeper_than_the_hole():
     with pytest.raises(ShapeSpecError, match="depth"):
         load_shape("cuboid", chamfer=9e-3, default_chamfer_angle=10.0)
+
+
+def _every_shape_file():
+    from sidiff.shapes import SHAPES_DIR
+
+    return sorted(p.stem for p in SHAPES_DIR.glob("*.toml"))
+
+
+@pytest.mark.parametrize("name", _every_shape_file())
+def test_every_shape_file_builds_resets_and_steps_without_nan(name):
+    """Every spec found in envs/shapes: an env builds, resets at a misalignment and steps with no NaN."""
+    import torch
+    from tensordict import TensorDict
+
+    from sidiff.env import PegInHoleEnv
+
+    env = PegInHoleEnv(name, num_envs=2, seed=0)
+    td = env.reset(TensorDict({"offset": torch.tensor([[0.0, 0.0], [0.003, 0.001]])}, [2]))
+    act = torch.zeros(2, 6)
+    act[:, 2] = -7.0
+    for _ in range(5):
+        td = env.step(td.set("action", act))["next"]
+    for key in ("observation", "wrench_ext", "wrench_in", "z_disp"):
+        assert bool(torch.isfinite(td[key]).all()), (name, key)
+    assert float(td["wrench_ext"][1, 2]) > 1.0          # the misaligned peg presses on the surface
+    assert not bool(env.sim.blown_up.any())
+
+
+def test_user_shape_folder_by_path(tmp_path, monkeypatch):
+    from sidiff.shapes import SHAPES_DIR, available_shapes, load_shape, resolve_spec
+
+    text = (SHAPES_DIR / "cuboid.toml").read_text().replace('name = "cuboid"', 'name = "my_block"')
+    (tmp_path / "my_block.toml").write_text(text)
+    monkeypatch.setenv("SIDIFF_SHAPES_PATH", str(tmp_path))
+    assert "my_block" in available_shapes() and load_shape("my_block").name == "my_block"
+    assert resolve_spec(str(tmp_path / "my_block.toml")).name == "my_block"

@@ -1,8 +1,11 @@
 """The MuJoCo Warp backend, run on Warp's CPU device (slow: two worlds, 0.3 s)."""
 
+import pytest
 import torch
 
 from sidiff.sim import PegInHoleSimWarp
+
+pytestmark = pytest.mark.slow
 
 
 def test_warp_backend_matches_the_physics_on_cpu():
@@ -68,7 +71,6 @@ def test_compliant_grasp_tilts_the_peg_alike_on_both_backends():
 
 def test_device_reset_places_only_masked_worlds_to_a_micrometre():
     """The Warp sim's reset runs a fixed float32 IK on the sim's device (no host sync)."""
-    import pytest
 
     sim = PegInHoleSimWarp("cuboid", num_envs=4, device="cpu")
     off = torch.tensor([[0.0, 0.0], [5e-3, -5e-3], [0.02, 0.0], [0.0, 0.014]], dtype=torch.float64)

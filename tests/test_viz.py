@@ -4,6 +4,7 @@ import subprocess
 import sys
 from collections import Counter
 
+import pytest
 import torch
 from tensordict import TensorDict
 
@@ -60,6 +61,7 @@ def test_env_recorder_follows_a_collector(tmp_path):
     assert rows["/events/env_1"] >= 2  # 5-tick trials: two outcomes marked in 12 ticks
 
 
+@pytest.mark.slow
 def test_recorder_transform_on_the_warp_backend(tmp_path):
     """Recording reads body poses through the backend protocol: MuJoCo Warp (on Warp's CPU device) too."""
     from torchrl.envs import TransformedEnv

@@ -1,0 +1,93 @@
+"""Self-describing checkpoints: ``model.safetensors`` (weights and normalisation statistics) plus
+``config.json`` (format version, policy config, training config, provenance). Loading is strict."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from sidiff.diffusion import DiffusionConfig, ForceDiffusionPolicy
+
+__all__ = ["FORMAT_VERSION", "CheckpointError", "save_checkpoint", "load_checkpoint", "read_config", "code_revision"]
+
+FORMAT_VERSION = 1
+
+
+class CheckpointError(ValueError):
+    """A checkpoint is missing, of another format version, or does not match its config."""
+
+
+def code_revision() -> str:
+    try:
+        out = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, timeout=5,
+                             cwd=Path(__file__).resolve().parent)
+        return out.stdout.strip() or "unknown"
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+
+
+def save_checkpoint(path: str | Path, policy: ForceDiffusionPolicy, *, train: dict[str, Any] | None = None,
+                    provenance: dict[str, Any] | None = None, state: dict[str, Any] | None = None) -> Path:
+    """Write the checkpoint folder ``path``; ``state`` (optimiser etc.) goes to ``trainer.pt`` for resuming."""
+    from safetensors.torch import save_file  # noqa: PLC0415
+
+    path = Path(path)
+    path.mkdir(parents=True, exist_ok=True)
+    tensors = {k: v.detach().cpu().contiguous() for k, v in policy.state_dict().items()}
+    tmp = path / "model.safetensors.tmp"
+    save_file(tensors, str(tmp))
+    tmp.replace(path / "model.safetensors")
+    meta = {"format_version": FORMAT_VERSION, "policy": policy.cfg.to_dict(), "train": train or {},
+            "provenance": {"code_revision": code_revision(), **(provenance or {})}}
+    (path / "config.json").write_text(json.dumps(meta, indent=2))
+    if state is not None:
+        torch.save(state, path / "trainer.pt.tmp")
+        (path / "trainer.pt.tmp").replace(path / "trainer.pt")
+    return path
+
+
+def _meta(path: Path) -> tuple[dict, DiffusionConfig]:
+    """``(config_dict, policy config)`` of a checkpoint folder, checked."""
+    cfg_file, weights = path / "config.json", path / "model.safetensors"
+    if not cfg_file.is_file() or not weights.is_file():
+        raise CheckpointError(f"{path} is not a sidiff checkpoint (needs config.json and model.safetensors)")
+    try:
+        meta = json.loads(cfg_file.read_text())
+    except json.JSONDecodeError as exc:
+        raise CheckpointError(f"{cfg_file}: not valid JSON ({exc})") from exc
+    version = meta.get("format_version")
+    if version != FORMAT_VERSION:
+        raise CheckpointError(f"{path}: checkpoint format version {version!r}, this sidiff reads {FORMAT_VERSION}")
+    try:
+        cfg = DiffusionConfig(**meta["policy"])
+    except (KeyError, TypeError) as exc:
+        raise CheckpointError(f"{path}: bad policy config ({exc})") from exc
+    return meta, cfg
+
+
+def read_config(path: str | Path) -> DiffusionConfig:
+    """The policy config of a checkpoint folder, without loading its weights."""
+    return _meta(Path(path))[1]
+
+
+def load_checkpoint(path: str | Path, device: str | torch.device = "cpu") -> tuple[ForceDiffusionPolicy, dict]:
+    """Load a checkpoint folder strictly; returns ``(policy, config_dict)``."""
+    from safetensors.torch import load_file  # noqa: PLC0415
+
+    path = Path(path)
+    meta, cfg = _meta(path)
+    weights = path / "model.safetensors"
+    policy = ForceDiffusionPolicy(cfg)
+    try:
+        tensors = load_file(str(weights))
+    except Exception as exc:  # noqa: BLE001
+        raise CheckpointError(f"{weights}: unreadable weights ({exc})") from exc
+    try:
+        policy.load_state_dict(tensors, strict=True)
+    except RuntimeError as exc:
+        raise CheckpointError(f"{path}: weights do not match the config: {exc}") from exc
+    return policy.to(device), meta

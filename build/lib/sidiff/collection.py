@@ -1,0 +1,259 @@
+"""Demonstration collection: teachers run through ``torchrl.collectors.Collector`` over
+``PegInHoleEnv``; finished episodes are filtered (paper Sec. IV-A) and written, one item per policy
+tick, to a TensorDict replay buffer on disk (schema in :mod:`sidiff.data`).
+
+Search demonstrations: ``schedule="search_only"`` with Algorithm 1 (Teacher-R by default), placed in
+contact within ``task.max_offset`` of the hole; kept when the search succeeds (``task.switch_depth``
+reached and held ``task.search_hold``) within ``max_duration`` (2.5 s). Insertion demonstrations:
+``schedule="single_stage"`` with the wiggle teacher from near-aligned starts (within
+``task.insertion_offset``); kept when they succeed. The task is one :class:`~sidiff.config.TaskConfig`.
+
+The output folder holds the buffer and ``sidiff_buffer.json`` with per-episode records (kind, success,
+duration, kept) and the trial counters; collecting again into the same folder resumes: trials already
+run are neither lost nor repeated.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import shutil
+from collections import defaultdict
+from dataclasses import asdict, dataclass, field
+from functools import partial
+from pathlib import Path
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torchrl.envs import TransformedEnv
+from tqdm import tqdm
+
+from sidiff.config import TaskConfig, load_scene_config, load_task_config
+from sidiff.data import DatasetError, load_buffer, make_buffer, save_buffer
+from sidiff.env import PegInHoleEnv
+from sidiff.teachers import InsertionTeacher, SearchTeacher
+
+__all__ = ["CollectConfig", "collect", "filter_episode", "make_collector", "make_env", "make_teacher"]
+
+
+@dataclass(frozen=True)
+class CollectConfig:
+    """What to collect. Counts are trials (attempts), as in the paper: 300 search trials, 1,500
+    insertion demonstrations. ``max_duration``: search demonstrations finished later are dropped [s].
+    ``task``: offsets, hold and cut-off (``envs/task.toml``)."""
+
+    shape: str = "cuboid"
+    search_trials: int = 300
+    insertion_trials: int = 1500
+    num_envs: int = 16
+    max_duration: float = 2.5
+    randomized: bool = True
+    seed: int = 0
+    record: str | None = None
+    record_worlds: int = 0
+    workers: int = 1
+    task: TaskConfig = field(default_factory=load_task_config)
+
+    def __post_init__(self) -> None:
+        if self.search_trials < 0 or self.insertion_trials < 0 or self.num_envs < 1:
+            raise ValueError(f"trial counts must be >= 0 and num_envs >= 1, got {self.search_trials}, "
+                             f"{self.insertion_trials}, {self.num_envs}")
+        if not isinstance(self.workers, int) or self.workers < 1:
+            raise ValueError(f"workers must be a positive int, got {self.workers!r}")
+        if self.workers > 1 and self.record and self.record_worlds > 0:
+            raise ValueError("recording (record=...) needs the env in this process: use workers=1")
+        if not self.max_duration > 0:
+            raise ValueError(f"max_duration must be positive, got {self.max_duration!r}")
+
+
+def filter_episode(kind: str, success: bool, duration: float, max_duration: float) -> bool:
+    """The paper's filter: search episodes are kept when successful within ``max_duration`` [s];
+    insertion episodes when successful."""
+    if kind == "search":
+        return success and duration <= max_duration + 1e-9
+    if kind == "insertion":
+        return success
+    raise ValueError(f"unknown episode kind {kind!r}")
+
+
+def _episodes(collector, total_needed: int):
+    """Yield finished episodes (TensorDict [T]) from a collector's [env, time] batches (or the
+    [worker, env, time] batches of a ``MultiSyncCollector`` with ``cat_results="stack"``)."""
+    pending: dict[tuple[int, int], list[TensorDictBase]] = defaultdict(list)
+    finished = 0
+    for batch in collector:
+        if batch.ndim == 3:
+            batch = batch.reshape(-1, batch.shape[-1])
+        n, t = batch.batch_size
+        for i in range(n):
+            row = batch[i]
+            traj = row["collector", "traj_ids"]
+            done = row["next", "done"].reshape(t)
+            for k in range(t):
+                key = (i, int(traj[k]))  # a trajectory is unique per row of the batch
+                pending[key].append(row[k])
+                if bool(done[k]):
+                    steps = pending.pop(key)
+                    yield torch.stack(steps)
+                    finished += 1
+                    if finished >= total_needed:
+                        return
+
+
+def make_env(kind: str, cfg: CollectConfig, seed: int) -> PegInHoleEnv:
+    """The env of one collection ``kind`` ("search" or "insertion"); a module-level function, so
+    that ``functools.partial(make_env, ...)`` pickles into collector worker processes."""
+    if kind == "search":
+        return PegInHoleEnv(cfg.shape, num_envs=cfg.num_envs, seed=seed, schedule="search_only", task=cfg.task)
+    if kind == "insertion":
+        task = dataclasses.replace(cfg.task, max_offset=max(cfg.task.insertion_offset, 1e-9))
+        return PegInHoleEnv(cfg.shape, num_envs=cfg.num_envs, seed=seed, schedule="single_stage", task=task)
+    raise ValueError(f"unknown collection kind {kind!r}")
+
+
+def _tick() -> float:
+    """The env's tick: the scene config's decimation x dt (the envs here use the scene's decimation)."""
+    return load_scene_config().controller.tick
+
+
+def make_teacher(kind: str, cfg: CollectConfig, seed: int):
+    """The teacher of one collection ``kind``, with its own per-world state (one per worker), at the envs'
+    tick and with the config's task."""
+    if kind == "search":
+        return SearchTeacher(cfg.num_envs, randomized=cfg.randomized, task=cfg.task, seed=seed, tick_dt=_tick())
+    if kind == "insertion":
+        return InsertionTeacher(cfg.num_envs, tick_dt=_tick())
+    raise ValueError(f"unknown collection kind {kind!r}")
+
+
+def make_collector(kind: str, cfg: CollectConfig, seed: int):
+    """``(collector, env or None)``: a ``Collector`` over one env in this process (a ``TransformedEnv`` with a
+    :class:`~sidiff.viz.RerunRecorder` when ``cfg.record``), or with
+    ``cfg.workers > 1`` a ``MultiSyncCollector`` with one env and one teacher per worker process,
+    each seeded apart (seed + 7919 * worker)."""
+    from torchrl.collectors import Collector, MultiSyncCollector  # noqa: PLC0415
+
+    frames = cfg.num_envs * 50
+    if cfg.workers == 1:
+        env = make_env(kind, cfg, seed)
+        if cfg.record and cfg.record_worlds > 0:
+            from sidiff.viz import RerunRecorder  # noqa: PLC0415
+
+            path = Path(cfg.record)
+            path = path.with_name(f"{path.stem}_{kind}{path.suffix or '.rrd'}")
+            env = TransformedEnv(env, RerunRecorder(path, worlds=list(range(min(cfg.record_worlds, cfg.num_envs)))))
+        return Collector(env, policy=make_teacher(kind, cfg, seed), frames_per_batch=frames, total_frames=-1), env
+    seeds = [seed + 7919 * w for w in range(cfg.workers)]
+    collector = MultiSyncCollector(
+        [partial(make_env, kind, cfg, s) for s in seeds],
+        policy_factory=[partial(make_teacher, kind, cfg, s) for s in seeds],
+        frames_per_batch=frames * cfg.workers, total_frames=-1, cat_results="stack",
+    )
+    return collector, None
+
+
+def collect(out_dir: str | Path, cfg: CollectConfig | None = None, *, progress: bool = True,
+            save_every: int = 16) -> dict:
+    """Collect into ``out_dir`` (created or resumed). Returns the summary dict (also in the sidecar)."""
+    cfg = cfg or CollectConfig()
+    out = Path(out_dir)
+    max_ticks = int(round(cfg.task.max_time / _tick())) + 1
+    capacity = max(1, (cfg.search_trials + cfg.insertion_trials) * max_ticks)
+    state = {"config": asdict(cfg), "episodes": [], "trials": {"search": 0, "insertion": 0}}
+    scratch = out.with_name(out.name + ".scratch")  # live memmaps; the saved buffer is ``out``
+    if scratch.exists():
+        shutil.rmtree(scratch)
+    rb = None
+    if (out / "sidiff_buffer.json").is_file():
+        meta = json.loads((out / "sidiff_buffer.json").read_text())
+        if meta.get("config", {}).get("shape") != cfg.shape:
+            raise DatasetError(f"{out} holds {meta.get('config', {}).get('shape')!r} demonstrations, not {cfg.shape!r}")
+        state["episodes"] = meta.get("episodes", [])
+        state["trials"] = meta.get("trials", state["trials"])
+        if int(meta.get("len", 0)) > 0:
+            old = load_buffer(out)
+            rb = make_buffer(max(capacity, len(old)), scratch)
+            rb.extend(old.storage[: len(old)].clone())
+            del old
+    if rb is None:
+        rb = make_buffer(capacity, scratch)
+    next_episode = len(state["episodes"])
+
+    def save():
+        # write beside, then swap: an interrupt never leaves a half-written buffer behind
+        tmp = out.with_name(out.name + ".partial")
+        if tmp.exists():
+            shutil.rmtree(tmp)
+        save_buffer(rb, tmp, **state)
+        if out.exists():
+            trash = out.with_name(out.name + ".old")
+            if trash.exists():
+                shutil.rmtree(trash)
+            os.replace(out, trash)
+            os.replace(tmp, out)
+            shutil.rmtree(trash)
+        else:
+            os.replace(tmp, out)
+
+    for kind, target in (("search", cfg.search_trials), ("insertion", cfg.insertion_trials)):
+        remaining = target - int(state["trials"][kind])
+        if remaining <= 0:
+            continue
+        # a fresh seed per resumed chunk, so a resumed run does not replay the trials it already ran
+        seed = cfg.seed * 1000 + (0 if kind == "search" else 500) + int(state["trials"][kind])
+        collector, env = make_collector(kind, cfg, seed)
+        bar = tqdm(total=target, initial=target - remaining, desc=f"{kind} trials", unit="ep", disable=not progress)
+        since_save = 0
+        try:
+            for ep in _episodes(collector, remaining):
+                nxt = ep["next"]
+                success = bool(nxt["success"][-1])
+                duration = float(nxt["time"][-1])
+                keep = filter_episode(kind, success, duration, cfg.max_duration)
+                if keep:
+                    steps = ep.batch_size[0]
+                    rb.extend(TensorDict({
+                        "observation": ep["observation"].float(),
+                        "action": ep["action"].float(),
+                        "mode": ep["mode"].reshape(steps).long(),
+                        "episode": torch.full((steps,), next_episode, dtype=torch.long),
+                        "time": ep["time"].reshape(steps).float(),
+                    }, [steps]))
+                state["episodes"].append({"id": next_episode, "kind": kind, "success": success,
+                                          "duration": duration, "kept": keep, "steps": int(ep.batch_size[0])})
+                state["trials"][kind] = int(state["trials"][kind]) + 1
+                next_episode += 1
+                since_save += 1
+                bar.update(1)
+                if since_save >= save_every:
+                    save()
+                    since_save = 0
+        finally:
+            collector.shutdown()
+            bar.close()
+            if isinstance(env, TransformedEnv):
+                env.transform.close()
+            save()
+    summary = summarize(state["episodes"], rb)
+    state["summary"] = summary
+    save()
+    rb = None  # release the live memmaps before removing them
+    shutil.rmtree(scratch, ignore_errors=True)
+    return summary
+
+
+def summarize(episodes: list[dict], rb) -> dict:
+    out = {}
+    for kind in ("search", "insertion"):
+        eps = [e for e in episodes if e["kind"] == kind]
+        kept = [e for e in eps if e["kept"]]
+        dur = [e["duration"] for e in kept]
+        out[kind] = {"trials": len(eps), "kept": len(kept), "successes": sum(e["success"] for e in eps),
+                     "mean_kept_duration": sum(dur) / len(dur) if dur else None}
+    if len(rb):
+        modes = rb.storage[: len(rb)]["mode"]
+        out["samples"] = {"search": int((modes == 0).sum()), "insertion": int((modes == 1).sum())}
+    else:
+        out["samples"] = {"search": 0, "insertion": 0}
+    return out

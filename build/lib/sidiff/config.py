@@ -1,0 +1,294 @@
+"""Scene, contact and controller configuration: dataclasses are the schema, ``envs/scene.toml``
+holds the values (explained in docs/physics.md)."""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import dataclass, fields
+from functools import cache
+from pathlib import Path
+
+__all__ = [
+    "RobotConfig",
+    "HoleConfig",
+    "ContactConfig",
+    "ControllerConfig",
+    "SafetyConfig",
+    "SceneConfig",
+    "TaskConfig",
+    "ProtocolConfig",
+    "ENVS_DIR",
+    "SCENE_FILE",
+    "TASK_FILE",
+    "CHAMFER_ANGLE_RANGE",
+    "load_scene_config",
+    "load_task_config",
+    "load_protocol_config",
+]
+
+#: Folder of the shipped data files (scene, task, shapes). It is package data, inside the installed package;
+#: in a source checkout the top-level ``envs/`` is a link to it, the place to read and edit them.
+ENVS_DIR = Path(__file__).resolve().parent / "envs"
+SCENE_FILE = ENVS_DIR / "scene.toml"
+TASK_FILE = ENVS_DIR / "task.toml"
+
+
+def _positive(owner: str, **values: float) -> None:
+    for key, val in values.items():
+        if not (isinstance(val, (int, float)) and math.isfinite(val) and val > 0):
+            raise ValueError(f"{owner}.{key} must be a positive finite number, got {val!r}")
+
+
+@dataclass(frozen=True)
+class RobotConfig:
+    armature: float = 0.1
+    home_q: tuple[float, ...] = (0.0, -0.3, 0.0, -2.2, 0.0, 1.9, 0.785398)
+    finger_opening: float = 0.0125
+    finger_kp: float = 200.0
+    finger_kd: float = 5.0
+    #: Coulomb friction of joints 1-7 [N m] (MuJoCo ``frictionloss``); the wrist-sensor wrench excludes it.
+    joint_friction: tuple[float, ...] = (0.0,) * 7
+    #: Tilt compliance of the grasp about the TCP's x and y axes [N m/rad]; 0 = the peg is rigid in the hand.
+    grasp_stiffness: float = 0.0
+    grasp_damping: float = 0.05      # [N m s/rad]
+    grasp_armature: float = 1.0e-4   # [kg m^2]: keeps the stiff tilt spring stable at the 1 ms step
+    #: Torque limits of joints 1-7 [N m] (the Panda's datasheet); the controller clips its command to them.
+    effort_limit: tuple[float, ...] = (87.0, 87.0, 87.0, 87.0, 12.0, 12.0, 12.0)
+
+    def __post_init__(self) -> None:
+        _positive("robot", armature=self.armature, finger_kp=self.finger_kp, finger_kd=self.finger_kd)
+        for name in ("grasp_stiffness", "grasp_damping", "grasp_armature"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
+                raise ValueError(f"robot.{name} must be a non-negative finite number, got {v!r}")
+        if len(self.effort_limit) != 7 or not all(
+                isinstance(v, (int, float)) and math.isfinite(v) and v > 0 for v in self.effort_limit):
+            raise ValueError(f"robot.effort_limit needs 7 positive finite values [N m], got {self.effort_limit!r}")
+        if len(self.home_q) != 7:
+            raise ValueError(f"robot.home_q needs 7 joint angles, got {len(self.home_q)}")
+        if len(self.joint_friction) != 7 or not all(
+                isinstance(v, (int, float)) and math.isfinite(v) and v >= 0 for v in self.joint_friction):
+            raise ValueError("robot.joint_friction needs 7 non-negative finite values [N m], "
+                             f"got {self.joint_friction!r}")
+
+
+#: Allowed angle of a chamfer face from the hole axis [deg] (here and in every shape spec).
+CHAMFER_ANGLE_RANGE = (10.0, 80.0)
+
+
+@dataclass(frozen=True)
+class HoleConfig:
+    position: tuple[float, float, float] = (0.5, 0.0, 0.2)
+    chamfer: float = 1.0e-3
+    chamfer_angle: float = 45.0
+    peg_grip_offset: float = 0.02
+
+    def __post_init__(self) -> None:
+        if len(self.position) != 3:
+            raise ValueError(f"hole.position needs 3 coordinates, got {self.position!r}")
+        if not (math.isfinite(self.chamfer) and self.chamfer >= 0):
+            raise ValueError(f"hole.chamfer must be >= 0, got {self.chamfer!r}")
+        lo, hi = CHAMFER_ANGLE_RANGE
+        if not (math.isfinite(self.chamfer_angle) and lo <= self.chamfer_angle <= hi):
+            raise ValueError(f"hole.chamfer_angle must lie in [{lo}, {hi}] deg, got {self.chamfer_angle!r}")
+
+
+@dataclass(frozen=True)
+class ContactConfig:
+    friction: float = 0.3
+    torsional_friction: float = 0.0
+    rolling_friction: float = 0.0
+    timeconst: float = 0.005
+    dampratio: float = 1.0
+    solimp: tuple[float, ...] = (0.95, 0.99, 0.001, 0.5, 2.0)
+    peg_density: float = 2700.0
+    cone: str = "elliptic"
+    iterations: int = 50
+    ls_iterations: int = 20
+
+    def __post_init__(self) -> None:
+        _positive("contact", timeconst=self.timeconst, dampratio=self.dampratio, peg_density=self.peg_density)
+        if not (math.isfinite(self.friction) and self.friction >= 0):
+            raise ValueError(f"contact.friction must be >= 0, got {self.friction!r}")
+        if self.cone not in ("elliptic", "pyramidal"):
+            raise ValueError(f"contact.cone must be 'elliptic' or 'pyramidal', got {self.cone!r}")
+        if len(self.solimp) != 5:
+            raise ValueError(f"contact.solimp needs 5 values, got {self.solimp!r}")
+
+
+@dataclass(frozen=True)
+class ControllerConfig:
+    dt: float = 1.0e-3
+    stiffness: tuple[float, ...] = (523.91,) * 6
+    damping: tuple[float, ...] = (24.98,) * 6
+    nullspace_stiffness: float = 10.0
+    nullspace_damping: float = 2.0
+    filter_cutoff: float = 30.0
+    decimation: int = 10
+    history_steps: int = 7
+
+    @property
+    def tick(self) -> float:
+        """Length of one policy tick [s]: ``decimation`` steps of ``dt``."""
+        return self.dt * self.decimation
+
+    def __post_init__(self) -> None:
+        _positive("controller", dt=self.dt, filter_cutoff=self.filter_cutoff)
+        if len(self.stiffness) != 6 or len(self.damping) != 6:
+            raise ValueError("controller.stiffness and controller.damping need 6 values each")
+        if self.filter_cutoff >= 0.5 / self.dt:
+            raise ValueError(f"controller.filter_cutoff {self.filter_cutoff} Hz is above the Nyquist rate")
+        if self.decimation < 1 or self.history_steps < 1:
+            raise ValueError(f"controller.decimation and history_steps must be >= 1, got "
+                             f"{self.decimation}, {self.history_steps}")
+
+
+@dataclass(frozen=True)
+class SafetyConfig:
+    max_joint_velocity: float = 10.0
+
+    def __post_init__(self) -> None:
+        _positive("safety", max_joint_velocity=self.max_joint_velocity)
+
+
+@dataclass(frozen=True)
+class SceneConfig:
+    robot: RobotConfig = RobotConfig()
+    hole: HoleConfig = HoleConfig()
+    contact: ContactConfig = ContactConfig()
+    controller: ControllerConfig = ControllerConfig()
+    safety: SafetyConfig = SafetyConfig()
+
+
+def _section(cls, raw: dict, name: str, path: str = "scene config"):
+    known = {f.name for f in fields(cls)}
+    unknown = set(raw) - known
+    if unknown:
+        raise ValueError(f"{path} [{name}]: unknown keys {sorted(unknown)}")
+    try:
+        return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in raw.items()})
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"{path} [{name}]: {exc}") from exc
+
+
+def _read_toml(path: str) -> dict:
+    try:
+        with open(path, "rb") as fh:
+            return tomllib.load(fh)
+    except tomllib.TOMLDecodeError as exc:
+        raise ValueError(f"{path}: not valid TOML ({exc})") from exc
+    except OSError as exc:
+        raise ValueError(f"{path}: cannot read the config file ({exc.strerror})") from exc
+
+
+@cache
+def _load(path: str) -> SceneConfig:
+    raw = _read_toml(path)
+    parts = {"robot": RobotConfig, "hole": HoleConfig, "contact": ContactConfig,
+             "controller": ControllerConfig, "safety": SafetyConfig}
+    unknown = set(raw) - set(parts)
+    if unknown:
+        raise ValueError(f"{path}: unknown sections {sorted(unknown)}")
+    return SceneConfig(**{k: _section(cls, raw.get(k, {}), k, path) for k, cls in parts.items()})
+
+
+def load_scene_config(path: Path | None = None) -> SceneConfig:
+    """Read the scene config (default: the shipped ``envs/scene.toml``)."""
+    return _load(str(path or SCENE_FILE))
+
+
+# -- the task and the evaluation protocol ------------------------------------------------------------
+
+def _number(owner: str, key: str, val, *, lo: float | None = None, hi: float | None = None,
+            lo_open: bool = False) -> None:
+    """``val`` must be a real number (not a bool, not a string) within the bounds, else a ValueError naming
+    ``owner.key`` and the value."""
+    if isinstance(val, bool) or not isinstance(val, (int, float)) or not math.isfinite(val):
+        raise ValueError(f"{owner}.{key} must be a finite number, got {val!r}")
+    if lo is not None and (val <= lo if lo_open else val < lo):
+        raise ValueError(f"{owner}.{key} must be {'>' if lo_open else '>='} {lo}, got {val!r}")
+    if hi is not None and val > hi:
+        raise ValueError(f"{owner}.{key} must be <= {hi}, got {val!r}")
+
+
+@dataclass(frozen=True)
+class TaskConfig:
+    """The peg-in-hole task (values in ``envs/task.toml``; lengths [m], times [s]).
+
+    Attributes:
+        switch_depth: z displacement at which the search ends: the two-stage schedule switches to the
+            insertion mode there and Algorithm 1 stops there (its z_max).
+        search_hold: Algorithm 1 holds its last F_ff this long after reaching ``switch_depth``; a search
+            demonstration ends (and counts as a success) once the peg has stayed that long past it.
+        switch_hold: how long the peg must stay past ``switch_depth`` before the two-stage switch
+            (0: at once, as SI-Diff executes).
+        max_time: trial cut-off; a trial without success by then is truncated.
+        success_tolerance: success once z_disp >= insertion depth - tolerance (the impedance law
+            approaches its desired pose asymptotically).
+        max_offset: radius of the uniformly drawn x-y misalignment of a training trial.
+        insertion_offset: radius of the misalignment of an insertion demonstration (near-aligned).
+    """
+
+    switch_depth: float = 3.0e-3
+    search_hold: float = 0.25
+    switch_hold: float = 0.0
+    max_time: float = 6.0
+    success_tolerance: float = 5.0e-4
+    max_offset: float = 5.0e-3
+    insertion_offset: float = 2.0e-4
+
+    def __post_init__(self) -> None:
+        _number("task", "switch_depth", self.switch_depth, lo=0.0, lo_open=True, hi=0.05)
+        _number("task", "search_hold", self.search_hold, lo=0.0)
+        _number("task", "switch_hold", self.switch_hold, lo=0.0)
+        _number("task", "max_time", self.max_time, lo=0.0, lo_open=True)
+        _number("task", "success_tolerance", self.success_tolerance, lo=0.0)
+        _number("task", "max_offset", self.max_offset, lo=0.0, lo_open=True, hi=0.02)
+        _number("task", "insertion_offset", self.insertion_offset, lo=0.0, hi=0.02)
+
+
+@dataclass(frozen=True)
+class ProtocolConfig:
+    """The evaluation protocol (``envs/task.toml`` ``[protocol]``): ``regions`` sectors of 360/regions
+    degrees counted counter-clockwise from +x, at each of ``distances`` [m] from the hole centre,
+    ``trials`` trials spread over each sector; the task's ``max_time`` is the cut-off."""
+
+    regions: int = 8
+    distances: tuple[float, ...] = (0.002, 0.003, 0.004, 0.005)
+    trials: int = 3
+
+    def __post_init__(self) -> None:
+        for key in ("regions", "trials"):
+            v = getattr(self, key)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                raise ValueError(f"protocol.{key} must be a positive integer, got {v!r}")
+        if not self.distances:
+            raise ValueError("protocol.distances needs at least one distance [m]")
+        for d in self.distances:
+            _number("protocol", "distances", d, lo=0.0, hi=0.02)
+
+    @property
+    def num_trials(self) -> int:
+        """Trials of one shape and method: regions x distances x trials (96 by default)."""
+        return self.regions * len(self.distances) * self.trials
+
+
+@cache
+def _load_task(path: str) -> tuple[TaskConfig, ProtocolConfig]:
+    raw = _read_toml(path)
+    unknown = set(raw) - {"task", "protocol"}
+    if unknown:
+        raise ValueError(f"{path}: unknown sections {sorted(unknown)}")
+    return _section(TaskConfig, raw.get("task", {}), "task", path), _section(
+        ProtocolConfig, raw.get("protocol", {}), "protocol", path)
+
+
+def load_task_config(path: Path | None = None) -> TaskConfig:
+    """Read the task config (default: the shipped ``envs/task.toml``)."""
+    return _load_task(str(path or TASK_FILE))[0]
+
+
+def load_protocol_config(path: Path | None = None) -> ProtocolConfig:
+    """Read the evaluation protocol (default: ``[protocol]`` of the shipped ``envs/task.toml``)."""
+    return _load_task(str(path or TASK_FILE))[1]

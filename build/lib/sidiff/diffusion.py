@@ -1,0 +1,319 @@
+"""Mode-conditioned force-domain DDPM (paper Sec. III-B).
+
+The action a = F_ff (6,) [N, N m] in E is denoised from Gaussian noise in 50 DDPM steps (linear
+betas 1e-4..0.02, epsilon prediction) conditioned on the 36-D observation and the mode token
+(0 = search, 1 = insertion). The noise estimator follows TacDiffusion's family: the current and the
+previous 18-D frames, the noisy action and the diffusion step are embedded apart (width 128) and
+combined by an FC network (hidden 512) or a small transformer; the learnable mode embedding
+E in R^{2x128} (Eq. 9) is a token prepended to these robot-state tokens (CLS-style).
+
+Why not ``torchrl.modules.DiffusionActor``: it takes one input key, samples with a raw integer
+timestep and has no place for a mode token or for normalisation statistics; this module keeps
+TorchRL's interface (a ``TensorDictModule`` with in_keys ``observation``, ``mode`` and out_key
+``action``) and owns the schedule so the conditioning path runs once per chain, not 50 times.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+
+import torch
+from torch import nn
+
+from sidiff.layout import ACT_DIM, FRAME_DIM, NUM_MODES, OBS_DIM
+
+__all__ = ["DiffusionConfig", "DDPMSchedule", "NoiseEstimator", "ForceDiffusionPolicy", "make_actor"]
+
+
+
+@dataclass(frozen=True)
+class DiffusionConfig:
+    """Schema of the policy (saved in every checkpoint).
+
+    Attributes:
+        arch: ``"fc"`` or ``"transformer"`` noise estimator.
+        embed_dim: token width (128). hidden_dim: FC hidden width / transformer FF width (512).
+        steps: DDPM steps N (50). beta_start, beta_end: linear schedule (1e-4, 0.02).
+        use_mode: prepend the learnable mode token; False is the "no mode embedding" ablation and
+            the TacDiffusion single-mode baseline.
+        num_modes: size of the mode dictionary D (2).
+        layers, heads: transformer depth and heads.
+    """
+
+    arch: str = "fc"
+    embed_dim: int = 128
+    hidden_dim: int = 512
+    steps: int = 50
+    beta_start: float = 1.0e-4
+    beta_end: float = 0.02
+    use_mode: bool = True
+    num_modes: int = NUM_MODES
+    layers: int = 2
+    heads: int = 4
+
+    def __post_init__(self) -> None:
+        if self.arch not in ("fc", "transformer"):
+            raise ValueError(f"arch must be 'fc' or 'transformer', got {self.arch!r}")
+        if self.steps < 1:
+            raise ValueError(f"steps must be >= 1, got {self.steps}")
+        if not 0.0 < self.beta_start < self.beta_end < 1.0:
+            raise ValueError(f"need 0 < beta_start < beta_end < 1, got {self.beta_start}, {self.beta_end}")
+        if self.embed_dim % self.heads:
+            raise ValueError(f"embed_dim {self.embed_dim} must be divisible by heads {self.heads}")
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+class DDPMSchedule(nn.Module):
+    """Linear-beta DDPM schedule (buffers, so it moves with the model)."""
+
+    def __init__(self, steps: int, beta_start: float, beta_end: float) -> None:
+        super().__init__()
+        betas = torch.linspace(beta_start, beta_end, steps, dtype=torch.float64)
+        alphas = 1.0 - betas
+        abar = torch.cumprod(alphas, 0)
+        self.steps = steps
+        for name, val in {"betas": betas, "alphas": alphas, "alpha_bar": abar,
+                          "sqrt_abar": abar.sqrt(), "sqrt_1m_abar": (1 - abar).sqrt(),
+                          "coef_eps": betas / (1 - abar).sqrt(), "inv_sqrt_alpha": alphas.rsqrt(),
+                          "sigma": betas.sqrt()}.items():
+            self.register_buffer(name, val.float(), persistent=False)
+        # sigma with no noise at the last step (k = 0), for the FC sampler's per-chain noise term
+        sigma_step = betas.sqrt()
+        sigma_step[0] = 0.0
+        self.register_buffer("sigma_step", sigma_step.float(), persistent=False)
+        # Host copies for the sampling loop (no device sync per step, CUDA-graph capturable).
+        self.host = {k: v.tolist() for k, v in {"inv_sqrt_alpha": alphas.rsqrt(), "coef_eps": betas / (1 - abar).sqrt(),
+                                                "sigma": betas.sqrt(), "sqrt_abar": abar.sqrt(),
+                                                "sqrt_1m_abar": (1 - abar).sqrt()}.items()}
+
+    def add_noise(self, a0: torch.Tensor, t: torch.Tensor, eps: torch.Tensor) -> torch.Tensor:
+        """q(a_t | a_0): sqrt(abar_t) a_0 + sqrt(1 - abar_t) eps, t (B,) int in [0, steps)."""
+        return self.sqrt_abar[t, None] * a0 + self.sqrt_1m_abar[t, None] * eps
+
+
+def _sinusoidal(t: torch.Tensor, dim: int) -> torch.Tensor:
+    half = dim // 2
+    freqs = torch.exp(-math.log(10000.0) * torch.arange(half, device=t.device, dtype=torch.float32) / half)
+    arg = t.float()[:, None] * freqs[None]
+    return torch.cat([arg.sin(), arg.cos()], dim=1)
+
+
+class NoiseEstimator(nn.Module):
+    """epsilon_hat(e_m, o, a_t, t) of Eq. 7, split into a condition part (computed once per chain)
+    and a per-step part."""
+
+    def __init__(self, cfg: DiffusionConfig) -> None:
+        super().__init__()
+        d = cfg.embed_dim
+        self.cfg = cfg
+        self.embed_cur = nn.Linear(FRAME_DIM, d)
+        self.embed_prev = nn.Linear(FRAME_DIM, d)
+        self.embed_act = nn.Linear(ACT_DIM, d)
+        self.embed_time = nn.Sequential(nn.Linear(d, d), nn.Mish(), nn.Linear(d, d))
+        self.mode_embedding = nn.Embedding(cfg.num_modes, d) if cfg.use_mode else None
+        n_cond = 3 if cfg.use_mode else 2
+        if cfg.arch == "fc":
+            # First FC layer over the concatenated tokens [e_m, e_cur, e_prev, e_t, e_a], written as
+            # one block per token so that the condition blocks are evaluated once per chain.
+            self.cond_proj = nn.Linear(n_cond * d, cfg.hidden_dim)
+            self.step_proj = nn.Linear(2 * d, cfg.hidden_dim, bias=False)
+            self.trunk = nn.Sequential(nn.Mish(), nn.Linear(cfg.hidden_dim, cfg.hidden_dim), nn.Mish(),
+                                       nn.Linear(cfg.hidden_dim, cfg.hidden_dim), nn.Mish(),
+                                       nn.Linear(cfg.hidden_dim, ACT_DIM))
+        else:
+            layer = nn.TransformerEncoderLayer(d, cfg.heads, cfg.hidden_dim, dropout=0.0, batch_first=True,
+                                               activation="gelu", norm_first=True)
+            self.encoder = nn.TransformerEncoder(layer, cfg.layers, enable_nested_tensor=False)
+            self.pos = nn.Parameter(torch.zeros(n_cond + 2, d))
+            self.head = nn.Sequential(nn.LayerNorm(d), nn.Linear(d, ACT_DIM))
+        self.register_buffer("time_table", _sinusoidal(torch.arange(cfg.steps), d), persistent=False)
+
+    def condition(self, obs: torch.Tensor, mode: torch.Tensor | None) -> torch.Tensor:
+        """Condition tokens (B, n_cond, d) from normalised obs (B, 36) and mode (B,) int64."""
+        toks = [self.embed_cur(obs[:, :FRAME_DIM]), self.embed_prev(obs[:, FRAME_DIM:])]
+        if self.mode_embedding is not None:
+            toks.insert(0, self.mode_embedding(mode))
+        return torch.stack(toks, dim=1)
+
+    def prepare(self, cond: torch.Tensor) -> torch.Tensor:
+        """Per-chain constant part: FC -> first-layer contribution (B, hidden); transformer -> tokens."""
+        if self.cfg.arch == "fc":
+            return self.cond_proj(cond.flatten(1))
+        return cond
+
+    def step(self, prepared: torch.Tensor, a_t: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+        """eps_hat (B, 6) for noisy action a_t (B, 6) at steps t (B,) int64."""
+        e_t = self.embed_time(self.time_table[t])
+        e_a = self.embed_act(a_t)
+        if self.cfg.arch == "fc":
+            return self.trunk(prepared + self.step_proj(torch.cat([e_t, e_a], dim=1)))
+        toks = torch.cat([prepared, e_t[:, None], e_a[:, None]], dim=1) + self.pos
+        return self.head(self.encoder(toks)[:, -1])
+
+    def forward(self, obs: torch.Tensor, mode: torch.Tensor | None, a_t: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+        return self.step(self.prepare(self.condition(obs, mode)), a_t, t)
+
+    def fused_step_tables(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """FC only, for inference: the per-step first-layer terms folded into tables. The time path
+        (sinusoid -> MLP -> projection) depends on t alone, and the action embedding is linear, so
+        step_proj([e_t, e_a]) = T[t] + W a + c exactly. Returns T (steps, hidden), W (hidden, 6), c."""
+        d = self.cfg.embed_dim
+        w_t, w_a = self.step_proj.weight[:, :d], self.step_proj.weight[:, d:]
+        table = self.embed_time(self.time_table) @ w_t.T
+        return table, w_a @ self.embed_act.weight, w_a @ self.embed_act.bias
+
+
+class ForceDiffusionPolicy(nn.Module):
+    """DDPM over F_ff with observation/action normalisation.
+
+    Inputs: observation (B, 36) in the order of :mod:`sidiff.layout`, mode (B,) or (B, 1) int64.
+    Output: F_ff (B, 6) [N, N m].
+    """
+
+    def __init__(self, cfg: DiffusionConfig | None = None) -> None:
+        super().__init__()
+        self.cfg = cfg or DiffusionConfig()
+        self.net = NoiseEstimator(self.cfg)
+        self.schedule = DDPMSchedule(self.cfg.steps, self.cfg.beta_start, self.cfg.beta_end)
+        for name, dim in (("obs", OBS_DIM), ("act", ACT_DIM)):
+            self.register_buffer(f"{name}_mean", torch.zeros(dim))
+            self.register_buffer(f"{name}_std", torch.ones(dim))
+
+    def set_normalization(self, obs: torch.Tensor, act: torch.Tensor) -> None:
+        """Fit mean/std of observations (N, 36) and actions (N, 6) from data."""
+        self.obs_mean.copy_(obs.float().mean(0))
+        self.obs_std.copy_(obs.float().std(0).clamp_min(1e-6))
+        self.act_mean.copy_(act.float().mean(0))
+        self.act_std.copy_(act.float().std(0).clamp_min(1e-6))
+
+    def _inputs(self, obs: torch.Tensor, mode: torch.Tensor | None, validate: bool = True):
+        if obs.dim() != 2 or obs.shape[-1] != OBS_DIM:
+            raise ValueError(f"observation must have shape (B, {OBS_DIM}), got {tuple(obs.shape)}")
+        obs_n = (obs.float() - self.obs_mean) / self.obs_std
+        if not self.cfg.use_mode:
+            return obs_n, None
+        if mode is None:
+            raise ValueError("this policy is mode-conditioned: pass mode (B,) int64")
+        mode = mode.reshape(-1).long()
+        if mode.numel() != obs.shape[0]:
+            raise ValueError(f"mode must have {obs.shape[0]} entries, got {mode.numel()}")
+        bad = (mode < 0) | (mode >= self.cfg.num_modes)
+        if validate and bool(bad.any()):
+            bad_vals = mode[bad].unique().tolist()
+            raise ValueError(f"mode must lie in [0, {self.cfg.num_modes}), got bad values {bad_vals}")
+        return obs_n, mode
+
+    def loss(self, obs: torch.Tensor, mode: torch.Tensor | None, action: torch.Tensor,
+             generator: torch.Generator | None = None) -> torch.Tensor:
+        """Eq. 6: E || eps_hat(e_m, o, a_t, t) - eps ||^2 over a batch."""
+        obs_n, mode = self._inputs(obs, mode)
+        a0 = (action.float() - self.act_mean) / self.act_std
+        b = a0.shape[0]
+        t = torch.randint(0, self.cfg.steps, (b,), device=a0.device, generator=generator)
+        eps = torch.randn(a0.shape, device=a0.device, generator=generator)
+        eps_hat = self.net(obs_n, mode, self.schedule.add_noise(a0, t, eps), t)
+        return torch.mean((eps_hat - eps) ** 2)
+
+    @torch.no_grad()
+    def sample(self, obs: torch.Tensor, mode: torch.Tensor | None = None, *, sampler: str = "ddpm",
+               steps: int | None = None, generator: torch.Generator | None = None,
+               validate: bool = True) -> torch.Tensor:
+        """Denoise a_N ~ N(0, I) to a_0 (Eq. 8) and return F_ff (B, 6).
+
+        Args:
+            sampler: ``"ddpm"`` (the full 50-step chain of the paper) or ``"ddim"`` (deterministic,
+                ``steps`` evenly spaced steps, for faster inference).
+            validate: check shapes and mode values (a host sync; off inside CUDA-graph capture).
+        """
+        obs_n, mode = self._inputs(obs, mode, validate)
+        prepared = self.net.prepare(self.net.condition(obs_n, mode))
+        b = obs_n.shape[0]
+        sch = self.schedule
+        a = torch.randn(b, ACT_DIM, device=obs_n.device, generator=generator)
+        if self.cfg.arch == "fc":
+            table, w_act, b_act, layers = self._fused_fc()
+            prepared = prepared + b_act
+            mish = torch.nn.functional.mish
+            (w1, b1), (w2, b2), (w3, b3) = layers
+
+            def hidden(first: torch.Tensor, a_k: torch.Tensor) -> torch.Tensor:
+                # addmm on (in, out)-contiguous weights: at batch 1 on the CPU about 1.7x faster than
+                # nn.Linear's transposed view (docs/benchmarks.md)
+                h = mish(torch.addmm(first, a_k, w_act), inplace=True)
+                h = mish(torch.addmm(b1, h, w1), inplace=True)
+                return mish(torch.addmm(b2, h, w2), inplace=True)
+
+            def eps_at(a_k: torch.Tensor, k: int) -> torch.Tensor:
+                return torch.addmm(b3, hidden(prepared + table[k], a_k), w3)
+        else:
+            def eps_at(a_k: torch.Tensor, k: int) -> torch.Tensor:
+                return self.net.step(prepared, a_k, torch.full((b,), k, device=a_k.device, dtype=torch.long))
+        if sampler == "ddpm" and self.cfg.arch == "fc":
+            # Eight ops per step. Per chain: P[k] = prepared + T[k] for all k (small batches only) and
+            # the noise term Z[k] = sigma_k z_k - c_k b3, with c_k = coef_k / sqrt(alpha_k). Per step,
+            # a <- (a - coef_k eps) / sqrt(alpha_k) + sigma_k z_k with eps = h W3 + b3 is one add and
+            # one addmm: a <- addmm(Z[k] + a / sqrt(alpha_k), h, W3, alpha=-c_k).
+            inv_sqrt_alpha, coef = sch.host["inv_sqrt_alpha"], sch.host["coef_eps"]
+            z = torch.randn((self.cfg.steps, b, ACT_DIM), device=a.device, generator=generator)
+            noise = sch.sigma_step[:, None, None] * z - (sch.coef_eps * sch.inv_sqrt_alpha)[:, None, None] * b3
+            pre = prepared[None] + table[:, None] if b <= 64 else None  # (steps, B, hidden): small batches only
+            for k in range(self.cfg.steps - 1, -1, -1):
+                h = hidden(pre[k] if pre is not None else prepared + table[k], a)
+                a = torch.addmm(torch.add(noise[k], a, alpha=inv_sqrt_alpha[k]), h, w3,
+                                alpha=-coef[k] * inv_sqrt_alpha[k])
+        elif sampler == "ddpm":
+            # Python floats and one noise draw per chain keep the per-step work to the network.
+            inv_sqrt_alpha, coef, sigma = sch.host["inv_sqrt_alpha"], sch.host["coef_eps"], sch.host["sigma"]
+            z = torch.randn((self.cfg.steps, b, ACT_DIM), device=a.device, generator=generator)
+            for k in range(self.cfg.steps - 1, -1, -1):
+                eps = eps_at(a, k)
+                a = torch.add(a, eps, alpha=-coef[k]).mul_(inv_sqrt_alpha[k])
+                if k > 0:
+                    a.add_(z[k], alpha=sigma[k])
+        elif sampler == "ddim":
+            n = steps or 10
+            ks = torch.linspace(self.cfg.steps - 1, 0, n).round().long().tolist()
+            for i, k in enumerate(ks):
+                eps = eps_at(a, k)
+                sa, s1 = sch.host["sqrt_abar"], sch.host["sqrt_1m_abar"]
+                a0 = (a - s1[k] * eps) / sa[k]
+                if i + 1 < len(ks):
+                    kp = ks[i + 1]
+                    a = sa[kp] * a0 + s1[kp] * eps
+                else:
+                    a = a0
+        else:
+            raise ValueError(f"sampler must be 'ddpm' or 'ddim', got {sampler!r}")
+        return a * self.act_std + self.act_mean
+
+    def _fused_fc(self):
+        """Inference tables of the FC net: ``fused_step_tables`` with the action weight as (6, hidden),
+        and the trunk's three layers as ((in, out)-contiguous weight, bias) pairs. Cached until a
+        parameter changes (its storage or version counter)."""
+        params = tuple(self.net.parameters())
+        key = tuple((p.data_ptr(), p._version) for p in params)
+        cache = getattr(self, "_fc_cache", None)
+        if cache is not None and cache[0] == key:
+            return cache[1]
+        with torch.no_grad():
+            table, w_act, b_act = self.net.fused_step_tables()
+            lins = [m for m in self.net.trunk if isinstance(m, nn.Linear)]
+            layers = tuple((m.weight.detach().T.contiguous(), m.bias.detach().clone()) for m in lins)
+            value = (table.detach(), w_act.detach().T.contiguous(), b_act.detach(), layers)
+        self._fc_cache = (key, value)
+        return value
+
+    def forward(self, observation: torch.Tensor, mode: torch.Tensor | None = None) -> torch.Tensor:
+        return self.sample(observation, mode).to(observation.dtype)
+
+
+def make_actor(policy: ForceDiffusionPolicy):
+    """Wrap the policy as a ``TensorDictModule``: in_keys (``observation``, ``mode``) -> ``action``,
+    usable as the policy of a ``torchrl.collectors.Collector``."""
+    from tensordict.nn import TensorDictModule  # noqa: PLC0415
+
+    in_keys = ["observation", "mode"] if policy.cfg.use_mode else ["observation"]
+    return TensorDictModule(policy, in_keys=in_keys, out_keys=["action"])

@@ -1,0 +1,240 @@
+"""``PegInHoleEnv``: the TorchRL environment over N peg-in-hole worlds (paper Sec. IV).
+
+Keys (all with leading dimension ``num_envs``; names in :mod:`sidiff.layout`, frames in docs/frames.md):
+
+| key | shape | dtype | meaning |
+|---|---|---|---|
+| ``observation`` | (n, 36) | float32 | the 36-D model input (order of :mod:`sidiff.layout`), E frame, SI units |
+| ``mode`` | (n, 1) | int64 | 0 = search, 1 = insertion |
+| ``z_disp`` | (n, 1) | float32 | TCP displacement into the hole since the trial's start [m] |
+| ``wrench_ext`` / ``wrench_in`` / ``wrench_res`` | (n, 6) | float32 | tau_ext, tau_in, F_res = F_in + F_ext [N, N m] |
+| ``wrench_ext_mean`` | (n, 6) | float32 | tau_ext averaged over the tick's 1 kHz steps [N, N m] |
+| ``time`` | (n, 1) | float32 | time since the trial's start [s] |
+| ``success`` | (n, 1) | bool | reached the insertion depth |
+| ``action`` | (n, 6) | float32 | F_ff [N, N m] in E, held for ``decimation`` 1 kHz steps through the low-pass filter |
+| ``reward`` | (n, 1) | float32 | progress into the hole per tick / insertion depth, +1 on success |
+| ``done``, ``terminated``, ``truncated`` | (n, 1) | bool | success terminates; the cut-off or a blow-up truncates |
+
+The task (switch depth and hold, cut-off, success tolerance, offset range) is one
+:class:`~sidiff.config.TaskConfig` (``envs/task.toml``). Reset inputs (optional, in the reset TensorDict):
+``offset`` (n, 2) [m], the x-y misalignment per world (evaluation); without it offsets are drawn uniformly
+over the disk of radius ``task.max_offset``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torchrl.data import Bounded, Categorical, Composite, Unbounded
+from torchrl.envs import EnvBase
+
+from sidiff import layout as L
+from sidiff.config import SceneConfig, TaskConfig, load_task_config
+from sidiff.layout import INSERTION, SEARCH
+from sidiff.placement import sample_offsets
+from sidiff.sim import GRAPH_MODES, PegInHoleSim, resolve_backend
+
+__all__ = ["PegInHoleEnv", "SEARCH", "INSERTION", "SCHEDULES"]
+
+#: How a trial is staged (:class:`PegInHoleEnv`).
+SCHEDULES = ("two_stage", "single_stage", "search_only")
+
+
+class PegInHoleEnv(EnvBase):
+    """N peg-in-hole worlds as a TorchRL ``EnvBase`` with ``batch_size=[num_envs]``.
+
+    Args:
+        shape: shape spec name (``envs/shapes``) or spec file. clearance: override [m] (default: the spec's).
+        num_envs: worlds. device: ``"cpu"`` or ``"cuda[:k]"``; the env's tensors live there. seed:
+            placement RNG seed.
+        backend: ``"auto"`` (MuJoCo C on the CPU, MuJoCo Warp on CUDA), ``"mujoco"`` or ``"warp"``
+            (MuJoCo Warp also runs on Warp's CPU device, slowly: how the tests check it).
+        graph: MuJoCo Warp on CUDA only: ``"auto"``, ``"whole"``, ``"split"`` or ``"off"``, how a step
+            uses CUDA graphs (:mod:`sidiff.sim.graphs`).
+        schedule: ``"two_stage"`` (SI-Diff: search until the z displacement reaches ``task.switch_depth``
+            and has stayed there ``task.switch_hold``, then mode 1 with the desired pose shifted by
+            ``-(insertion_depth - switch_depth)``) or ``"single_stage"`` (TacDiffusion baseline: mode 1
+            throughout, desired pose at ``start - single_stage_depth``) or ``"search_only"`` (search
+            demonstrations: mode 0 throughout; success, and the end of the trial, once the z displacement
+            has stayed at or beyond ``switch_depth`` for ``task.search_hold``).
+        task: the task config (default ``envs/task.toml``).
+        decimation: 1 kHz steps per env step (default: ``[controller].decimation``, 10 = 100 Hz).
+        scene_cfg: scene config override.
+        switch_depth, switch_hold, max_time, max_offset, success_tolerance: overrides of the task's
+            fields of those names (``None``: the task's value).
+    """
+
+    batch_locked = True
+
+    def __init__(self, shape: str = "cuboid", *, clearance: float | None = None, num_envs: int = 1,
+                 device: str | torch.device = "cpu", seed: int = 0, schedule: str = "two_stage",
+                 task: TaskConfig | None = None, decimation: int | None = None,
+                 scene_cfg: SceneConfig | None = None, backend: str = "auto", graph: str = "auto",
+                 switch_depth: float | None = None, switch_hold: float | None = None,
+                 max_time: float | None = None, max_offset: float | None = None,
+                 success_tolerance: float | None = None) -> None:
+        backend = resolve_backend(backend, device)
+        device = torch.device(device)
+        if graph not in GRAPH_MODES:
+            raise ValueError(f"graph must be one of {GRAPH_MODES}, got {graph!r}")
+        if schedule not in SCHEDULES:
+            raise ValueError(f"schedule must be one of {SCHEDULES}, got {schedule!r}")
+        if isinstance(num_envs, bool) or not isinstance(num_envs, int) or num_envs < 1:
+            raise ValueError(f"num_envs must be a positive int, got {num_envs!r}")
+        if decimation is not None and (isinstance(decimation, bool) or not isinstance(decimation, int)
+                                       or decimation < 1):
+            raise ValueError(f"decimation must be a positive int, got {decimation!r}")
+        overrides = {k: v for k, v in (("switch_depth", switch_depth), ("switch_hold", switch_hold),
+                                       ("max_time", max_time), ("max_offset", max_offset),
+                                       ("success_tolerance", success_tolerance)) if v is not None}
+        self.task = task = dataclasses.replace(task or load_task_config(), **overrides)
+        super().__init__(device=device, batch_size=torch.Size([num_envs]))
+        self.sim = PegInHoleSim(shape, clearance=clearance, num_envs=num_envs, scene_cfg=scene_cfg,
+                                backend=backend, device=device, graph=graph)
+        self.backend = backend
+        spec = self.sim.spec
+        if schedule == "two_stage" and task.switch_depth >= spec.insertion_depth:
+            raise ValueError(f"task.switch_depth {task.switch_depth} m must be below the insertion depth "
+                             f"{spec.insertion_depth} m of {spec.name!r}")
+        self.num_envs = num_envs
+        self.schedule = schedule
+        self.switch_depth = float(task.switch_depth)
+        self.switch_hold = float(task.search_hold if schedule == "search_only" else task.switch_hold)
+        self.max_time = float(task.max_time)
+        self.max_offset = float(task.max_offset)
+        self.success_depth = spec.insertion_depth - task.success_tolerance
+        self.decimation = decimation or self.sim.cfg.controller.decimation
+        #: Length of one env step [s]: what a teacher's ``tick_dt`` must be.
+        self.tick_dt = L.tick_seconds(self.sim.dt, self.decimation)
+        self._rng = torch.Generator().manual_seed(seed)
+        n = num_envs
+        dev, fdt = self.sim.device, self.sim.dtype  # float64 on MuJoCo C, float32 on MuJoCo Warp
+        self._mode = torch.full((n,), INSERTION if schedule == "single_stage" else SEARCH, dtype=torch.long,
+                                device=dev)
+        self._start_z = torch.zeros(n, dtype=fdt, device=dev)
+        self._z_prev = torch.zeros(n, dtype=fdt, device=dev)
+        self._success = torch.zeros(n, dtype=torch.bool, device=dev)
+        self._reached = torch.full((n,), float("inf"), dtype=fdt, device=dev)  # time z first passed switch_depth
+        self._make_specs()
+
+    # -- specs ------------------------------------------------------------------------------------
+    def _make_specs(self) -> None:
+        n = self.num_envs
+        f32 = torch.float32
+        self.observation_spec = Composite(
+            observation=Unbounded((n, L.OBS_DIM), dtype=f32),
+            mode=Categorical(L.NUM_MODES, (n, 1), dtype=torch.int64),
+            z_disp=Unbounded((n, 1), dtype=f32),
+            wrench_ext=Unbounded((n, 6), dtype=f32),
+            wrench_ext_mean=Unbounded((n, 6), dtype=f32),
+            wrench_in=Unbounded((n, 6), dtype=f32),
+            wrench_res=Unbounded((n, 6), dtype=f32),
+            time=Unbounded((n, 1), dtype=f32),
+            success=Categorical(2, (n, 1), dtype=torch.bool),
+            shape=(n,),
+        )
+        # Bounded only so that random policies draw sensible wrenches; the env accepts any finite F_ff.
+        self.action_spec = Bounded(low=-10.0, high=10.0, shape=(n, L.ACT_DIM), dtype=f32)
+        self.reward_spec = Unbounded((n, 1), dtype=f32)
+        self.done_spec = Composite(
+            done=Categorical(2, (n, 1), dtype=torch.bool),
+            terminated=Categorical(2, (n, 1), dtype=torch.bool),
+            truncated=Categorical(2, (n, 1), dtype=torch.bool),
+            shape=(n,),
+        )
+
+    # -- helpers ----------------------------------------------------------------------------------
+    def _z_disp(self, tcp_z: torch.Tensor) -> torch.Tensor:
+        return self._start_z - tcp_z
+
+    def _obs_td(self, tcp_z: torch.Tensor) -> TensorDict:
+        sig = self.sim.signals
+        n = self.num_envs
+        f32 = torch.float32
+        if sig is None:
+            zeros = torch.zeros(n, 6, dtype=f32, device=self.sim.device)
+            ext = inn = zeros
+        else:  # copies: the sim updates its buffers in place (and a CUDA graph replays into them)
+            ext, inn = sig.f_ext.to(f32, copy=True), sig.f_in.to(f32, copy=True)
+        return TensorDict({
+            "observation": self.sim.observation().to(f32),
+            "mode": self._mode[:, None].clone(),
+            "z_disp": self._z_disp(tcp_z)[:, None].to(f32),
+            "wrench_ext": ext, "wrench_in": inn, "wrench_res": inn + ext,
+            "wrench_ext_mean": self.sim.f_ext_mean.to(f32, copy=True),
+            "time": self.sim.time[:, None].to(f32, copy=True),
+            "success": self._success[:, None].clone(),
+        }, batch_size=self.batch_size)
+
+    # -- EnvBase ----------------------------------------------------------------------------------
+    def _reset(self, tensordict: TensorDictBase | None, **kwargs) -> TensorDictBase:
+        n = self.num_envs
+        mask = None
+        offsets = None
+        if tensordict is not None:
+            if "_reset" in tensordict.keys():
+                mask = tensordict["_reset"].reshape(n).to(self.sim.device, torch.bool)
+            if "offset" in tensordict.keys():
+                offsets = tensordict["offset"]
+                if tuple(offsets.shape) != (n, 2) or not bool(torch.isfinite(offsets).all()):
+                    raise ValueError(f"reset 'offset' must be a finite ({n}, 2) tensor [m], got shape "
+                                     f"{tuple(offsets.shape)}")
+                too_far = offsets.norm(dim=1) > 0.02
+                if bool(too_far.any()):
+                    worlds = torch.nonzero(too_far).flatten().tolist()
+                    raise ValueError(f"reset 'offset' beyond 20 mm for worlds {worlds}")
+                offsets = offsets.to(torch.float64)
+        if mask is None:
+            mask = torch.ones(n, dtype=torch.bool, device=self.sim.device)
+        if offsets is None:
+            offsets = sample_offsets(n, self.max_offset, self._rng)
+        self.sim.reset(offsets, mask=mask)
+        p, _ = self.sim.tcp_pose()
+        if self.schedule == "single_stage":
+            self.sim.shift_desired_along_z(-self.sim.spec.single_stage_depth, mask=mask)
+        self._mode = torch.where(mask, INSERTION if self.schedule == "single_stage" else SEARCH, self._mode)
+        self._start_z = torch.where(mask, p[:, 2], self._start_z)
+        self._z_prev = torch.where(mask, 0.0, self._z_prev)
+        self._success = self._success & ~mask
+        self._reached = torch.where(mask, float("inf"), self._reached)
+        out = self._obs_td(p[:, 2])
+        false = torch.zeros(n, 1, dtype=torch.bool, device=self.sim.device)
+        out.update({"done": false, "terminated": false.clone(), "truncated": false.clone()})
+        return out
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        action = tensordict["action"]
+        n = self.num_envs
+        if tuple(action.shape) != (n, L.ACT_DIM):
+            raise ValueError(f"action must have shape ({n}, {L.ACT_DIM}), got {tuple(action.shape)}")
+        self.sim.policy_step(action, self.decimation)  # validated there, cast to the sim's dtype
+        p, _ = self.sim.tcp_pose()
+        z = self._z_disp(p[:, 2])
+        t = self.sim.time
+        self._reached = torch.where(torch.isinf(self._reached) & (z >= self.switch_depth), t, self._reached)
+        held = t - self._reached >= self.switch_hold - 1e-9
+        if self.schedule == "two_stage":
+            switch = (self._mode == SEARCH) & held  # masked updates: no host sync on the hot path
+            self.sim.shift_desired_along_z(-(self.sim.spec.insertion_depth - self.switch_depth), mask=switch)
+            self._mode = torch.where(switch, INSERTION, self._mode)
+        reached = held if self.schedule == "search_only" else z >= self.success_depth
+        newly = reached & ~self._success
+        self._success = self._success | newly
+        reward = (z - self._z_prev) / self.sim.spec.insertion_depth + newly.to(z.dtype)
+        self._z_prev = z
+        blown = self.sim.blown_up.clone()
+        terminated = self._success.clone()
+        truncated = ((self.sim.time >= self.max_time - 1e-9) | blown) & ~terminated
+        out = self._obs_td(p[:, 2])
+        out.update({
+            "reward": reward[:, None].to(torch.float32),
+            "terminated": terminated[:, None],
+            "truncated": truncated[:, None],
+            "done": (terminated | truncated)[:, None],
+        })
+        return out
+
+    def _set_seed(self, seed: int | None) -> None:
+        self._rng = torch.Generator().manual_seed(0 if seed is None else int(seed))

@@ -1,0 +1,103 @@
+"""The evaluation protocol (paper Sec. IV-B; ``envs/task.toml`` ``[protocol]``): trials at given placements,
+the task's cut-off, success rate and average times."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+from tensordict import TensorDict
+from torchrl.envs import TransformedEnv
+from tqdm import tqdm
+
+from sidiff.env import PegInHoleEnv
+
+__all__ = ["TrialResults", "run_trials"]
+
+
+@dataclass
+class TrialResults:
+    """Per-trial outcome: ``offsets`` (T, 2) [m], ``success`` (T,) bool, ``time`` (T,) [s] (6 s for a
+    failure)."""
+
+    offsets: torch.Tensor
+    success: torch.Tensor
+    time: torch.Tensor
+
+    @property
+    def success_rate(self) -> float:
+        return float(self.success.float().mean())
+
+    @property
+    def mean_time(self) -> float:
+        """Average time over all trials, failures counted at the cut-off [s]."""
+        return float(self.time.mean())
+
+    @property
+    def mean_success_time(self) -> float:
+        """Average time over successful trials [s] (nan without any)."""
+        return float(self.time[self.success].mean()) if bool(self.success.any()) else float("nan")
+
+
+def run_trials(policy: str | Path | Callable[[int], Callable], offsets: torch.Tensor, *, shape: str = "cuboid",
+               clearance: float | None = None, num_envs: int = 32, schedule: str | None = None,
+               progress: bool = True, record: str | Path | None = None, record_worlds: int = 0, seed: int = 0,
+               **env_kwargs) -> TrialResults:
+    """Run one trial per row of ``offsets`` (T, 2) [m], ``num_envs`` at a time, until each ends (success,
+    the task's cut-off or a blow-up).
+
+    Args:
+        policy: a method of the policy registry (:mod:`sidiff.policies`: a name or a checkpoint folder), or
+            ``make_policy(num_envs)`` returning a fresh TensorDict policy. Either is built once per batch of
+            trials (teacher state is per world).
+        schedule: the env's schedule (default: the registry's for a method name, else ``"two_stage"``).
+        record: ``.rrd`` path: record the first ``record_worlds`` trials to Rerun
+            (:class:`sidiff.viz.RerunRecorder`).
+        seed: seed of a randomized teacher's draws (the same for every batch).
+        env_kwargs: more :class:`~sidiff.env.PegInHoleEnv` arguments (``device``, ``task``, ``max_time``, ...).
+    """
+    from sidiff.policies import make_policy, policy_schedule  # noqa: PLC0415
+
+    named = isinstance(policy, (str, Path))
+    if schedule is None:
+        schedule = policy_schedule(policy) if named else "two_stage"
+    total = offsets.shape[0]
+    succ = torch.zeros(total, dtype=torch.bool)
+    times = torch.zeros(total, dtype=torch.float64)
+    env = None
+    bar = tqdm(total=total, desc=f"trials {shape}", unit="trial", disable=not progress)
+    for start in range(0, total, num_envs):
+        chunk = offsets[start:start + num_envs]
+        n = chunk.shape[0]
+        if env is None or env.num_envs != n or (start > 0 and isinstance(env, TransformedEnv)):
+            if env is not None:
+                env.close()
+            env = PegInHoleEnv(shape, clearance=clearance, num_envs=n, schedule=schedule, **env_kwargs)
+            if record and start == 0 and record_worlds > 0:
+                from sidiff.viz import RerunRecorder  # noqa: PLC0415
+
+                env = TransformedEnv(env, RerunRecorder(record, worlds=list(range(min(record_worlds, n)))))
+        base = env.base_env if isinstance(env, TransformedEnv) else env
+        pol = make_policy(policy, base, seed=seed) if named else policy(n)
+        td = env.reset(TensorDict({"offset": chunk.to(torch.float64)}, [n]))
+        done = torch.zeros(n, dtype=torch.bool)
+        ok = torch.zeros(n, dtype=torch.bool)
+        t_end = torch.full((n,), base.max_time, dtype=torch.float64)
+        while not bool(done.all()):
+            td = pol(td)
+            out = env.step(td)["next"]
+            d = out["done"].reshape(-1).cpu() & ~done  # bookkeeping on the CPU, whatever the env's device
+            ok |= d & out["success"].reshape(-1).cpu()
+            t_end = torch.where(d, out["time"].reshape(-1).to("cpu", torch.float64), t_end)
+            done |= d
+            td = out
+        t_end = torch.where(ok, t_end, torch.full_like(t_end, base.max_time))
+        succ[start:start + n] = ok
+        times[start:start + n] = t_end
+        bar.update(n)
+    bar.close()
+    if env is not None:
+        env.close()
+    return TrialResults(offsets=offsets, success=succ, time=times)

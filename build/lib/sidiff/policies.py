@@ -1,0 +1,126 @@
+"""The policy registry: every method the recipes run, by name, built for one env.
+
+A method is a name in the registry (the teachers and baselines below, and whatever a user registers with
+:func:`register_policy`) or the path of a checkpoint folder. ``make_policy(name, env)`` returns a fresh
+TensorDict policy for the env's worlds (teachers keep per-world state) built with the env's tick and task;
+``policy_schedule(name)`` is the schedule the method runs under (``PegInHoleEnv(schedule=...)``).
+
+| name | schedule | what |
+|---|---|---|
+| ``teacher-d`` | two_stage | Algorithm 1 with the footnote's fixed parameters, then the wiggle insertion teacher |
+| ``teacher-r`` | two_stage | Algorithm 1 with its randomized parameters, then the wiggle insertion teacher |
+| ``insertion-teacher`` | single_stage | the wiggle insertion teacher alone (1kHz-BT) |
+| ``push-down`` | single_stage | a constant 7 N push along -z_E |
+| a checkpoint folder | two_stage with a mode token, else single_stage | the trained DDPM (``sidiff.diffusion``) |
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from sidiff.env import SCHEDULES
+
+__all__ = ["PolicyEntry", "register_policy", "available_policies", "policy_schedule", "make_policy",
+           "is_checkpoint"]
+
+
+@dataclass(frozen=True)
+class PolicyEntry:
+    """A registered method: ``factory(env, seed)`` builds its policy for ``env``; it runs under ``schedule``."""
+
+    name: str
+    schedule: str
+    factory: Callable[[Any, int], Any]
+    description: str = ""
+
+
+_REGISTRY: dict[str, PolicyEntry] = {}
+#: Other names of registered methods.
+ALIASES = {"insertion": "insertion-teacher", "pushdown": "push-down"}
+
+
+def register_policy(name: str, schedule: str, factory: Callable[[Any, int], Any], description: str = "",
+                    *, replace: bool = False) -> None:
+    """Add a method: ``factory(env, seed)`` returns a TensorDict policy for ``env``'s worlds."""
+    if schedule not in SCHEDULES:
+        raise ValueError(f"schedule of policy {name!r} must be one of {SCHEDULES}, got {schedule!r}")
+    if name in _REGISTRY and not replace:
+        raise ValueError(f"policy {name!r} is registered already (pass replace=True to override it)")
+    _REGISTRY[name] = PolicyEntry(name, schedule, factory, description)
+
+
+def available_policies() -> list[str]:
+    """Registered method names (checkpoint folders come on top of these)."""
+    return sorted(_REGISTRY)
+
+
+def is_checkpoint(name: str | Path) -> bool:
+    """Whether ``name`` is a checkpoint folder (it holds ``model.safetensors``)."""
+    return (Path(name) / "model.safetensors").is_file()
+
+
+def _unknown(name: str | Path) -> ValueError:
+    return ValueError(f"unknown policy {str(name)!r}: not one of {', '.join(available_policies())} and not a "
+                      "checkpoint folder (a folder with model.safetensors)")
+
+
+def _canonical(name: str | Path) -> str | Path:
+    return ALIASES.get(str(name), name)
+
+
+def policy_schedule(name: str | Path) -> str:
+    """The schedule method ``name`` runs under."""
+    name = _canonical(name)
+    if str(name) in _REGISTRY:
+        return _REGISTRY[str(name)].schedule
+    if is_checkpoint(name):
+        from sidiff.checkpoint import read_config  # noqa: PLC0415
+
+        return "two_stage" if read_config(name).use_mode else "single_stage"
+    raise _unknown(name)
+
+
+def make_policy(name: str | Path, env, *, seed: int = 0):
+    """A fresh policy of method ``name`` for ``env`` (a ``PegInHoleEnv``: its ``num_envs``, ``tick_dt``,
+    ``task`` and ``device``); ``seed`` seeds a randomized teacher's draws."""
+    name = _canonical(name)
+    if str(name) in _REGISTRY:
+        return _REGISTRY[str(name)].factory(env, seed)
+    if is_checkpoint(name):
+        from sidiff.checkpoint import load_checkpoint  # noqa: PLC0415
+        from sidiff.diffusion import make_actor  # noqa: PLC0415
+
+        policy, _ = load_checkpoint(name, device=env.device)
+        return make_actor(policy.eval())
+    raise _unknown(name)
+
+
+def _staged(randomized: bool):
+    def build(env, seed: int):
+        from sidiff.teachers import InsertionTeacher, SearchTeacher, StagedPolicy  # noqa: PLC0415
+
+        n = env.num_envs
+        return StagedPolicy(SearchTeacher(n, randomized=randomized, tick_dt=env.tick_dt, task=env.task, seed=seed),
+                            InsertionTeacher(n, tick_dt=env.tick_dt))
+    return build
+
+
+def _insertion(env, seed: int):
+    from sidiff.teachers import InsertionTeacher  # noqa: PLC0415
+
+    return InsertionTeacher(env.num_envs, tick_dt=env.tick_dt)
+
+
+def _push_down(env, seed: int):
+    from sidiff.teachers import PushDown  # noqa: PLC0415
+
+    return PushDown(env.num_envs)
+
+
+register_policy("teacher-d", "two_stage", _staged(False), "Algorithm 1 (fixed parameters) + wiggle insertion")
+register_policy("teacher-r", "two_stage", _staged(True), "Algorithm 1 (randomized parameters) + wiggle insertion")
+register_policy("insertion-teacher", "single_stage", _insertion, "the wiggle insertion teacher alone")
+register_policy("push-down", "single_stage", _push_down, "a constant 7 N push into the hole")

@@ -1,0 +1,176 @@
+"""The physics-backend protocol: what the simulator core (:mod:`sidiff.sim.core`) asks of a physics engine,
+and nothing more. Two backends implement it: MuJoCo C (:mod:`sidiff.sim.mujoco_c`, CPU, float64, one
+``MjData`` per world) and MuJoCo Warp (:mod:`sidiff.sim.mujoco_warp`, CUDA or Warp's CPU device, float32,
+every world in one batched model). Both compile the same Newton model (:func:`sidiff.scene.build_model`).
+
+One 1 kHz step, as the core drives it::
+
+    backend.begin_step()          # state at the step's start -> the views below
+    ... core checks for blow-ups, backend.restore(bad) ...
+    ... core computes Eq. 2 from the views, writes tau_arm and tau_fingers ...
+    backend.end_step()            # apply the torques, advance dt, contact torques -> contact_arm
+
+Views: torch tensors of shape ``(num_envs, k)`` on :attr:`device` with :attr:`dtype`, updated in place
+(a captured CUDA graph replays into them; never rebind them):
+
+| view | k | meaning |
+|---|---|---|
+| ``q_arm``, ``qd_arm`` | 7 | arm joint positions [rad] and velocities [rad/s] |
+| ``bias_arm`` | 7 | C(q, qd) qd + g(q) [N m] (MuJoCo's ``qfrc_bias``) |
+| ``contact_arm`` | 7 | joint torques of the contacts alone [N m] (``qfrc_constraint`` less the joints' friction) |
+| ``q_fingers``, ``qd_fingers``, ``bias_fingers`` | 2 | the two finger slides [m, m/s, N] |
+| ``tau_arm``, ``tau_fingers`` | 7, 2 | the core's joint torques for the step [N m, N] |
+| ``q_raw``, ``qd_raw`` | nq | every coordinate in the backend's own order: for order-free checks only |
+
+The one documented coordinate layout of :meth:`qpos` (both backends): columns 0-6 the arm joints 1-7,
+7-8 the fingers, and with a compliant grasp (``robot.grasp_stiffness > 0``) 9-10 the peg's tilt about the
+TCP's x and y axes [rad]; ``nq`` is 9 or 11.
+"""
+
+from __future__ import annotations
+
+import warnings
+from abc import ABC, abstractmethod
+from collections.abc import Callable
+from contextlib import AbstractContextManager
+
+import numpy as np
+import torch
+
+__all__ = ["PhysicsBackend", "BACKENDS", "make_mujoco_solver", "mj_dof_indices", "finger_slice",
+           "canonical_dof_order"]
+
+#: Names of the implemented backends.
+BACKENDS = ("mujoco", "warp")
+
+
+class PhysicsBackend(ABC):
+    """N worlds of the peg-in-hole scene behind the step protocol of the module docstring.
+
+    Attributes (set by every implementation): ``name`` (one of :data:`BACKENDS`), ``num_envs``, ``dt`` [s],
+    ``device`` (torch device of the views), ``dtype`` (float64 on MuJoCo C, float32 on MuJoCo Warp),
+    ``nq`` (coordinates per world, 9 or 11), ``mj_model`` (the compiled host ``MjModel``, for inspection),
+    the views of the module docstring, and ``graph_capable`` (True where :meth:`joined_capture` and
+    :meth:`capture_physics` work: MuJoCo Warp on CUDA).
+    """
+
+    name: str
+    num_envs: int
+    dt: float
+    device: torch.device
+    dtype: torch.dtype
+    nq: int
+    graph_capable: bool = False
+    q_arm: torch.Tensor
+    qd_arm: torch.Tensor
+    bias_arm: torch.Tensor
+    contact_arm: torch.Tensor
+    q_fingers: torch.Tensor
+    qd_fingers: torch.Tensor
+    bias_fingers: torch.Tensor
+    tau_arm: torch.Tensor
+    tau_fingers: torch.Tensor
+    q_raw: torch.Tensor
+    qd_raw: torch.Tensor
+
+    @abstractmethod
+    def begin_step(self) -> None:
+        """Read the state at the start of a step into the views (positions, velocities, bias torques)."""
+
+    def end_step(self) -> None:
+        """Apply ``tau_arm``/``tau_fingers``, advance every world by ``dt`` and read the contact torques
+        into ``contact_arm``: :meth:`physics` then :meth:`sense`."""
+        self.physics()
+        self.sense()
+
+    @abstractmethod
+    def physics(self) -> None:
+        """Advance every world by ``dt`` with the written torques (engine work only)."""
+
+    @abstractmethod
+    def sense(self) -> None:
+        """Contact torques of the step just taken into ``contact_arm``."""
+
+    @abstractmethod
+    def reset(self, q_arm: torch.Tensor, mask: torch.Tensor) -> None:
+        """Put the worlds in ``mask`` (num_envs,) bool at rest at arm configuration ``q_arm`` (num_envs, 7)
+        [rad] (rows outside ``mask`` are ignored), fingers at the holding opening, grasp tilt 0; this becomes
+        their start state for :meth:`restore`. Afterwards the views show the new state."""
+
+    @abstractmethod
+    def restore(self, mask: torch.Tensor) -> None:
+        """Put the worlds in ``mask`` (num_envs,) bool back to their start state at rest (after a blow-up) and
+        refresh their views. Masked work only on a graph-capable backend (no host sync)."""
+
+    @abstractmethod
+    def qpos(self) -> np.ndarray:
+        """Coordinates of all worlds (num_envs, nq) in the layout of the module docstring; a host copy."""
+
+    @abstractmethod
+    def body_names(self) -> list[str]:
+        """Names of the bodies of :meth:`body_poses`, in order (MuJoCo body names, world body excluded)."""
+
+    @abstractmethod
+    def body_poses(self) -> tuple[np.ndarray, np.ndarray]:
+        """World poses of the bodies of :meth:`body_names`: positions (num_envs, nb, 3) [m] and quaternions
+        (num_envs, nb, 4) (w, x, y, z), in B; host copies (for recording)."""
+
+    def joined_capture(self, stream) -> AbstractContextManager:
+        """A context in which the backend's launches join a torch CUDA-graph capture on ``stream``."""
+        raise NotImplementedError(f"the {self.name} backend cannot join a CUDA-graph capture")
+
+    def capture_physics(self, stream) -> Callable[[], None]:
+        """A replay function of :meth:`physics` alone, captured on ``stream`` as the engine's own graph."""
+        raise NotImplementedError(f"the {self.name} backend cannot capture its physics")
+
+
+def make_mujoco_solver(model, **kwargs):
+    """``newton.solvers.SolverMuJoCo(model, **kwargs)``, silencing Newton's warning that the joint order is
+    not depth-first: with a compliant grasp the peg's tilt joint comes after the fingers, and the backends
+    read MuJoCo's own state only (neither Newton's FK nor its body poses), so the order cannot diverge them."""
+    import newton  # noqa: PLC0415
+
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message="Joint order is not in depth-first")
+        return newton.solvers.SolverMuJoCo(model, **kwargs)
+
+
+def mj_dof_indices(mj_model, labels: tuple[str, ...]) -> list[int]:
+    """MuJoCo dof addresses of the Newton joints ``labels`` in a compiled ``MjModel``."""
+    import mujoco  # noqa: PLC0415
+
+    out = []
+    for lab in labels:
+        name = lab.replace("/", "_")
+        jid = mujoco.mj_name2id(mj_model, mujoco.mjtObj.mjOBJ_JOINT, name)
+        if jid < 0:
+            raise RuntimeError(f"joint {name!r} not found in the compiled MuJoCo model")
+        out.append(int(mj_model.jnt_dofadr[jid]))
+    return out
+
+
+def finger_slice(dofs: list[int]) -> slice:
+    """The two finger dofs as a slice (a slice, not a list: no host-to-device index copy, CUDA-graph
+    safe); 7, 8, or 9, 10 behind a compliant grasp's tilt dofs in MuJoCo's order."""
+    if len(dofs) != 2 or dofs[1] != dofs[0] + 1:
+        raise RuntimeError(f"expected two adjacent finger dofs, got {dofs}")
+    return slice(dofs[0], dofs[0] + 2)
+
+
+def canonical_dof_order(mj_model, arm_labels: tuple[str, ...], finger_labels: tuple[str, ...]) -> list[int]:
+    """MuJoCo dof addresses in the layout of :meth:`PhysicsBackend.qpos`: arm, fingers, then the rest (the
+    grasp's tilt) in MuJoCo's order."""
+    arm = mj_dof_indices(mj_model, arm_labels)
+    fingers = mj_dof_indices(mj_model, finger_labels)
+    rest = [i for i in range(mj_model.nv) if i not in arm and i not in fingers]
+    return arm + fingers + rest
+
+
+def patch_contacts_host(mj_model, contact) -> None:
+    """``ContactConfig`` values (solref, solimp, friction) on every colliding geom of a host ``MjModel``
+    (Newton's default solref of 0.02 s is far too soft for a 0.1 mm clearance at 1 ms steps)."""
+    for g in range(mj_model.ngeom):
+        if mj_model.geom_contype[g] or mj_model.geom_conaffinity[g]:
+            mj_model.geom_solref[g] = (contact.timeconst, contact.dampratio)
+            mj_model.geom_solimp[g] = contact.solimp
+            mj_model.geom_friction[g] = (contact.friction, contact.torsional_friction, contact.rolling_friction)

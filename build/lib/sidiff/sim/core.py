@@ -1,0 +1,388 @@
+"""The simulator core: N peg-in-hole worlds with the impedance controller in the loop, over any
+:class:`~sidiff.sim.backend.PhysicsBackend`.
+
+What the core owns (the same code on every backend): the second-order low-pass filter from the policy's
+F_ff to 1 kHz, the Eq. 2 impedance law and its torques, the sensed wrenches of Eq. 4, the observation
+history, the desired pose, placement by IK, the policy tick (optionally replayed as a CUDA graph,
+:mod:`sidiff.sim.graphs`) and blow-up handling. What the backend owns: the physics state and its step.
+
+Frames (docs/frames.md): B = robot base = world; E = EE frame, origin at the TCP, z_E pointing out of the
+hole (up) when the peg is aligned. Every wrench and twist is in E about the TCP.
+
+Dtype and device: those of the backend (float64 on the CPU for MuJoCo C, float32 for MuJoCo Warp, on its
+device); :attr:`PegInHoleSim.device` and :attr:`PegInHoleSim.dtype` say which.
+
+Blow-ups: a world whose coordinates turn non-finite or whose joint speed exceeds
+``safety.max_joint_velocity`` is restored to its start state at rest and flagged in :attr:`blown_up`. On a
+CPU device the core also records ``(world, time, why)`` in :attr:`blowup_events` and warns
+(:class:`SimulationBlowUp`); on CUDA it does neither (that would need a host sync per step): read
+:attr:`blown_up`.
+"""
+
+from __future__ import annotations
+
+import warnings
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from sidiff.config import SceneConfig, load_scene_config
+from sidiff.controller import (
+    LowPassFilter,
+    check_wrench,
+    ee_twist,
+    impedance_torques,
+    impedance_wrench,
+    pose_error,
+    wrench_from_joint_torques,
+)
+from sidiff.kinematics import ArmKinematics
+from sidiff.layout import FRAME_DIM, tick_seconds
+from sidiff.scene import tip_offset
+from sidiff.shapes import ShapeSpec, resolve_spec
+from sidiff.sim.backend import BACKENDS, PhysicsBackend
+
+__all__ = ["PegInHoleSim", "PegInHoleSimWarp", "Signals", "SimulationBlowUp", "GRAPH_MODES", "make_sim",
+           "make_backend", "resolve_backend"]
+
+#: How :meth:`PegInHoleSim.policy_step` uses CUDA graphs on a graph-capable backend (:mod:`sidiff.sim.graphs`).
+GRAPH_MODES = ("auto", "whole", "split", "off")
+
+
+class SimulationBlowUp(RuntimeWarning):
+    """A world's state became non-finite or ran away; it was reset to its last start state."""
+
+
+@dataclass
+class Signals:
+    """Signals of the last control step, all (num_envs, ...) tensors of the sim's dtype and device.
+
+    Attributes:
+        f_ext: external wrench on the EE, applied by the environment (num_envs, 6) [N, N m] in E.
+        f_in: internal wrench from the applied torques, Eq. 4 (num_envs, 6) [N, N m] in E.
+        twist: EE twist (num_envs, 6) [m/s, rad/s] in E.
+        command: the wrench F_ff + K e + D e_dot the controller commanded (num_envs, 6) in E.
+        f_ff: the feed-forward wrench applied at this step (after the filter) (num_envs, 6).
+        error: pose error e (num_envs, 6) [m, rad] in E.
+        tcp_pos: TCP position (num_envs, 3) [m] in B. rot: orientation of E in B (num_envs, 3, 3).
+    """
+
+    f_ext: torch.Tensor
+    f_in: torch.Tensor
+    twist: torch.Tensor
+    command: torch.Tensor
+    f_ff: torch.Tensor
+    error: torch.Tensor
+    tcp_pos: torch.Tensor
+    rot: torch.Tensor
+
+
+def resolve_backend(backend: str, device: str | torch.device) -> str:
+    """The backend name for ``backend`` on ``device`` (``"auto"``: MuJoCo C on the CPU, MuJoCo Warp on CUDA);
+    a ValueError naming the value for an unknown backend or device, or MuJoCo C off the CPU."""
+    try:
+        device = torch.device(device)
+    except (RuntimeError, TypeError) as exc:
+        raise ValueError(f"device must be 'cpu' or 'cuda[:k]', got {device!r}") from exc
+    if device.type not in ("cpu", "cuda"):
+        raise ValueError(f"device must be 'cpu' or 'cuda[:k]', got {str(device)!r}")
+    if backend == "auto":
+        backend = "mujoco" if device.type == "cpu" else "warp"
+    if backend not in BACKENDS:
+        raise ValueError(f"backend must be 'auto' or one of {BACKENDS}, got {backend!r}")
+    if backend == "mujoco" and device.type != "cpu":
+        raise ValueError(f"the MuJoCo C backend runs on the CPU, not on {device}; use backend='warp'")
+    return backend
+
+
+def make_backend(spec: ShapeSpec, cfg: SceneConfig, num_envs: int, *, backend: str = "auto",
+                 device: str | torch.device = "cpu") -> PhysicsBackend:
+    """The physics backend ``backend`` (``"auto"``: MuJoCo C on the CPU, MuJoCo Warp on CUDA) on ``device``."""
+    if resolve_backend(backend, device) == "mujoco":
+        from sidiff.sim.mujoco_c import MujocoCBackend  # noqa: PLC0415
+
+        return MujocoCBackend(spec, cfg, num_envs)
+    from sidiff.sim.mujoco_warp import MujocoWarpBackend  # noqa: PLC0415
+
+    return MujocoWarpBackend(spec, cfg, num_envs, device=device)
+
+
+class PegInHoleSim:
+    """N peg-in-hole worlds with the impedance controller in the loop.
+
+    Args:
+        shape: name of a spec in ``envs/shapes`` (or a path to one), or a :class:`ShapeSpec`.
+        clearance: override of the spec's clearance [m].
+        chamfer: override of the hole's entrance chamfer [m].
+        num_envs: number of worlds.
+        seed: seed of the simulation (both backends are deterministic; kept for API symmetry).
+        scene_cfg: scene config (default ``envs/scene.toml``).
+        backend: ``"mujoco"`` (MuJoCo C, the default here), ``"warp"`` (MuJoCo Warp) or ``"auto"`` (by device).
+        device: ``"cpu"`` or ``"cuda[:k]"`` (MuJoCo Warp only; ``"cpu"`` runs it on Warp's CPU device).
+        graph: on a graph-capable backend, how :meth:`policy_step` uses CUDA graphs (:data:`GRAPH_MODES`).
+    """
+
+    def __init__(self, shape: str | ShapeSpec = "cuboid", *, clearance: float | None = None,
+                 chamfer: float | None = None, num_envs: int = 1, seed: int = 0,
+                 scene_cfg: SceneConfig | None = None, backend: str = "mujoco",
+                 device: str | torch.device = "cpu", graph: str = "auto") -> None:
+        if isinstance(num_envs, bool) or not isinstance(num_envs, int) or num_envs < 1:
+            raise ValueError(f"num_envs must be a positive int, got {num_envs!r}")
+        if graph not in GRAPH_MODES:
+            raise ValueError(f"graph must be one of {GRAPH_MODES}, got {graph!r}")
+        self.cfg = cfg = scene_cfg or load_scene_config()
+        self.spec = spec = resolve_spec(shape, cfg, clearance=clearance, chamfer=chamfer)
+        self.num_envs = n = num_envs
+        self.seed = seed
+        self.dt = cfg.controller.dt
+        self.backend: PhysicsBackend = make_backend(spec, cfg, n, backend=backend, device=device)
+        self.device, self.dtype = dev, dt = self.backend.device, self.backend.dtype
+        self._host = dev.type == "cpu"
+        ctl = cfg.controller
+        self.kin = ArmKinematics(dev, dt)
+        self._kin64 = self.kin if dt == torch.float64 and self._host else ArmKinematics("cpu", torch.float64)
+        self.stiffness = torch.tensor(ctl.stiffness, dtype=dt, device=dev)
+        self.damping = torch.tensor(ctl.damping, dtype=dt, device=dev)
+        self.q_home = torch.tensor(cfg.robot.home_q, dtype=dt, device=dev)
+        self.effort = torch.tensor(cfg.robot.effort_limit, dtype=dt, device=dev)
+        self.filter = LowPassFilter(ctl.filter_cutoff, self.dt, (n, 6), dtype=dt, device=dev)
+        self.hole_pos = torch.tensor(cfg.hole.position, dtype=torch.float64)
+        self.tip_offset = tip_offset(spec, cfg)
+        self.p_des = torch.zeros(n, 3, dtype=dt, device=dev)
+        self.r_des = torch.eye(3, dtype=dt, device=dev).repeat(n, 1, 1)
+        self._history = torch.zeros(ctl.history_steps + 1, n, FRAME_DIM, dtype=dt, device=dev)  # oldest first
+        self.time = torch.zeros(n, dtype=dt, device=dev)
+        self.blown_up = torch.zeros(n, dtype=torch.bool, device=dev)
+        self.blowup_events: list[tuple[int, float, str]] = []
+        self.signals: Signals | None = None
+        self.f_ext_mean = torch.zeros(n, 6, dtype=dt, device=dev)
+        self._q_start_guess: torch.Tensor | None = None
+        from sidiff.sim.graphs import TickGraphs  # noqa: PLC0415
+
+        self.graphs = TickGraphs(self, graph if self.backend.graph_capable else "off")
+        self.reset()
+
+    @property
+    def tick_dt(self) -> float:
+        """Length of one policy tick at the scene's decimation [s]."""
+        return tick_seconds(self.dt, self.cfg.controller.decimation)
+
+    @property
+    def graph_mode(self) -> str:
+        """The requested CUDA-graph mode (``"off"`` on a backend that cannot capture)."""
+        return self.graphs.mode
+
+    @property
+    def graph_used(self) -> str:
+        """Which capture the ticks replay: ``"whole"``, ``"split"`` or ``"off"`` (eager)."""
+        return self.graphs.used
+
+    # -- placement --------------------------------------------------------------------------------
+    def start_pose(self, offsets_xy: torch.Tensor, lift: float | torch.Tensor = 0.0) -> torch.Tensor:
+        """TCP positions (n, 3) [m] in B, float64 on the host, that put the peg tip centre at the hole's top
+        surface centre shifted by ``offsets_xy`` (n, 2) [m] and raised by ``lift`` [m], with E aligned to B."""
+        offsets_xy = torch.as_tensor(offsets_xy).to("cpu", torch.float64)
+        n = offsets_xy.shape[0]
+        p = self.hole_pos.repeat(n, 1)
+        p[:, :2] += offsets_xy
+        p[:, 2] += self.tip_offset + torch.as_tensor(lift, dtype=torch.float64)
+        return p
+
+    def _start_configuration(self, lift: float) -> torch.Tensor:
+        """The centred start configuration (7,), solved once on the host in float64."""
+        if self._q_start_guess is None:
+            f64 = torch.float64
+            q_home = torch.tensor(self.cfg.robot.home_q, dtype=f64)[None]
+            centre = self.start_pose(torch.zeros(1, 2, dtype=f64), lift)
+            self._q_start_guess = self._kin64.inverse(centre, torch.eye(3, dtype=f64)[None], q_home)[0]
+        return self._q_start_guess
+
+    def reset(self, offsets_xy: torch.Tensor | None = None, *, mask: torch.Tensor | None = None,
+              lift: float = 1.0e-4) -> None:
+        """Place the worlds in ``mask`` (default: all) at rest with the peg tip ``lift`` above the hole's top
+        surface, shifted by ``offsets_xy`` (num_envs, 2) [m] in B's x-y (default: 0). The desired pose is
+        set to the start pose and the filter to zero.
+
+        On the host (float64) the IK is solved to 1e-10 and checked; on a float32 backend it is a fixed 12
+        damped least-squares steps on the sim's device from the centred start configuration, without a
+        host sync (well under 1 um within 20 mm); a non-finite device offset starts its world centred and
+        flags it in :attr:`blown_up`."""
+        n, dev, dt = self.num_envs, self.device, self.dtype
+        if offsets_xy is None:
+            offsets_xy = torch.zeros(n, 2, dtype=dt, device=dev)
+        offsets_xy = torch.as_tensor(offsets_xy)
+        host_bad = offsets_xy.device.type == "cpu" and not bool(torch.isfinite(offsets_xy).all())
+        if tuple(offsets_xy.shape) != (n, 2) or host_bad:
+            raise ValueError(f"offsets_xy must be a finite ({n}, 2) tensor [m], got shape {tuple(offsets_xy.shape)}")
+        mask = (torch.ones(n, dtype=torch.bool, device=dev) if mask is None
+                else torch.as_tensor(mask).to(dev, torch.bool).reshape(n))
+        q0 = self._start_configuration(lift)
+        eye = torch.eye(3, dtype=dt, device=dev).expand(n, 3, 3)
+        if self._host and dt == torch.float64:  # exact and checked, for the masked worlds only
+            idx = torch.nonzero(mask).flatten()
+            if idx.numel() == 0:
+                return
+            p_idx = self.start_pose(offsets_xy[idx], lift)
+            q = torch.zeros(n, 7, dtype=dt)
+            q[idx] = self.kin.inverse(p_idx, eye[: idx.numel()].clone(), q0.repeat(idx.numel(), 1))
+            p = torch.zeros(n, 3, dtype=dt)
+            p[idx] = p_idx
+            finite = torch.ones(n, dtype=torch.bool)
+        else:  # fixed-length, masked, on the device
+            offsets_xy = offsets_xy.to(dev, dt)
+            finite = torch.isfinite(offsets_xy).all(dim=1)
+            offsets_xy = torch.where(finite[:, None], offsets_xy, 0.0)
+            centre = self.start_pose(torch.zeros(1, 2, dtype=torch.float64), lift)
+            p = centre.to(dev, dt).expand(n, 3).clone()
+            p[:, :2] += offsets_xy
+            q = self.kin.inverse(p, eye, q0.to(dev, dt).expand(n, 7), iterations=12, check=False)
+        self.backend.reset(q, mask)
+        m1 = mask[:, None]
+        self.p_des.copy_(torch.where(m1, p, self.p_des))
+        self.r_des.copy_(torch.where(mask[:, None, None], eye, self.r_des))
+        self.filter.reset(mask=mask)
+        self.time.masked_fill_(mask, 0.0)
+        self.blown_up.copy_(torch.where(mask, ~finite.to(dev), self.blown_up))
+        # fill the observation history with the measured frame at rest
+        _, _, _, _, jac_e, twist, f_in = self._control(torch.zeros(n, 6, dtype=dt, device=dev))
+        frame = self._frame(jac_e, f_in, twist)[1]
+        self._history.copy_(torch.where(m1[None], frame[None], self._history))
+
+    def set_desired_pose(self, p_des: torch.Tensor, r_des: torch.Tensor | None = None,
+                         mask: torch.Tensor | None = None) -> None:
+        """Desired TCP position (n, 3) [m] and E orientation (n, 3, 3) in B of Eq. 2."""
+        m = (torch.ones(self.num_envs, dtype=torch.bool, device=self.device) if mask is None
+             else mask.reshape(-1).to(self.device))
+        # in place: a captured CUDA graph reads these very tensors
+        self.p_des.copy_(torch.where(m[:, None], p_des.to(self.p_des), self.p_des))
+        if r_des is not None:
+            self.r_des.copy_(torch.where(m[:, None, None], r_des.to(self.r_des), self.r_des))
+
+    def shift_desired_along_z(self, dz: float | torch.Tensor, mask: torch.Tensor | None = None) -> None:
+        """Move the desired pose by ``dz`` [m] along z_E of the desired frame (negative = into the hole)."""
+        dz = torch.as_tensor(dz).to(self.p_des).reshape(-1, 1).expand(self.num_envs, 1)
+        self.set_desired_pose(self.p_des + dz * self.r_des[:, :, 2], mask=mask)
+
+    # -- one 1 kHz step ----------------------------------------------------------------------------
+    def _begin(self) -> None:
+        """The step's start state from the backend, then blow-up handling."""
+        b = self.backend
+        b.begin_step()
+        vmax = self.cfg.safety.max_joint_velocity
+        q, qd = b.q_raw, b.qd_raw
+        bad = ~torch.isfinite(q.sum(dim=1) + qd.sum(dim=1)) | (qd.abs().amax(dim=1) > vmax)
+        if self._host:
+            idx = torch.nonzero(bad).flatten()
+            if idx.numel() == 0:
+                return
+            for i in idx.tolist():
+                finite = bool(torch.isfinite(q[i]).all() & torch.isfinite(qd[i]).all())
+                why = "non-finite state" if not finite else f"joint speed above {vmax} rad/s"
+                t = float(self.time[i])
+                self.blowup_events.append((i, t, why))
+                warnings.warn(f"world {i} blew up at t={t:.3f} s ({why}); reset to its start state",
+                              SimulationBlowUp, stacklevel=4)
+        b.restore(bad)  # masked: a no-op for the worlds that are fine, graph-safe on the device
+        self.blown_up |= bad
+
+    def _control(self, f_ff: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        """Eq. 2 at the backend's state: writes the joint torques for the step and returns
+        ``(command, error, tcp_pos, rot, jac_e, twist, f_in)``."""
+        b = self.backend
+        q, qd, bias = b.q_arm, b.qd_arm, b.bias_arm
+        p, r, jac = self.kin.forward(q)
+        jac_e = self.kin.to_ee(jac, r)
+        twist = ee_twist(jac_e, qd)
+        err = pose_error(self.p_des, self.r_des, p, r)
+        cmd = impedance_wrench(f_ff, err, twist, self.stiffness, self.damping)
+        ctl = self.cfg.controller
+        tau = impedance_torques(cmd, jac_e, bias, qd=qd, q=q, q_home=self.q_home, ns_stiffness=ctl.nullspace_stiffness,
+                                ns_damping=ctl.nullspace_damping, effort_limit=self.effort)
+        f_in = wrench_from_joint_torques(tau - bias, jac_e)
+        b.tau_arm.copy_(tau)
+        rc = self.cfg.robot
+        b.tau_fingers.copy_(rc.finger_kp * (rc.finger_opening - b.q_fingers) - rc.finger_kd * b.qd_fingers
+                            + b.bias_fingers)
+        return cmd, err, p, r, jac_e, twist, f_in
+
+    def _frame(self, jac_e: torch.Tensor, f_in: torch.Tensor, twist: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """External wrench from the backend's contact torques and the 18-D frame (num_envs, 18)."""
+        f_ext = wrench_from_joint_torques(self.backend.contact_arm, jac_e)
+        return f_ext, torch.cat([f_ext, f_in, twist], dim=1)
+
+    def _step(self, f_ff: torch.Tensor) -> Signals:
+        """One 1 kHz control + physics step with an already validated ``f_ff`` of the sim's dtype."""
+        self._begin()
+        ctl = self._control(f_ff)
+        self.backend.end_step()
+        return self._finish_step(f_ff, *ctl)
+
+    def _finish_step(self, f_ff: torch.Tensor, cmd: torch.Tensor, err: torch.Tensor, p: torch.Tensor,
+                     r: torch.Tensor, jac_e: torch.Tensor, twist: torch.Tensor, f_in: torch.Tensor) -> Signals:
+        """Sensing after the physics: external wrench, history, clock and :attr:`signals`."""
+        f_ext, frame = self._frame(jac_e, f_in, twist)
+        self._history[:-1] = self._history[1:].clone()  # a shift, not a ring index: graph-replayable
+        self._history[-1] = frame
+        self.time += self.dt
+        self.signals = Signals(f_ext=f_ext, f_in=f_in, twist=twist, command=cmd, f_ff=f_ff, error=err,
+                               tcp_pos=p, rot=r)
+        return self.signals
+
+    def control_step(self, f_ff: torch.Tensor) -> Signals:
+        """One 1 kHz step: Eq. 2 with the feed-forward wrench ``f_ff`` (num_envs, 6) [N, N m] in E
+        applied as given (no filter), then physics. Returns the signals of this step."""
+        return self._step(check_wrench(f_ff, self.num_envs).to(self.p_des))
+
+    def policy_step(self, f_ff: torch.Tensor, decimation: int | None = None) -> Signals:
+        """Hold the policy's ``f_ff`` (num_envs, 6) for ``decimation`` 1 kHz steps through the second-order
+        low-pass filter (a CUDA-graph replay where the backend can capture). Returns the signals of the
+        last step; ``f_ext_mean`` (num_envs, 6) holds the external wrench averaged over the tick, as a
+        1 kHz force reading integrates it."""
+        f_ff = check_wrench(f_ff, self.num_envs).to(self.p_des)
+        return self.graphs.tick(f_ff, decimation or self.cfg.controller.decimation)
+
+    def _tick(self, f_ff: torch.Tensor, steps: int) -> Signals:
+        """``steps`` filtered 1 kHz steps holding a validated ``f_ff``; state updated in place only."""
+        self.f_ext_mean.zero_()
+        for _ in range(steps):
+            sig = self._step(self.filter(f_ff))
+            self.f_ext_mean += sig.f_ext
+        self.f_ext_mean /= steps
+        return sig
+
+    # -- observations -----------------------------------------------------------------------------
+    def observation(self) -> torch.Tensor:
+        """The 36-D model input (num_envs, 36): the 18 values of :data:`sidiff.layout.OBS_KEYS` now, then
+        the same 18 values ``history_steps`` ms earlier."""
+        return torch.cat([self._history[-1], self._history[0]], dim=1)
+
+    def tcp_pose(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """Current TCP position (n, 3) [m] and E orientation (n, 3, 3) in B (sim dtype and device)."""
+        p, r, _ = self.kin.forward(self.backend.q_arm)
+        return p, r
+
+    def depth(self) -> torch.Tensor:
+        """Depth of the peg tip below the hole's top surface (n,) [m] (negative: above it)."""
+        p, _ = self.tcp_pose()
+        return float(self.hole_pos[2]) + self.tip_offset - p[:, 2]
+
+    def qpos(self) -> np.ndarray:
+        """Coordinates of all worlds (num_envs, nq), a host copy, in the one layout of both backends: arm
+        joints 1-7 [rad], the two fingers [m], then (compliant grasp) the peg's tilt about x_TCP, y_TCP [rad]."""
+        return self.backend.qpos()
+
+
+class PegInHoleSimWarp(PegInHoleSim):
+    """:class:`PegInHoleSim` on MuJoCo Warp (``backend="warp"``), on ``device`` (default ``"cuda:0"``)."""
+
+    def __init__(self, shape: str | ShapeSpec = "cuboid", *, device: str | torch.device = "cuda:0",
+                 graph: str = "auto", **kwargs) -> None:
+        super().__init__(shape, backend="warp", device=device, graph=graph, **kwargs)
+
+
+def make_sim(shape: str | ShapeSpec = "cuboid", *, backend: str = "auto", device: str | torch.device = "cpu",
+             **kwargs) -> PegInHoleSim:
+    """A :class:`PegInHoleSim` of ``shape`` on ``backend`` (``"auto"``: MuJoCo C on the CPU, MuJoCo Warp on
+    CUDA) and ``device``; other keyword arguments as :class:`PegInHoleSim`."""
+    return PegInHoleSim(shape, backend=backend, device=device, **kwargs)

@@ -1,0 +1,179 @@
+"""The MuJoCo Warp backend: N separate Newton worlds stepped by ``SolverMuJoCo`` (MuJoCo Warp) on a CUDA
+device (or, slowly, Warp's CPU device), float32, the views aliasing Warp's arrays (no copies).
+
+Differences from MuJoCo C (docs/physics.md):
+- ``bias_arm`` (C q_dot + g) is MuJoCo Warp's ``qfrc_bias`` of the previous step (1 ms old): the solver
+  computes it inside ``step`` and there is no split step to read it at the current state.
+- Resets and restores are masked device writes, without a host sync; graph-capable on CUDA.
+- :meth:`body_poses` are those of the last step's kinematics (computed at its start, 1 ms old).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from contextlib import contextmanager
+
+import numpy as np
+import torch
+
+from sidiff.config import SceneConfig
+from sidiff.scene import build_model
+from sidiff.shapes import ShapeSpec
+from sidiff.sim.backend import PhysicsBackend, finger_slice, make_mujoco_solver, mj_dof_indices
+
+__all__ = ["MujocoWarpBackend"]
+
+
+class MujocoWarpBackend(PhysicsBackend):
+    """``num_envs`` worlds of ``spec`` on MuJoCo Warp on ``device`` (``"cuda[:k]"`` or ``"cpu"``, Warp's CPU
+    device), see :class:`~sidiff.sim.backend.PhysicsBackend`."""
+
+    name = "warp"
+
+    def __init__(self, spec: ShapeSpec, cfg: SceneConfig, num_envs: int, device: str | torch.device = "cuda:0") -> None:
+        import mujoco  # noqa: PLC0415
+        import warp as wp  # noqa: PLC0415
+
+        self._wp = wp
+        self.cfg = cfg
+        self.num_envs = n = num_envs
+        self.dt = cfg.controller.dt
+        self.device, self.dtype = torch.device(device), torch.float32
+        self.graph_capable = self.device.type == "cuda"
+        wp_device = str(self.device) if self.device.type == "cuda" else "cpu"
+        self.model, self.info = build_model(spec, cfg, num_worlds=n, device=wp_device, separate_worlds=True)
+        c = cfg.contact
+        self._solver = make_mujoco_solver(self.model, use_mujoco_cpu=False, separate_worlds=True, cone=c.cone,
+                                          iterations=c.iterations, ls_iterations=c.ls_iterations,
+                                          enable_multiccd=True)
+        self.mj_model = self._solver.mj_model
+        self._patch_contacts()
+        self._state, self._state_next = self.model.state(), self.model.state()
+        self._ctrl = self.model.control()
+        nq = self.model.joint_coord_count // n
+        nv = self.model.joint_dof_count // n
+        grasp = 2 if cfg.robot.grasp_stiffness > 0 else 0
+        if nq != 9 + grasp or nv != 9 + grasp:
+            raise RuntimeError(f"expected {9 + grasp} coordinates per world (7 arm, 2 fingers, {grasp} grasp), "
+                               f"got {nq}, {nv}")
+        self.nq = nq
+        to_t = wp.to_torch
+        data = self._solver.mjw_data
+        # Newton's order (joint_q, joint_qd, joint_f: arm, fingers, grasp tilt) is the protocol's layout;
+        # MuJoCo's (qfrc_*: the tilt dofs under the hand, before the fingers) agrees on the arm only
+        t_q = to_t(self._state.joint_q).view(n, nq)
+        t_qd = to_t(self._state.joint_qd).view(n, nv)
+        t_bias = to_t(data.qfrc_bias).view(n, nv)
+        self._t_cons_all = to_t(data.qfrc_constraint).view(n, nv)
+        self._has_joint_friction = bool((self.mj_model.dof_frictionloss > 0).any())
+        # contact torques only: qfrc_constraint itself, or a copy less the friction rows (sense)
+        self._t_cons = torch.zeros_like(self._t_cons_all) if self._has_joint_friction else self._t_cons_all
+        self._friction_row = int(mujoco.mjtConstraint.mjCNSTR_FRICTION_DOF)  # MuJoCo Warp numbers them alike
+        if self._has_joint_friction:  # aliased views of MuJoCo Warp's constraint rows (int32 ids)
+            efc = data.efc
+            self._efc_type = to_t(efc.type).view(n, -1)
+            self._efc_id = to_t(efc.id).view(n, -1)
+            self._efc_force = to_t(efc.force).view(n, -1)
+            self._nefc = to_t(data.nefc).view(n, 1)
+            self._efc_row = torch.arange(self._efc_type.shape[1], device=self._efc_type.device)[None]
+        t_tau = to_t(self._ctrl.joint_f).view(n, nv)
+        fs = slice(7, 9)
+        fbias = finger_slice(mj_dof_indices(self.mj_model, self.info.finger_joint_labels))
+        self._t_q, self._t_qd, self._t_bias = t_q, t_qd, t_bias
+        self.q_raw, self.qd_raw = t_q, t_qd
+        self.q_arm, self.qd_arm, self.bias_arm = t_q[:, :7], t_qd[:, :7], t_bias[:, :7]
+        self.contact_arm, self.tau_arm = self._t_cons[:, :7], t_tau[:, :7]
+        self.q_fingers, self.qd_fingers, self.bias_fingers = t_q[:, fs], t_qd[:, fs], t_bias[:, fbias]
+        self.tau_fingers = t_tau[:, fs]
+        self._start_q = torch.zeros(n, nq, dtype=self.dtype, device=self.device)
+        self._graph_refs: list = []  # Warp graphs of captures, kept alive with the captures that use them
+
+    def _patch_contacts(self) -> None:
+        """``ContactConfig`` on every colliding geom of every world of the MuJoCo Warp model."""
+        c = self.cfg.contact
+        m = self._solver.mjw_model
+        wp = self._wp
+        colliding = self.mj_model.geom_contype != 0
+        for name, value in (("geom_solref", (c.timeconst, c.dampratio)), ("geom_solimp", c.solimp),
+                            ("geom_friction", (c.friction, c.torsional_friction, c.rolling_friction))):
+            arr = getattr(m, name)
+            host = arr.numpy()
+            host[..., colliding, :] = value
+            getattr(m, name).assign(wp.array(host, dtype=arr.dtype, device=arr.device))
+
+    # -- protocol -----------------------------------------------------------------------------------
+    def begin_step(self) -> None:
+        """Nothing to read: the views alias the solver's state (bias of the previous step)."""
+
+    def physics(self) -> None:
+        """One MuJoCo Warp step of every world (Warp work only: what a Warp graph can hold)."""
+        self._solver.step(self._state, self._state_next, self._ctrl, None, self.dt)
+        self._wp.copy(self._state.joint_q, self._state_next.joint_q)
+        self._wp.copy(self._state.joint_qd, self._state_next.joint_qd)
+
+    def sense(self) -> None:
+        """``qfrc_constraint`` less the friction-loss rows, so the wrist sensor sees contacts only."""
+        if self._has_joint_friction:
+            self._t_cons.copy_(self._t_cons_all)
+            rows = (self._efc_type == self._friction_row) & (self._efc_row < self._nefc)
+            ids = torch.where(rows, self._efc_id, 0).long()
+            self._t_cons.scatter_add_(1, ids, -torch.where(rows, self._efc_force, 0.0))
+
+    def reset(self, q_arm: torch.Tensor, mask: torch.Tensor) -> None:
+        n = self.num_envs
+        full = torch.zeros(n, self.nq, dtype=self.dtype, device=self.device)  # the grasp's tilt starts at 0
+        full[:, :7] = q_arm.to(self.device, self.dtype)
+        full[:, 7:9] = self.cfg.robot.finger_opening
+        m1 = mask.reshape(n, 1).to(self.device)
+        self._start_q.copy_(torch.where(m1, full, self._start_q))
+        self._t_q.copy_(torch.where(m1, full, self._t_q))
+        for t in (self._t_qd, self._t_bias, self._t_cons):
+            t.masked_fill_(m1, 0.0)
+
+    def restore(self, mask: torch.Tensor) -> None:
+        m1 = mask.reshape(-1, 1)
+        q, qd = self._t_q, self._t_qd
+        q.copy_(torch.where(m1, self._start_q, q))
+        qd.copy_(torch.where(m1, torch.zeros_like(qd), qd))
+        self._t_bias.copy_(torch.nan_to_num(self._t_bias, nan=0.0, posinf=0.0, neginf=0.0))
+
+    def qpos(self) -> np.ndarray:
+        return self._t_q.detach().cpu().numpy().copy()
+
+    def body_names(self) -> list[str]:
+        import mujoco  # noqa: PLC0415
+
+        m = self.mj_model
+        return [mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_BODY, b) or f"body_{b}" for b in range(1, m.nbody)]
+
+    def body_poses(self) -> tuple[np.ndarray, np.ndarray]:
+        d = self._solver.mjw_data
+        pos = self._wp.to_torch(d.xpos).detach().cpu().numpy()[:, 1:].astype(np.float64)
+        quat = self._wp.to_torch(d.xquat).detach().cpu().numpy()[:, 1:].astype(np.float64)
+        return pos, quat
+
+    # -- CUDA graphs --------------------------------------------------------------------------------
+    @contextmanager
+    def joined_capture(self, stream):
+        wp = self._wp
+        wstream = wp.stream_from_torch(stream)
+        with wp.ScopedStream(wstream):
+            wp.capture_begin(stream=wstream, external=True)
+            try:
+                yield
+            finally:
+                self._graph_refs.append(wp.capture_end(stream=wstream))  # Warp frees a capture's memory with it
+
+    def capture_physics(self, stream) -> Callable[[], None]:
+        wp = self._wp
+        wstream = wp.stream_from_torch(stream)
+        with wp.ScopedStream(wstream), wp.ScopedCapture(stream=wstream) as cap:
+            self.physics()
+        graph = cap.graph
+        self._graph_refs.append(graph)
+        device = self.device
+
+        def replay() -> None:
+            wp.capture_launch(graph, stream=wp.stream_from_torch(torch.cuda.current_stream(device)))
+
+        return replay

@@ -1,0 +1,125 @@
+"""Backend conformance: every check of the physics-backend protocol (sidiff.sim.backend) on both backends,
+MuJoCo C and MuJoCo Warp (on Warp's CPU device here, as in CI; CUDA in tests/test_env_cuda.py), and the
+two backends' trajectories against each other."""
+
+import numpy as np
+import pytest
+import torch
+
+from sidiff.sim import BACKENDS, PegInHoleSim, PhysicsBackend, make_sim
+
+pytestmark = pytest.mark.slow
+
+OFFSETS = torch.tensor([[0.0, 0.0], [0.003, 0.0]], dtype=torch.float64)
+VIEWS7 = ("q_arm", "qd_arm", "bias_arm", "contact_arm", "tau_arm")
+VIEWS2 = ("q_fingers", "qd_fingers", "bias_fingers", "tau_fingers")
+
+
+@pytest.fixture(scope="module", params=BACKENDS)
+def sim(request) -> PegInHoleSim:
+    return make_sim("cuboid", backend=request.param, device="cpu", num_envs=2)
+
+
+def test_declares_the_protocol(sim):
+    b = sim.backend
+    assert isinstance(b, PhysicsBackend) and b.name in BACKENDS
+    assert b.num_envs == 2 and b.dt == sim.dt == 1e-3
+    assert b.dtype == (torch.float64 if b.name == "mujoco" else torch.float32)
+    assert sim.device == b.device and sim.dtype == b.dtype
+    assert b.nq == (11 if sim.cfg.robot.grasp_stiffness > 0 else 9)
+    for name in VIEWS7 + VIEWS2:
+        v = getattr(b, name)
+        assert v.shape == (2, 7 if name in VIEWS7 else 2), name
+        assert v.dtype == b.dtype and v.device == b.device, name
+    assert b.q_raw.shape == (2, b.nq) and b.qd_raw.shape == (2, b.nq)
+    assert not b.graph_capable  # no CUDA here
+
+
+def test_reset_places_masked_worlds_in_the_one_qpos_layout(sim):
+    sim.reset(OFFSETS)
+    q = sim.qpos()
+    assert q.shape == (2, sim.backend.nq) and q.dtype == np.float64
+    assert np.allclose(q[:, 7:9], sim.cfg.robot.finger_opening)   # columns 7-8: the fingers
+    assert np.allclose(q[:, 9:], 0.0)                              # 9-10: the grasp's tilt, 0 at a reset
+    p, r = sim.tcp_pose()
+    target = sim.start_pose(OFFSETS, 1e-4)
+    assert float((p.double() - target).norm(dim=1).max()) < 1e-6
+    assert torch.allclose(sim.backend.q_arm.double(), torch.from_numpy(q[:, :7]), atol=1e-6)
+    before = sim.qpos()
+    sim.reset(torch.tensor([[0.001, 0.0], [0.0, 0.0]], dtype=torch.float64), mask=torch.tensor([True, False]))
+    after = sim.qpos()
+    assert np.array_equal(before[1], after[1]) and not np.array_equal(before[0], after[0])
+
+
+def test_step_moves_the_state_and_senses_contact(sim):
+    sim.reset(OFFSETS)
+    f = torch.zeros(2, 6, dtype=sim.dtype)
+    f[:, 2] = -7.0
+    for _ in range(20):
+        sig = sim.policy_step(f)
+    assert sim.time.tolist() == pytest.approx([0.2, 0.2], abs=1e-5)
+    assert float(sig.f_ext[1, 2]) > 3.0                    # world 1 presses on the surface
+    assert float(sim.backend.contact_arm.abs().max()) > 0.1
+    assert bool(torch.isfinite(sim.observation()).all())
+    assert float(sim.depth()[0]) > 0.001                   # world 0 goes in
+
+
+def test_restore_returns_a_world_to_its_start(sim):
+    sim.reset(OFFSETS)
+    start = sim.qpos()
+    f = torch.zeros(2, 6, dtype=sim.dtype)
+    f[:, 2] = -7.0
+    for _ in range(5):
+        sim.policy_step(f)
+    moved = sim.qpos()
+    sim.backend.restore(torch.tensor([True, False]))
+    now = sim.qpos()
+    assert np.allclose(now[0], start[0], atol=1e-6) and np.array_equal(now[1], moved[1])
+    assert float(sim.backend.qd_raw[0].abs().max()) == 0.0
+
+
+def test_body_poses_for_recording(sim):
+    sim.reset(OFFSETS)
+    names = sim.backend.body_names()
+    pos, quat = sim.backend.body_poses()
+    assert pos.shape == (2, len(names), 3) and quat.shape == (2, len(names), 4)
+    assert "panda_link7" in names and "panda_hand" in names
+    assert np.allclose(np.linalg.norm(quat, axis=-1), 1.0, atol=1e-5)
+    link0 = names.index("panda_link0")
+    assert np.allclose(pos[:, link0], 0.0, atol=1e-6)      # the base sits at B's origin
+
+
+def test_blow_up_is_flagged_and_restored(sim):
+    sim.reset(OFFSETS)
+    f = torch.zeros(2, 6, dtype=sim.dtype)
+    sim.control_step(f)
+    if sim.backend.name == "mujoco":   # the views are refilled from each world's MjData at a step's start
+        sim.backend.datas[1].qvel[3] = float("nan")
+    else:                              # the views alias the solver's state
+        sim.backend.qd_raw[1, 3] = float("nan")
+    with pytest.warns(Warning, match="world 1"):          # a CPU device reports it
+        sim.control_step(f)
+    assert sim.blown_up.tolist() == [False, True]
+    assert np.isfinite(sim.qpos()).all()
+
+
+def test_trajectories_agree_across_backends():
+    """The same trial on both backends: float32 vs float64 and MuJoCo Warp's 1 ms old bias torque keep
+    them apart by a fraction of a millimetre, not by a contact mode."""
+    sims = [make_sim("cuboid", backend=b, device="cpu", num_envs=2) for b in BACKENDS]
+    f = torch.zeros(2, 6)
+    f[:, 2] = -7.0
+    f[1, 0] = 2.0
+    depths, forces = [], []
+    for s in sims:
+        s.reset(OFFSETS)
+        d, fz = [], []
+        for _ in range(30):
+            sig = s.policy_step(f.to(s.dtype))
+            d.append(s.depth().double().clone())
+            fz.append(sig.f_ext[:, 2].double().clone())
+        depths.append(torch.stack(d))
+        forces.append(torch.stack(fz))
+    assert float((depths[0] - depths[1]).abs().max()) < 5e-4          # [m]
+    assert float((depths[0][-1] - depths[1][-1]).abs().max()) < 2e-4
+    assert float((forces[0][-5:, 1] - forces[1][-5:, 1]).abs().max()) < 1.0   # [N], world 1 on the surface

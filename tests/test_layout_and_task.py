@@ -1,0 +1,117 @@
+"""The layout module, the task/protocol config as data, the policy registry, the derived CLI and the tick
+check of the teachers."""
+
+import argparse
+import dataclasses
+
+import pytest
+import torch
+from tensordict import TensorDict
+
+from sidiff import layout as L
+from sidiff.cli import add_config_args, config_from_args
+from sidiff.config import ProtocolConfig, TaskConfig, load_protocol_config, load_task_config
+
+
+def test_layout_indices():
+    assert L.OBS_DIM == 36 and L.FRAME_DIM == 18 and L.ACT_DIM == 6
+    assert L.obs_index("v_z") == 14 and L.obs_index("v_z", "then") == 32
+    assert L.obs_index("f_z_ext") == 2 and L.OBS_KEYS[L.obs_index("tau_z_in")] == "tau_z_in"
+    assert L.obs_slice("twist") == slice(12, 18) and L.obs_slice("f_in", "then") == slice(24, 27)
+    assert (L.SEARCH, L.INSERTION) == (0, 1) and L.mode_name(1) == "insertion"
+    assert L.tick_seconds(1e-3, 10) == pytest.approx(0.01)
+    with pytest.raises(KeyError, match="'v_q'"):
+        L.obs_index("v_q")
+    with pytest.raises(ValueError, match="'later'"):
+        L.obs_index("v_z", "later")
+    with pytest.raises(ValueError, match="decimation=0"):
+        L.tick_seconds(1e-3, 0)
+
+
+def test_task_file_values_and_validation(tmp_path):
+    task, proto = load_task_config(), load_protocol_config()
+    assert task.switch_depth == 3e-3 and task.max_time == 6.0 and task.search_hold == 0.25
+    assert proto.num_trials == 96 and proto.distances == (0.002, 0.003, 0.004, 0.005)
+    with pytest.raises(ValueError, match=r"task.max_time must be > 0.0, got -1"):
+        TaskConfig(max_time=-1.0)
+    with pytest.raises(ValueError, match=r"task.switch_depth must be a finite number, got '3 mm'"):
+        TaskConfig(switch_depth="3 mm")
+    with pytest.raises(ValueError, match="protocol.trials must be a positive integer, got True"):
+        ProtocolConfig(trials=True)
+    bad = tmp_path / "task.toml"
+    bad.write_text("[task]\nmax_time = nan\n")
+    with pytest.raises(ValueError, match=r"task.toml \[task\]: task.max_time must be a finite number, got nan"):
+        load_task_config(bad)
+    bad.write_text("[task]\nmax_tme = 3.0\n")
+    with pytest.raises(ValueError, match=r"unknown keys \['max_tme'\]"):
+        load_task_config(bad)
+    bad.write_text("[task\n")
+    with pytest.raises(ValueError, match="task.toml: not valid TOML"):
+        load_task_config(bad)
+
+
+def test_env_takes_one_task_config():
+    from sidiff.env import PegInHoleEnv
+
+    task = dataclasses.replace(load_task_config(), max_time=0.05, switch_depth=2e-3)
+    env = PegInHoleEnv("cuboid", num_envs=1, task=task)
+    assert env.max_time == 0.05 and env.switch_depth == 2e-3 and env.task is not task
+    assert env.tick_dt == pytest.approx(0.01)
+    assert PegInHoleEnv("cuboid", num_envs=1, task=task, max_time=0.1).max_time == 0.1   # keyword override
+    assert PegInHoleEnv("cuboid", num_envs=1, schedule="search_only").switch_hold == task.search_hold
+
+
+def test_teacher_tick_must_match_the_env():
+    from sidiff.env import PegInHoleEnv
+    from sidiff.policies import make_policy
+    from sidiff.teachers import SearchTeacher
+
+    env = PegInHoleEnv("cuboid", num_envs=1, decimation=20)            # 20 ms ticks
+    td = env.reset(TensorDict({"offset": torch.tensor([[0.003, 0.0]])}, [1]))
+    wrong = SearchTeacher(1)                                            # the scene's 10 ms
+    td = env.step(wrong(td))["next"]
+    with pytest.raises(ValueError, match="tick of 10 ms but its observations advance by 20 ms"):
+        wrong(td)
+    right = make_policy("teacher-r", env)                               # built with env.tick_dt
+    td = env.reset(TensorDict({"offset": torch.tensor([[0.003, 0.0]])}, [1]))
+    for _ in range(3):
+        td = env.step(right(td))["next"]
+    assert right.search.tick_dt == pytest.approx(0.02) and right.search.iterations_per_tick == 10
+
+
+def test_policy_registry():
+    from sidiff.policies import available_policies, make_policy, policy_schedule, register_policy
+
+    assert {"teacher-d", "teacher-r", "insertion-teacher", "push-down"} <= set(available_policies())
+    assert policy_schedule("teacher-r") == "two_stage" and policy_schedule("push-down") == "single_stage"
+    assert policy_schedule("insertion") == "single_stage"                # alias
+    with pytest.raises(ValueError, match="unknown policy 'teacher-x'"):
+        policy_schedule("teacher-x")
+    with pytest.raises(ValueError, match="registered already"):
+        register_policy("teacher-r", "two_stage", lambda env, seed: None)
+    with pytest.raises(ValueError, match="'three_stage'"):
+        register_policy("mine", "three_stage", lambda env, seed: None)
+
+    class _Env:
+        num_envs, tick_dt, task, device = 3, 0.01, load_task_config(), torch.device("cpu")
+
+    pol = make_policy("teacher-d", _Env())
+    assert pol.search.num_envs == 3 and not pol.search.randomized
+
+
+def test_cli_flags_are_derived_from_the_dataclasses():
+    ap = argparse.ArgumentParser()
+    add_config_args(ap, TaskConfig, base=load_task_config())
+    add_config_args(ap, ProtocolConfig, prefix="eval-")
+    args = ap.parse_args(["--max-time", "2.5", "--eval-distances", "0.001", "0.002", "--eval-trials", "2"])
+    task = config_from_args(TaskConfig, args, base=load_task_config())
+    proto = config_from_args(ProtocolConfig, args, prefix="eval-")
+    assert task.max_time == 2.5 and task.switch_depth == load_task_config().switch_depth
+    assert proto.distances == (0.001, 0.002) and proto.trials == 2 and proto.regions == 8
+    from sidiff.training import TrainConfig
+
+    ap = argparse.ArgumentParser()
+    add_config_args(ap, TrainConfig)
+    assert config_from_args(TrainConfig, ap.parse_args(["--no-balanced"])).balanced is False
+    with pytest.raises(ValueError, match="max_time"):
+        config_from_args(TaskConfig, argparse.Namespace(max_time=-3.0))

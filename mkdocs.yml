@@ -15,3 +15,4 @@ nav:
   - Scaling out (workers, DDP): distributed.md
   - Playback in Rerun: playback.md
   - Benchmarks: benchmarks.md
+  - Results and calibration notes: results.md

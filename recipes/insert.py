@@ -2,6 +2,7 @@
 reached, the forces seen and the time taken.
 
     python recipes/insert.py --shape cuboid --num-envs 2 --seconds 2
+    python recipes/insert.py --backend warp          # the same on MuJoCo Warp (Warp's CPU device here)
 """
 
 from __future__ import annotations
@@ -12,13 +13,15 @@ import time
 import torch
 from tqdm import tqdm
 
-from sidiff.sim import PegInHoleSim
+from sidiff.cli import add_common_args
+from sidiff.sim import BACKENDS, make_sim
 
 
 def main(argv: list[str] | None = None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--shape", default="cuboid", help="shape spec name in envs/shapes (default: cuboid)")
-    ap.add_argument("--clearance", type=float, default=None, help="hole clearance [m] (default: the spec's)")
+    add_common_args(ap)
+    ap.add_argument("--backend", choices=("auto", *BACKENDS), default="auto",
+                    help="physics backend (default auto: MuJoCo C on the CPU, MuJoCo Warp on CUDA)")
     ap.add_argument("--num-envs", type=int, default=2, help="parallel worlds (default: 2)")
     ap.add_argument("--offset-mm", type=float, default=0.0, help="x misalignment of odd worlds [mm]")
     ap.add_argument("--depth-mm", type=float, default=20.0, help="desired-pose shift into the hole [mm]")
@@ -28,16 +31,17 @@ def main(argv: list[str] | None = None) -> dict:
     args = ap.parse_args(argv)
 
     t0 = time.perf_counter()
-    sim = PegInHoleSim(args.shape, clearance=args.clearance, num_envs=args.num_envs)
+    sim = make_sim(args.shape, clearance=args.clearance, num_envs=args.num_envs, backend=args.backend,
+                   device=args.device)
     build_s = time.perf_counter() - t0
     off = torch.zeros(args.num_envs, 2, dtype=torch.float64)
     off[1::2, 0] = args.offset_mm * 1e-3
     sim.reset(off)
     sim.shift_desired_along_z(-args.depth_mm * 1e-3)
-    f_ff = torch.zeros(args.num_envs, 6, dtype=torch.float64)
+    f_ff = torch.zeros(args.num_envs, 6, dtype=sim.dtype, device=sim.device)
     f_ff[:, 2] = -args.push  # z_E points out of the hole
     steps = int(round(args.seconds / sim.dt))
-    peak = torch.zeros(args.num_envs, dtype=torch.float64)
+    peak = torch.zeros(args.num_envs, dtype=sim.dtype, device=sim.device)
     t1 = time.perf_counter()
     for _ in tqdm(range(steps), desc="simulating", unit="step", mininterval=0.5):
         sig = sim.control_step(f_ff)
@@ -45,7 +49,7 @@ def main(argv: list[str] | None = None) -> dict:
     run_s = time.perf_counter() - t1
     depth = sim.depth()
     print(f"shape={sim.spec.name} clearance={[round(c * 1e3, 3) for c in sim.spec.clearance]} mm, "
-          f"{args.num_envs} worlds, {args.seconds:.2f} s simulated")
+          f"{args.num_envs} worlds, {args.seconds:.2f} s simulated, backend {sim.backend.name} on {sim.device}")
     for i in range(args.num_envs):
         print(f"  world {i}: offset {off[i, 0] * 1e3:+.1f} mm -> depth {depth[i] * 1e3:6.2f} mm, "
               f"peak |f_ext| {peak[i]:6.2f} N, final f_ext,z {sig.f_ext[i, 2]:+6.2f} N")

@@ -1,4 +1,4 @@
-"""Probe (not a test): does MuJoCo's sliding friction obey Coulomb's law? (docs/teachers.md, finding 1)
+"""Probe (not a test): does MuJoCo's sliding friction obey Coulomb's law? (docs/results.md, finding 1)
 
 A 35 x 25 x 60 mm box (3 kg) rests on a slab, pressed down with 7 N and pulled sideways with 8 N
 through a spring-damper of the controller's gains (524 N/m, 25 N s/m; rotations held by 524 N m/rad).

@@ -135,8 +135,7 @@ def train(data, out_dir: str | Path, policy_cfg: DiffusionConfig | None = None, 
     total = cfg.epochs * steps_per_epoch
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=total, eta_min=cfg.min_lr)
     gen = torch.Generator().manual_seed(cfg.seed + 104729 * rank)
-    sampler = BalancedModeSampler(ratio=cfg.bbs_ratio, rank=rank, world_size=world)
-    sampler._rng = gen
+    sampler = BalancedModeSampler(ratio=cfg.bbs_ratio, rank=rank, world_size=world, generator=gen)
     if state is not None:
         opt.load_state_dict(state["optimizer"])
         sched.load_state_dict(state["scheduler"])

@@ -83,9 +83,9 @@ def test_body_poses_for_recording(sim):
     names = sim.backend.body_names()
     pos, quat = sim.backend.body_poses()
     assert pos.shape == (2, len(names), 3) and quat.shape == (2, len(names), 4)
-    assert "panda_link7" in names and "panda_hand" in names
+    assert any(n.endswith("panda_link7") for n in names) and any(n.endswith("panda_hand") for n in names)
     assert np.allclose(np.linalg.norm(quat, axis=-1), 1.0, atol=1e-5)
-    link0 = names.index("panda_link0")
+    link0 = next(k for k, n in enumerate(names) if n.endswith("panda_link0"))
     assert np.allclose(pos[:, link0], 0.0, atol=1e-6)      # the base sits at B's origin
 
 

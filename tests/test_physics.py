@@ -1,4 +1,4 @@
-"""Physics validation on the CPU (issue 2): the numbers here are the acceptance criteria."""
+"""Physics validation on the CPU: the numbers here are the acceptance criteria."""
 
 import mujoco
 import numpy as np

@@ -10,6 +10,8 @@ from typing import Any
 import torch
 from torchrl.data.replay_buffers.samplers import Sampler
 
+from sidiff.layout import MODE, NUM_MODES
+
 __all__ = ["BalancedModeSampler"]
 
 
@@ -30,10 +32,12 @@ class BalancedModeSampler(Sampler):
         ratio: share of mode 0 in each batch, in [0, 1] (default 0.5: equal shares).
         num_modes: 2 (search, insertion).
         rank, world_size: this process's shard (default: the whole storage).
+        generator: the draws' generator (TorchRL's ``Sampler._rng``; a replay buffer with its own generator
+            injects that one instead).
     """
 
-    def __init__(self, mode_key: str = "mode", ratio: float = 0.5, num_modes: int = 2, *, rank: int = 0,
-                 world_size: int = 1) -> None:
+    def __init__(self, mode_key: str = MODE, ratio: float = 0.5, num_modes: int = NUM_MODES, *, rank: int = 0,
+                 world_size: int = 1, generator: torch.Generator | None = None) -> None:
         if not 0.0 <= ratio <= 1.0:
             raise ValueError(f"ratio must lie in [0, 1], got {ratio!r}")
         if num_modes != 2:
@@ -47,6 +51,7 @@ class BalancedModeSampler(Sampler):
         self._cached_len = -1
         self._by_mode: list[torch.Tensor] = []
         self._draws = 0
+        self._rng = generator
 
     def _refresh(self, storage) -> None:
         n = len(storage)

@@ -104,7 +104,7 @@ class PhysicsBackend(ABC):
 
     @abstractmethod
     def qpos(self) -> np.ndarray:
-        """Coordinates of all worlds (num_envs, nq) in the layout of the module docstring; a host copy."""
+        """Coordinates of all worlds (num_envs, nq) in the layout of the module docstring; a float64 host copy."""
 
     @abstractmethod
     def body_names(self) -> list[str]:

@@ -245,7 +245,7 @@ class PegInHoleSim:
         self.time.masked_fill_(mask, 0.0)
         self.blown_up.copy_(torch.where(mask, ~finite.to(dev), self.blown_up))
         # fill the observation history with the measured frame at rest
-        _, _, _, _, jac_e, twist, f_in = self._control(torch.zeros(n, 6, dtype=dt, device=dev))
+        _, _, _, _, jac_e, twist, f_in = self.control(torch.zeros(n, 6, dtype=dt, device=dev))
         frame = self._frame(jac_e, f_in, twist)[1]
         self._history.copy_(torch.where(m1[None], frame[None], self._history))
 
@@ -264,8 +264,9 @@ class PegInHoleSim:
         dz = torch.as_tensor(dz).to(self.p_des).reshape(-1, 1).expand(self.num_envs, 1)
         self.set_desired_pose(self.p_des + dz * self.r_des[:, :, 2], mask=mask)
 
-    # -- one 1 kHz step ----------------------------------------------------------------------------
-    def _begin(self) -> None:
+    # -- one 1 kHz step: begin_step, control, backend.end_step, finish_step ---------------------------
+    # (public pieces: the CUDA-graph capture of sidiff.sim.graphs records them one by one)
+    def begin_step(self) -> None:
         """The step's start state from the backend, then blow-up handling."""
         b = self.backend
         b.begin_step()
@@ -286,7 +287,7 @@ class PegInHoleSim:
         b.restore(bad)  # masked: a no-op for the worlds that are fine, graph-safe on the device
         self.blown_up |= bad
 
-    def _control(self, f_ff: torch.Tensor) -> tuple[torch.Tensor, ...]:
+    def control(self, f_ff: torch.Tensor) -> tuple[torch.Tensor, ...]:
         """Eq. 2 at the backend's state: writes the joint torques for the step and returns
         ``(command, error, tcp_pos, rot, jac_e, twist, f_in)``."""
         b = self.backend
@@ -313,12 +314,12 @@ class PegInHoleSim:
 
     def _step(self, f_ff: torch.Tensor) -> Signals:
         """One 1 kHz control + physics step with an already validated ``f_ff`` of the sim's dtype."""
-        self._begin()
-        ctl = self._control(f_ff)
+        self.begin_step()
+        ctl = self.control(f_ff)
         self.backend.end_step()
-        return self._finish_step(f_ff, *ctl)
+        return self.finish_step(f_ff, *ctl)
 
-    def _finish_step(self, f_ff: torch.Tensor, cmd: torch.Tensor, err: torch.Tensor, p: torch.Tensor,
+    def finish_step(self, f_ff: torch.Tensor, cmd: torch.Tensor, err: torch.Tensor, p: torch.Tensor,
                      r: torch.Tensor, jac_e: torch.Tensor, twist: torch.Tensor, f_in: torch.Tensor) -> Signals:
         """Sensing after the physics: external wrench, history, clock and :attr:`signals`."""
         f_ext, frame = self._frame(jac_e, f_in, twist)
@@ -342,8 +343,9 @@ class PegInHoleSim:
         f_ff = check_wrench(f_ff, self.num_envs).to(self.p_des)
         return self.graphs.tick(f_ff, decimation or self.cfg.controller.decimation)
 
-    def _tick(self, f_ff: torch.Tensor, steps: int) -> Signals:
-        """``steps`` filtered 1 kHz steps holding a validated ``f_ff``; state updated in place only."""
+    def eager_tick(self, f_ff: torch.Tensor, steps: int) -> Signals:
+        """``steps`` filtered 1 kHz steps holding a validated ``f_ff``, without graphs; state updated in place
+        only (so that a capture of it replays)."""
         self.f_ext_mean.zero_()
         for _ in range(steps):
             sig = self._step(self.filter(f_ff))

@@ -42,15 +42,15 @@ class TickGraphs:
         """One tick of ``steps`` steps holding a validated ``f_ff``: eager, or a replay."""
         sim = self.sim
         if self.mode == "off":
-            return sim._tick(f_ff, steps)
+            return sim.eager_tick(f_ff, steps)
         if steps not in self._ticks:
             if not self._warm:
                 self._warm = True
-                return sim._tick(f_ff, steps)
+                return sim.eager_tick(f_ff, steps)
             self._ticks[steps] = self._capture(steps)
         replay = self._ticks[steps]
         if replay is None:
-            return sim._tick(f_ff, steps)
+            return sim.eager_tick(f_ff, steps)
         self._f_hold.copy_(f_ff)
         replay()
         return sim.signals
@@ -84,7 +84,7 @@ class TickGraphs:
         graph = torch.cuda.CUDAGraph()
         with torch.cuda.graph(graph, stream=stream, capture_error_mode="thread_local"), \
                 sim.backend.joined_capture(stream):
-            sim._tick(self._f_hold, steps)
+            sim.eager_tick(self._f_hold, steps)
         torch.cuda.current_stream(sim.device).wait_stream(stream)
         self._refs.append((graph, stream))
         return graph.replay
@@ -95,12 +95,12 @@ class TickGraphs:
         pre, post = torch.cuda.CUDAGraph(), torch.cuda.CUDAGraph()
         with torch.cuda.graph(pre, stream=stream, capture_error_mode="thread_local"):
             u = sim.filter(self._f_hold)
-            sim._begin()
-            ctl = sim._control(u)
+            sim.begin_step()
+            ctl = sim.control(u)
         physics = sim.backend.capture_physics(stream)
         with torch.cuda.graph(post, stream=stream, capture_error_mode="thread_local"):
             sim.backend.sense()
-            sim._finish_step(u, *ctl)
+            sim.finish_step(u, *ctl)
             sim.f_ext_mean += sim.signals.f_ext
         torch.cuda.current_stream(sim.device).wait_stream(stream)
         self._refs.append((pre, post, stream, u, ctl))

@@ -138,7 +138,7 @@ class MujocoWarpBackend(PhysicsBackend):
         self._t_bias.copy_(torch.nan_to_num(self._t_bias, nan=0.0, posinf=0.0, neginf=0.0))
 
     def qpos(self) -> np.ndarray:
-        return self._t_q.detach().cpu().numpy().copy()
+        return self._t_q.detach().cpu().numpy().astype(np.float64)
 
     def body_names(self) -> list[str]:
         import mujoco  # noqa: PLC0415

@@ -15,9 +15,12 @@ VIEWS7 = ("q_arm", "qd_arm", "bias_arm", "contact_arm", "tau_arm")
 VIEWS2 = ("q_fingers", "qd_fingers", "bias_fingers", "tau_fingers")
 
 
-@pytest.fixture(scope="module", params=BACKENDS)
+@pytest.fixture(scope="module", params=[("mujoco", "cpu"), ("warp", "cpu"),
+                                        pytest.param(("warp", "cuda"), marks=pytest.mark.gpu)],
+                ids=["mujoco-cpu", "warp-cpu", "warp-cuda"])
 def sim(request) -> PegInHoleSim:
-    return make_sim("cuboid", backend=request.param, device="cpu", num_envs=2)
+    backend, device = request.param
+    return make_sim("cuboid", backend=backend, device=device, num_envs=2)
 
 
 def test_declares_the_protocol(sim):
@@ -32,7 +35,7 @@ def test_declares_the_protocol(sim):
         assert v.shape == (2, 7 if name in VIEWS7 else 2), name
         assert v.dtype == b.dtype and v.device == b.device, name
     assert b.q_raw.shape == (2, b.nq) and b.qd_raw.shape == (2, b.nq)
-    assert not b.graph_capable  # no CUDA here
+    assert b.graph_capable == (b.device.type == "cuda")
 
 
 def test_reset_places_masked_worlds_in_the_one_qpos_layout(sim):
@@ -43,8 +46,8 @@ def test_reset_places_masked_worlds_in_the_one_qpos_layout(sim):
     assert np.allclose(q[:, 9:], 0.0)                              # 9-10: the grasp's tilt, 0 at a reset
     p, r = sim.tcp_pose()
     target = sim.start_pose(OFFSETS, 1e-4)
-    assert float((p.double() - target).norm(dim=1).max()) < 1e-6
-    assert torch.allclose(sim.backend.q_arm.double(), torch.from_numpy(q[:, :7]), atol=1e-6)
+    assert float((p.double().cpu() - target).norm(dim=1).max()) < 1e-6
+    assert torch.allclose(sim.backend.q_arm.double().cpu(), torch.from_numpy(q[:, :7]), atol=1e-6)
     before = sim.qpos()
     sim.reset(torch.tensor([[0.001, 0.0], [0.0, 0.0]], dtype=torch.float64), mask=torch.tensor([True, False]))
     after = sim.qpos()
@@ -53,7 +56,7 @@ def test_reset_places_masked_worlds_in_the_one_qpos_layout(sim):
 
 def test_step_moves_the_state_and_senses_contact(sim):
     sim.reset(OFFSETS)
-    f = torch.zeros(2, 6, dtype=sim.dtype)
+    f = torch.zeros(2, 6, dtype=sim.dtype, device=sim.device)
     f[:, 2] = -7.0
     for _ in range(20):
         sig = sim.policy_step(f)
@@ -67,12 +70,12 @@ def test_step_moves_the_state_and_senses_contact(sim):
 def test_restore_returns_a_world_to_its_start(sim):
     sim.reset(OFFSETS)
     start = sim.qpos()
-    f = torch.zeros(2, 6, dtype=sim.dtype)
+    f = torch.zeros(2, 6, dtype=sim.dtype, device=sim.device)
     f[:, 2] = -7.0
     for _ in range(5):
         sim.policy_step(f)
     moved = sim.qpos()
-    sim.backend.restore(torch.tensor([True, False]))
+    sim.backend.restore(torch.tensor([True, False], device=sim.device))
     now = sim.qpos()
     assert np.allclose(now[0], start[0], atol=1e-6) and np.array_equal(now[1], moved[1])
     assert float(sim.backend.qd_raw[0].abs().max()) == 0.0
@@ -91,16 +94,20 @@ def test_body_poses_for_recording(sim):
 
 def test_blow_up_is_flagged_and_restored(sim):
     sim.reset(OFFSETS)
-    f = torch.zeros(2, 6, dtype=sim.dtype)
+    f = torch.zeros(2, 6, dtype=sim.dtype, device=sim.device)
     sim.control_step(f)
     if sim.backend.name == "mujoco":   # the views are refilled from each world's MjData at a step's start
         sim.backend.datas[1].qvel[3] = float("nan")
     else:                              # the views alias the solver's state
         sim.backend.qd_raw[1, 3] = float("nan")
-    with pytest.warns(Warning, match="world 1"):          # a CPU device reports it
+    if sim.device.type == "cpu":
+        with pytest.warns(Warning, match="world 1"):      # a CPU device reports it
+            sim.control_step(f)
+    else:                                                 # CUDA: flagged without a host sync
         sim.control_step(f)
     assert sim.blown_up.tolist() == [False, True]
     assert np.isfinite(sim.qpos()).all()
+    assert sim.blowup_events[-1][0] == 1 if sim.device.type == "cpu" else not sim.blowup_events
 
 
 def test_trajectories_agree_across_backends():

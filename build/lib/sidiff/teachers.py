@@ -31,7 +31,7 @@ __all__ = ["SearchParams", "SearchTeacher", "InsertionTeacher", "StagedPolicy", 
            "SEARCH_LOOP_RATE"]
 
 #: Rate of Algorithm 1's control loop [Hz]: how often theta advances by d_theta. The paper does not
-#: give it; 500 Hz is the calibrated value (docs/teachers.md).
+#: give it; 500 Hz is the calibrated value (docs/results.md).
 SEARCH_LOOP_RATE = 500.0
 
 
@@ -325,7 +325,7 @@ class StagedPolicy(TensorDictModuleBase):
 
 
 class PushDown(TensorDictModuleBase):
-    """The no-search, no-wiggle baseline of the calibration (docs/teachers.md): a constant F_ff of
+    """The no-search, no-wiggle baseline of the calibration (docs/results.md): a constant F_ff of
     ``force`` [N] along -z_E (into the hole), whatever the observation. in_keys ``time``; out_key
     ``action`` (num_envs, 6)."""
 

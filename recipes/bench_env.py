@@ -13,6 +13,7 @@ import time
 import torch
 from tensordict import TensorDict
 
+from sidiff.cli import run_recipe
 from sidiff.env import PegInHoleEnv
 from sidiff.machine import machine_name
 
@@ -50,4 +51,4 @@ def main(argv: list[str] | None = None) -> None:
 
 
 if __name__ == "__main__":
-    main()
+    run_recipe(main)

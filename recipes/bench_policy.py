@@ -12,6 +12,7 @@ import time
 
 import torch
 
+from sidiff.cli import run_recipe
 from sidiff.diffusion import DiffusionConfig, ForceDiffusionPolicy
 from sidiff.machine import machine_name
 
@@ -108,4 +109,4 @@ def main(argv: list[str] | None = None) -> None:
 
 
 if __name__ == "__main__":
-    main()
+    run_recipe(main)

@@ -21,6 +21,7 @@ from pathlib import Path
 
 import torch
 
+from sidiff.cli import run_recipe
 from sidiff.collection import CollectConfig, make_collector
 from sidiff.machine import machine_name
 
@@ -83,4 +84,4 @@ def main(argv: list[str] | None = None) -> None:
 
 
 if __name__ == "__main__":
-    main()
+    run_recipe(main)

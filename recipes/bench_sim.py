@@ -14,6 +14,7 @@ import time
 
 import torch
 
+from sidiff.cli import run_recipe
 from sidiff.machine import machine_name
 from sidiff.sim import PegInHoleSim
 
@@ -83,4 +84,4 @@ def main(argv: list[str] | None = None) -> None:
 
 
 if __name__ == "__main__":
-    main()
+    run_recipe(main)

@@ -11,7 +11,7 @@ from __future__ import annotations
 import argparse
 import json
 
-from sidiff.cli import add_config_args, config_from_args
+from sidiff.cli import add_config_args, config_from_args, run_recipe
 from sidiff.collection import CollectConfig, collect
 from sidiff.config import TaskConfig, load_task_config
 
@@ -37,4 +37,4 @@ def main(argv: list[str] | None = None) -> dict:
 
 
 if __name__ == "__main__":
-    main()
+    run_recipe(main)

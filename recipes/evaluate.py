@@ -18,7 +18,7 @@ from pathlib import Path
 
 import torch
 
-from sidiff.cli import add_common_args, add_config_args, config_from_args
+from sidiff.cli import add_common_args, add_config_args, config_from_args, positive_int, run_recipe
 from sidiff.config import ProtocolConfig, TaskConfig, load_protocol_config, load_task_config
 from sidiff.evaluation import run_trials
 from sidiff.placement import evaluation_grid
@@ -59,7 +59,7 @@ def main(argv: list[str] | None = None) -> dict:
                     help=f"{' | '.join(available_policies())} | a checkpoint folder (repeatable; "
                          "default teacher-d and teacher-r)")
     add_common_args(ap, shapes=True)
-    ap.add_argument("--num-envs", type=int, default=32, help="worlds simulated at a time (default 32)")
+    ap.add_argument("--num-envs", type=positive_int, default=32, help="worlds simulated at a time (default 32)")
     ap.add_argument("--seed", type=int, default=0, help="seed of the randomized teacher's draws (default 0)")
     ap.add_argument("--distances-mm", type=float, nargs="+", default=None,
                     help="initial misalignments [mm] (default: the protocol's)")
@@ -108,4 +108,4 @@ def main(argv: list[str] | None = None) -> dict:
 
 
 if __name__ == "__main__":
-    main()
+    run_recipe(main)

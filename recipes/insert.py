@@ -13,7 +13,7 @@ import time
 import torch
 from tqdm import tqdm
 
-from sidiff.cli import add_common_args
+from sidiff.cli import add_common_args, run_recipe
 from sidiff.sim import BACKENDS, make_sim
 
 
@@ -29,6 +29,8 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--push", type=float, default=3.0,
                     help="feed-forward push into the hole [N] (the joint friction holds a few mm of spring error)")
     args = ap.parse_args(argv)
+    if not (args.seconds > 0 and args.num_envs >= 1):
+        ap.error(f"--seconds must be > 0 and --num-envs >= 1, got {args.seconds} and {args.num_envs}")
 
     t0 = time.perf_counter()
     sim = make_sim(args.shape, clearance=args.clearance, num_envs=args.num_envs, backend=args.backend,
@@ -58,4 +60,4 @@ def main(argv: list[str] | None = None) -> dict:
 
 
 if __name__ == "__main__":
-    main()
+    run_recipe(main)

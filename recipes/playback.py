@@ -11,7 +11,7 @@ import argparse
 
 import torch
 
-from sidiff.cli import add_common_args, add_config_args, config_from_args
+from sidiff.cli import add_common_args, add_config_args, config_from_args, run_recipe
 from sidiff.config import TaskConfig, load_task_config
 from sidiff.evaluation import run_trials
 from sidiff.policies import available_policies
@@ -43,4 +43,4 @@ def main(argv: list[str] | None = None) -> str:
 
 
 if __name__ == "__main__":
-    main()
+    run_recipe(main)

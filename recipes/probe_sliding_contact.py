@@ -16,6 +16,8 @@ import argparse
 import mujoco
 import numpy as np
 
+from sidiff.cli import run_recipe
+
 _XML = """<mujoco><option timestep="{dt}" cone="{cone}" impratio="{impratio}" noslip_iterations="{noslip}"
  iterations="50" ls_iterations="20" gravity="0 0 0"/>
 <default><geom friction="{mu} 0 0" solref="0.005 1" solimp="0.95 0.99 0.001 0.5 2"/></default>
@@ -90,4 +92,4 @@ def main(argv: list[str] | None = None) -> None:
 
 
 if __name__ == "__main__":
-    main()
+    run_recipe(main)

@@ -5,7 +5,8 @@
     python recipes/train.py ... --no-mode-embedding      # ablation
     python recipes/train.py ... --no-bbs                 # ablation
     torchrun --standalone --nproc_per_node 2 recipes/train.py ...   # data-parallel (gloo on CPU, NCCL on CUDA)
-Re-running with the same --out resumes from outputs/.../last (use --no-resume to start over).
+Re-running with the same --out resumes from outputs/.../last exactly (use --no-resume to start over; another
+--epochs needs --extend).
 With torchrun, --batch-size is the global batch: each rank draws batch-size / nproc balanced samples.
 """
 
@@ -14,7 +15,7 @@ from __future__ import annotations
 import argparse
 import os
 
-from sidiff.cli import add_config_args, config_from_args
+from sidiff.cli import add_config_args, config_from_args, run_recipe
 from sidiff.data import load_buffer, synthetic_two_mode
 from sidiff.diffusion import DiffusionConfig
 from sidiff.training import TrainConfig, train
@@ -29,6 +30,8 @@ def main(argv: list[str] | None = None):
     ap.add_argument("--no-bbs", action="store_true", help="ablation: uniform batches (= --no-balanced)")
     ap.add_argument("--no-mode-embedding", action="store_true", help="ablation: no mode token (= --no-use-mode)")
     ap.add_argument("--no-resume", action="store_true", help="start over instead of resuming OUT/last")
+    ap.add_argument("--extend", action="store_true",
+                    help="resume OUT/last with another --epochs: the cosine is re-planned over the new epochs")
     add_config_args(ap, TrainConfig, group="training")
     add_config_args(ap, DiffusionConfig, group="policy", exclude=("num_modes",))
     args = ap.parse_args(argv)
@@ -37,11 +40,11 @@ def main(argv: list[str] | None = None):
     tcfg = config_from_args(TrainConfig, args, **({"balanced": False} if args.no_bbs else {}))
     data = load_buffer(args.data) if args.data else synthetic_two_mode(args.synthetic, seed=tcfg.seed)
     prov = {"data": args.data or f"synthetic_two_mode({args.synthetic}, seed={tcfg.seed})", "seed": tcfg.seed}
-    policy = train(data, args.out, pcfg, tcfg, provenance=prov, resume=not args.no_resume)
+    policy = train(data, args.out, pcfg, tcfg, provenance=prov, resume=not args.no_resume, extend=args.extend)
     if os.environ.get("RANK", "0") == "0":
         print(f"checkpoint: {args.out}/last ({sum(p.numel() for p in policy.parameters()):,} parameters)")
     return policy
 
 
 if __name__ == "__main__":
-    main()
+    run_recipe(main)

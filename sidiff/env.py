@@ -178,6 +178,9 @@ class PegInHoleEnv(EnvBase):
                 mask = tensordict["_reset"].reshape(n).to(self.sim.device, torch.bool)
             if "offset" in tensordict.keys():
                 offsets = tensordict["offset"]
+                if not (offsets.is_floating_point() or offsets.dtype in (torch.int32, torch.int64)):
+                    raise ValueError(f"reset 'offset' must be a real (n, 2) tensor [m], got dtype {offsets.dtype}")
+                offsets = offsets.to(torch.float64)
                 if tuple(offsets.shape) != (n, 2) or not bool(torch.isfinite(offsets).all()):
                     raise ValueError(f"reset 'offset' must be a finite ({n}, 2) tensor [m], got shape "
                                      f"{tuple(offsets.shape)}")
@@ -185,7 +188,6 @@ class PegInHoleEnv(EnvBase):
                 if bool(too_far.any()):
                     worlds = torch.nonzero(too_far).flatten().tolist()
                     raise ValueError(f"reset 'offset' beyond 20 mm for worlds {worlds}")
-                offsets = offsets.to(torch.float64)
         if mask is None:
             mask = torch.ones(n, dtype=torch.bool, device=self.sim.device)
         if offsets is None:
@@ -202,6 +204,12 @@ class PegInHoleEnv(EnvBase):
         out = self._obs_td(p[:, 2])
         false = torch.zeros(n, 1, dtype=torch.bool, device=self.sim.device)
         out.update({"done": false, "terminated": false.clone(), "truncated": false.clone()})
+        if tensordict is not None and not bool(mask.all()):
+            # TorchRL merges a partial reset into the input TensorDict and pads the keys it lacks with zeros:
+            # give it the current state of every world, so the worlds not reset keep theirs
+            for key, val in out.items():
+                if key not in tensordict.keys():
+                    tensordict.set(key, val.clone())
         return out
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:

@@ -139,7 +139,9 @@ def test_training_resumes(tmp_path):
     train(data, tmp_path, DiffusionConfig(hidden_dim=32), TrainConfig(**{**cfg.__dict__, "epochs": 2}),
           progress=False)
     lines = (tmp_path / "train_log.jsonl").read_text().splitlines()
-    train(data, tmp_path, DiffusionConfig(hidden_dim=32), cfg, progress=False)
+    with pytest.raises(ValueError, match="extend"):   # another --epochs must be explicit
+        train(data, tmp_path, DiffusionConfig(hidden_dim=32), cfg, progress=False)
+    train(data, tmp_path, DiffusionConfig(hidden_dim=32), cfg, progress=False, extend=True)
     lines = (tmp_path / "train_log.jsonl").read_text().splitlines()
     assert [json.loads(x)["epoch"] for x in lines] == [2, 4]
 

@@ -1,0 +1,212 @@
+"""Nothing lost, exact resumes, every bad input named: each test feeds the fault or input that showed a failure."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from tensordict import TensorDict
+
+from sidiff.data import DatasetError, load_buffer, make_buffer, save_buffer, synthetic_two_mode
+from sidiff.diffusion import DiffusionConfig
+from sidiff.training import TrainConfig, train
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+# -- TorchRL contract ------------------------------------------------------------------------------
+def test_partial_reset_returns_the_current_state_of_the_other_worlds():
+    from sidiff.env import PegInHoleEnv
+
+    env = PegInHoleEnv("cuboid", num_envs=2, seed=0)
+    env.reset()
+    act = torch.zeros(2, 6)
+    act[:, 2] = -7.0
+    for _ in range(3):
+        td = env.step(TensorDict({"action": act}, [2]))["next"]
+    out = env.reset(TensorDict({"_reset": torch.tensor([[True], [False]])}, [2]))
+    assert float(out["time"][0]) == 0.0
+    assert float(out["time"][1]) == pytest.approx(0.03, abs=1e-6)          # not zeros
+    assert torch.equal(out["observation"][1], td["observation"][1])
+    assert torch.equal(out["z_disp"][1], td["z_disp"][1])
+
+
+def test_integer_offsets_are_accepted():
+    from sidiff.env import PegInHoleEnv
+
+    env = PegInHoleEnv("cuboid", num_envs=1, seed=0)
+    td = env.reset(TensorDict({"offset": torch.zeros(1, 2, dtype=torch.int64)}, [1]))
+    assert bool(torch.isfinite(td["observation"]).all())
+
+
+# -- bad input, named ------------------------------------------------------------------------------
+def test_sim_rejects_bad_decimation_and_desired_pose():
+    from sidiff.sim import PegInHoleSim
+
+    sim = PegInHoleSim("cuboid", num_envs=2)
+    f = torch.zeros(2, 6, dtype=torch.float64)
+    for bad in (0, -1, 2.5, True):
+        with pytest.raises(ValueError, match=f"decimation must be a positive int.*got {bad!r}"):
+            sim.policy_step(f, bad)
+    p = sim.p_des.clone()
+    p[1, 2] = float("nan")
+    with pytest.raises(ValueError, match=r"p_des must be finite.*worlds \[1\]"):
+        sim.set_desired_pose(p)
+    with pytest.raises(ValueError, match=r"p_des \(2, 3\)"):
+        sim.set_desired_pose(torch.zeros(3, 3))
+    with pytest.raises(ValueError, match="num_envs must be a positive int, got True"):
+        PegInHoleSim("cuboid", num_envs=True)
+
+
+@pytest.mark.parametrize(("text", "match"), [
+    ('size = "35x25 mm"', r"size must be a list of numbers \[m\], got '35x25 mm'"),
+    ("clearance = true", r"clearance must be a number or two numbers \[m\], got True"),
+    ("length = nan", "length must be a finite number, got nan"),
+    ("wall_thickness = 0.004", "wall_thickness 0.004 m must exceed the largest misalignment"),
+    ("length = [0.06", "not valid TOML"),
+])
+def test_bad_shape_files_name_the_file_key_and_value(tmp_path, text, match):
+    from sidiff.shapes import SHAPES_DIR, ShapeSpecError, load_shape
+
+    lines = [ln for ln in (SHAPES_DIR / "cuboid.toml").read_text().splitlines()
+             if not ln.startswith(text.split(" ")[0] + " ")]
+    (tmp_path / "cuboid.toml").write_text("\n".join(lines + [text]) + "\n")
+    with pytest.raises(ShapeSpecError, match=match) as info:
+        load_shape("cuboid", directory=tmp_path)
+    assert "cuboid.toml" in str(info.value)
+
+
+@pytest.mark.parametrize(("text", "match"), [
+    ('sides = "six"', "sides must be an integer, got 'six'"),
+])
+def test_bad_prism_file(tmp_path, text, match):
+    from sidiff.shapes import SHAPES_DIR, ShapeSpecError, load_shape
+
+    lines = [ln for ln in (SHAPES_DIR / "hexagonal_prism.toml").read_text().splitlines() if not ln.startswith("sides")]
+    (tmp_path / "hexagonal_prism.toml").write_text("\n".join(lines + [text]) + "\n")
+    with pytest.raises(ShapeSpecError, match=match):
+        load_shape("hexagonal_prism", directory=tmp_path)
+
+
+def test_cylinder_nan_diameter_is_named(tmp_path):
+    from sidiff.shapes import SHAPES_DIR, ShapeSpecError, load_shape
+
+    lines = [ln for ln in (SHAPES_DIR / "cylinder.toml").read_text().splitlines() if not ln.startswith("diameter")]
+    (tmp_path / "cylinder.toml").write_text("\n".join(lines + ["diameter = nan"]) + "\n")
+    with pytest.raises(ShapeSpecError, match="diameter must be a finite number, got nan"):
+        load_shape("cylinder", directory=tmp_path)
+
+
+def test_env_rejects_bad_task_values():
+    from sidiff.env import PegInHoleEnv
+
+    with pytest.raises(ValueError, match="success_tolerance must be a finite number, got nan"):
+        PegInHoleEnv(success_tolerance=float("nan"))
+    with pytest.raises(ValueError, match=r"success_tolerance must be >= 0.0, got -0.001"):
+        PegInHoleEnv(success_tolerance=-1e-3)
+    with pytest.raises(ValueError, match=r"max_offset must be <= 0.02, got 0.05"):
+        PegInHoleEnv(max_offset=0.05)
+    with pytest.raises(ValueError, match="num_envs must be a positive int, got True"):
+        PegInHoleEnv(num_envs=True)
+    with pytest.raises(ValueError, match=r"clearance must be a number or two numbers \[m\], got '0.1'"):
+        PegInHoleEnv(clearance="0.1")
+
+
+# -- corrupted files, named ------------------------------------------------------------------------
+def _flip_byte(path: Path, where: int) -> None:
+    data = bytearray(path.read_bytes())
+    data[where] ^= 0xFF
+    path.write_bytes(bytes(data))
+
+
+def test_a_flipped_byte_in_a_buffer_or_checkpoint_is_caught(tmp_path):
+    from sidiff.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+    from sidiff.diffusion import ForceDiffusionPolicy
+
+    data = synthetic_two_mode(64)
+    rb = make_buffer(64)
+    rb.extend(data.set("episode", torch.zeros(64, dtype=torch.long)).set("time", torch.zeros(64)))
+    save_buffer(rb, tmp_path / "buf")
+    assert len(load_buffer(tmp_path / "buf")) == 64
+    _flip_byte(tmp_path / "buf" / "storage" / "action.memmap", 100)
+    with pytest.raises(DatasetError, match=r"action.memmap: checksum mismatch"):
+        load_buffer(tmp_path / "buf")
+    save_checkpoint(tmp_path / "ck", ForceDiffusionPolicy(DiffusionConfig(hidden_dim=16)))
+    load_checkpoint(tmp_path / "ck")
+    _flip_byte(tmp_path / "ck" / "model.safetensors", 2000)
+    with pytest.raises(CheckpointError, match=r"model.safetensors: checksum mismatch"):
+        load_checkpoint(tmp_path / "ck")
+
+
+def test_damaged_or_empty_buffer_is_named(tmp_path):
+    rb = make_buffer(8)
+    save_buffer(rb, tmp_path / "empty")
+    with pytest.raises(DatasetError, match="the buffer is empty"):
+        load_buffer(tmp_path / "empty")
+    side = tmp_path / "empty" / "sidiff_buffer.json"
+    side.write_text(side.read_text()[:20])
+    with pytest.raises(DatasetError, match=r"sidiff_buffer.json: damaged sidecar"):
+        load_buffer(tmp_path / "empty")
+
+
+# -- training -------------------------------------------------------------------------------------
+def test_resumed_training_equals_an_uninterrupted_run_bit_for_bit(tmp_path):
+    data = synthetic_two_mode(600, seed=1)
+    pcfg = DiffusionConfig(hidden_dim=32, embed_dim=16, heads=2)
+    cfg = TrainConfig(epochs=4, batch_size=128, save_every=2, log_every=1, seed=3)
+    full = train(data, tmp_path / "full", pcfg, cfg, progress=False)
+    with pytest.raises(KeyboardInterrupt):          # killed during epoch 3, after the epoch-2 checkpoint
+        calls = {"n": 0}
+        import sidiff.training as T
+
+        real = T.lr_at
+
+        def dying(step, segments):
+            calls["n"] += 1
+            if step == 2 * 5 + 2:                    # 5 steps per epoch: two steps into epoch 3
+                raise KeyboardInterrupt
+            return real(step, segments)
+
+        T.lr_at = dying
+        try:
+            train(data, tmp_path / "cut", pcfg, cfg, progress=False)
+        finally:
+            T.lr_at = real
+    resumed = train(data, tmp_path / "cut", pcfg, cfg, progress=False)
+    a, b = full.state_dict(), resumed.state_dict()
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    log = [json.loads(x)["epoch"] for x in (tmp_path / "cut" / "train_log.jsonl").read_text().splitlines()]
+    assert log == [1, 2, 3, 4]                        # no epoch twice
+
+
+def test_a_non_finite_loss_stops_training_and_keeps_the_last_good_checkpoint(tmp_path):
+    from sidiff.checkpoint import load_checkpoint
+
+    data = synthetic_two_mode(512)
+    pcfg = DiffusionConfig(hidden_dim=32, embed_dim=16, heads=2)
+    train(data, tmp_path, pcfg, TrainConfig(epochs=1, batch_size=128, lr=1e-3), progress=False)
+    with pytest.raises(FloatingPointError, match="non-finite at epoch"):
+        train(data, tmp_path, pcfg, TrainConfig(epochs=30, batch_size=128, lr=1e6, save_every=1), progress=False,
+              extend=True)
+    policy, _ = load_checkpoint(tmp_path / "last")
+    assert all(bool(torch.isfinite(p).all()) for p in policy.parameters())
+
+
+# -- recipes: one line, exit 2 ---------------------------------------------------------------------
+@pytest.mark.parametrize(("recipe", "args", "match"), [
+    ("train", ["--synthetic", "0", "--out", "OUT"], "n >= 2 samples"),
+    ("train", ["--synthetic", "64", "--out", "OUT", "--save-every", "0"], "save_every must be a positive integer"),
+    ("evaluate", ["--num-envs", "0", "--out", "OUT"], "expected a positive integer, got '0'"),
+    ("insert", ["--seconds", "-1"], "--seconds must be > 0"),
+    ("evaluate", ["--shape", "octagonx", "--trials", "1", "--out", "OUT"], "unknown shape 'octagonx'"),
+])
+def test_recipes_report_user_errors_in_one_line(tmp_path, recipe, args, match):
+    args = [str(tmp_path / "o") if a == "OUT" else a for a in args]
+    out = subprocess.run([sys.executable, str(ROOT / "recipes" / f"{recipe}.py"), *args], capture_output=True,
+                         text=True, timeout=300, cwd=tmp_path)
+    assert out.returncode == 2, out.stderr[-2000:]
+    assert match in out.stderr and "Traceback" not in out.stderr, out.stderr[-2000:]
+    assert np.isfinite(0.0)

@@ -2,6 +2,7 @@ import dataclasses
 import json
 
 import pytest
+import torch
 
 import sidiff.collection as coll
 from sidiff.collection import CollectConfig, collect, filter_episode
@@ -69,3 +70,63 @@ def test_resume_after_interrupt_loses_and_repeats_nothing(tmp_path, monkeypatch)
     assert ids == [0, 1, 2, 3] and summary["insertion"]["trials"] == 4
     rb = load_buffer(tmp_path / "d")
     assert len(rb) == sum(e["steps"] for e in meta["episodes"] if e["kept"])
+
+
+def _same_buffers(a, b):
+    ra, rb_ = load_buffer(a), load_buffer(b)
+    da, db = ra.storage[: len(ra)], rb_.storage[: len(rb_)]
+    assert len(ra) == len(rb_)
+    for key in SCHEMA:
+        assert torch.equal(da[key], db[key]), key
+    ea = json.loads((a / "sidiff_buffer.json").read_text())["episodes"]
+    eb = json.loads((b / "sidiff_buffer.json").read_text())["episodes"]
+    assert ea == eb
+
+
+@pytest.mark.slow
+def test_a_killed_and_resumed_collection_equals_the_uninterrupted_one(tmp_path, monkeypatch):
+    """Teacher-R search and insertion trials, a kill after the 5th recorded trial, a resume: the same
+    buffer, trial for trial, bit for bit; trials kept by id (0..N-1), not by finishing order."""
+    cfg = _cfg(search_trials=5, insertion_trials=3, task=dataclasses.replace(load_task_config(), max_time=0.4))
+    collect(tmp_path / "full", cfg, progress=False, save_every=2)
+    meta = json.loads((tmp_path / "full" / "sidiff_buffer.json").read_text())
+    assert [e["trial"] for e in meta["episodes"]] == [0, 1, 2, 3, 4, 0, 1, 2]
+    real, calls = coll.filter_episode, {"n": 0}
+
+    def dying(*a):
+        calls["n"] += 1
+        if calls["n"] == 6:
+            raise KeyboardInterrupt  # as a kill: the trials after the last save are lost
+        return real(*a)
+
+    monkeypatch.setattr(coll, "filter_episode", dying)
+    with pytest.raises(KeyboardInterrupt):
+        collect(tmp_path / "cut", cfg, progress=False, save_every=2)
+    monkeypatch.setattr(coll, "filter_episode", real)
+    collect(tmp_path / "cut", cfg, progress=False, save_every=2)
+    _same_buffers(tmp_path / "full", tmp_path / "cut")
+
+
+@pytest.mark.slow
+def test_a_kill_in_the_middle_of_a_save_loses_nothing_saved(tmp_path):
+    """The states a SIGKILL can leave inside a save (write out.partial, out -> out.old, out.partial -> out,
+    remove out.old): the next run starts from the newest complete one."""
+    import shutil
+
+    cfg = _cfg(search_trials=0, insertion_trials=4)
+    two = CollectConfig(**{**cfg.__dict__, "insertion_trials": 2})
+    d = tmp_path / "d"
+    collect(d, two, progress=False)
+    # killed between the two renames: no `d`, the old save in d.old, the new one complete in d.partial
+    shutil.copytree(d, tmp_path / "d.partial")
+    d.rename(tmp_path / "d.old")
+    summary = collect(d, cfg, progress=False)
+    meta = json.loads((d / "sidiff_buffer.json").read_text())
+    assert [e["trial"] for e in meta["episodes"]] == [0, 1, 2, 3] and summary["insertion"]["trials"] == 4
+    assert not (tmp_path / "d.old").exists() and not (tmp_path / "d.partial").exists()
+    # killed while writing d.partial (no sidecar yet): `d` is intact and wins
+    (tmp_path / "d.partial" / "storage").mkdir(parents=True)
+    (tmp_path / "d.partial" / "storage" / "observation.memmap").write_bytes(b"half")
+    summary = collect(d, CollectConfig(**{**cfg.__dict__, "insertion_trials": 5}), progress=False)
+    meta = json.loads((d / "sidiff_buffer.json").read_text())
+    assert [e["trial"] for e in meta["episodes"]] == [0, 1, 2, 3, 4]

@@ -20,6 +20,7 @@ import torch
 
 from sidiff.cli import add_common_args, add_config_args, config_from_args, positive_int, run_recipe
 from sidiff.config import ProtocolConfig, TaskConfig, load_protocol_config, load_task_config
+from sidiff.env import SCHEDULES
 from sidiff.evaluation import run_trials
 from sidiff.placement import evaluation_grid
 from sidiff.policies import available_policies, is_checkpoint
@@ -60,7 +61,10 @@ def main(argv: list[str] | None = None) -> dict:
                          "default teacher-d and teacher-r)")
     add_common_args(ap, shapes=True)
     ap.add_argument("--num-envs", type=positive_int, default=32, help="worlds simulated at a time (default 32)")
-    ap.add_argument("--seed", type=int, default=0, help="seed of the randomized teacher's draws (default 0)")
+    ap.add_argument("--seed", type=int, default=0,
+                    help="seed of the randomized teachers' draws and the policies' sampling noise (default 0)")
+    ap.add_argument("--schedule", choices=SCHEDULES, default=None,
+                    help="run every method under this schedule (default: each method's own, from the registry)")
     ap.add_argument("--distances-mm", type=float, nargs="+", default=None,
                     help="initial misalignments [mm] (default: the protocol's)")
     add_config_args(ap, ProtocolConfig, exclude=("distances",), group="protocol", base=load_protocol_config())
@@ -91,7 +95,7 @@ def main(argv: list[str] | None = None) -> dict:
             with torch.no_grad():
                 res = run_trials(method, offsets, shape=shape, clearance=args.clearance, num_envs=args.num_envs,
                                  task=task, device=args.device, record=rrd, record_worlds=args.record,
-                                 seed=args.seed, progress=not args.no_progress)
+                                 seed=args.seed, progress=not args.no_progress, schedule=args.schedule)
             results[key] = {"method": method, "shape": shape, "success_rate": res.success_rate,
                             "mean_time": res.mean_time, "mean_success_time": res.mean_success_time,
                             "trials": len(res.success), "success": res.success.tolist(), "time": res.time.tolist(),

@@ -63,7 +63,7 @@ def test_ddp_training_two_gloo_ranks_checkpoints_once_and_resumes(tmp_path):
     assert not torch.equal(state["generators"][0], state["generators"][1])
     log = [json.loads(line) for line in (out / "train_log.jsonl").read_text().splitlines()]
     assert [r["epoch"] for r in log] == [2] and log[0]["world_size"] == 2 and log[0]["samples_per_s"] > 0
-    _torchrun([*args[:5], "3", *args[6:]], tmp_path)  # resume to epoch 3
+    _torchrun([*args[:5], "3", *args[6:], "--extend"], tmp_path)  # resume, extended to epoch 3 (explicitly)
     assert torch.load(out / "last" / "trainer.pt", weights_only=False)["epoch"] == 3
 
 

@@ -210,3 +210,32 @@ def test_recipes_report_user_errors_in_one_line(tmp_path, recipe, args, match):
     assert out.returncode == 2, out.stderr[-2000:]
     assert match in out.stderr and "Traceback" not in out.stderr, out.stderr[-2000:]
     assert np.isfinite(0.0)
+
+
+def test_evaluation_is_seeded():
+    from sidiff.evaluation import run_trials
+
+    ckpt = ROOT / "tests" / "data" / "tiny_fc"
+    offsets = torch.tensor([[0.002, 0.0], [0.0, 0.003]], dtype=torch.float64)
+    runs = [run_trials(ckpt, offsets, num_envs=2, max_time=0.1, progress=False, seed=s) for s in (5, 5, 6)]
+    torch.manual_seed(0)
+    before = torch.rand(1)
+    torch.manual_seed(0)
+    run_trials(ckpt, offsets, num_envs=2, max_time=0.05, progress=False, seed=5)
+    assert torch.equal(torch.rand(1), before)                  # the caller's RNG is untouched
+    assert torch.equal(runs[0].time, runs[1].time) and torch.equal(runs[0].success, runs[1].success)
+
+
+def test_evaluate_keys_two_checkpoints_apart(tmp_path):
+    import importlib.util
+    import shutil
+
+    for name in ("a", "b"):
+        shutil.copytree(ROOT / "tests" / "data" / "tiny_fc", tmp_path / name / "last")
+    spec = importlib.util.spec_from_file_location("evaluate", ROOT / "recipes" / "evaluate.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    res = mod.main(["--method", str(tmp_path / "a" / "last"), "--method", str(tmp_path / "b" / "last"),
+                    "--trials", "1", "--distances-mm", "2", "--max-time", "0.05", "--regions", "2",
+                    "--num-envs", "2", "--out", str(tmp_path / "eval"), "--no-progress"])
+    assert len(res) == 2 and len(list((tmp_path / "eval").glob("heatmap_*.png"))) == 2

@@ -41,9 +41,14 @@ def save_checkpoint(path: str | Path, policy: ForceDiffusionPolicy, *, train: di
     tmp = path / "model.safetensors.tmp"
     save_file(tensors, str(tmp))
     tmp.replace(path / "model.safetensors")
+    from sidiff.data import file_sha256  # noqa: PLC0415
+
     meta = {"format_version": FORMAT_VERSION, "policy": policy.cfg.to_dict(), "train": train or {},
-            "provenance": {"code_revision": code_revision(), **(provenance or {})}}
-    (path / "config.json").write_text(json.dumps(meta, indent=2))
+            "provenance": {"code_revision": code_revision(), **(provenance or {})},
+            "sha256": {"model.safetensors": file_sha256(path / "model.safetensors")}}
+    tmp_cfg = path / "config.json.tmp"
+    tmp_cfg.write_text(json.dumps(meta, indent=2))
+    tmp_cfg.replace(path / "config.json")
     if state is not None:
         torch.save(state, path / "trainer.pt.tmp")
         (path / "trainer.pt.tmp").replace(path / "trainer.pt")
@@ -81,6 +86,12 @@ def load_checkpoint(path: str | Path, device: str | torch.device = "cpu") -> tup
     path = Path(path)
     meta, cfg = _meta(path)
     weights = path / "model.safetensors"
+    expected = meta.get("sha256", {}).get("model.safetensors")
+    if expected is not None:
+        from sidiff.data import file_sha256  # noqa: PLC0415
+
+        if file_sha256(weights) != expected:
+            raise CheckpointError(f"{weights}: checksum mismatch (the file changed after it was saved: corrupted?)")
     policy = ForceDiffusionPolicy(cfg)
     try:
         tensors = load_file(str(weights))

@@ -19,7 +19,7 @@ import types
 import typing
 from typing import Any
 
-__all__ = ["add_config_args", "config_from_args", "add_common_args"]
+__all__ = ["add_config_args", "config_from_args", "add_common_args", "run_recipe", "positive_int"]
 
 _SIMPLE = (int, float, str)
 
@@ -96,3 +96,28 @@ def add_common_args(parser: argparse.ArgumentParser, *, shapes: bool = False, de
     parser.add_argument("--clearance", type=float, default=None, help="hole clearance [m] (default: the spec's)")
     if device:
         parser.add_argument("--device", default="cpu", help="cpu or cuda[:k] (cuda runs MuJoCo Warp; default cpu)")
+
+
+def positive_int(text: str) -> int:
+    """argparse type: an integer >= 1."""
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}")
+    return v
+
+
+def run_recipe(main, argv: list[str] | None = None) -> None:
+    """Run a recipe's ``main``: a user error (a ``ValueError`` naming the bad value, as every config, spec,
+    buffer and checkpoint check raises) prints as one line, ``<recipe>: error: ...``, and exits 2 as argparse
+    does; anything else is a bug and keeps its traceback."""
+    import sys  # noqa: PLC0415
+    from pathlib import Path  # noqa: PLC0415
+
+    try:
+        main(argv)
+    except (ValueError, FileNotFoundError) as exc:
+        print(f"{Path(sys.argv[0]).name}: error: {exc}", file=sys.stderr)
+        raise SystemExit(2) from None

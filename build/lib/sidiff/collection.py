@@ -8,9 +8,13 @@ reached and held ``task.search_hold``) within ``max_duration`` (2.5 s). Insertio
 ``schedule="single_stage"`` with the wiggle teacher from near-aligned starts (within
 ``task.insertion_offset``); kept when they succeed. The task is one :class:`~sidiff.config.TaskConfig`.
 
-The output folder holds the buffer and ``sidiff_buffer.json`` with per-episode records (kind, success,
-duration, kept) and the trial counters; collecting again into the same folder resumes: trials already
-run are neither lost nor repeated.
+Trials are counted and kept by trial id, not by finishing order: world i of worker w runs trials
+``w * num_envs + i + j * workers * num_envs``, each placed (and, for Teacher-R, drawn) from its own seed, and
+the buffer receives trials 0, 1, 2, ... in that order (a trial that finishes early waits for the ones before
+it). The output folder holds the buffer and ``sidiff_buffer.json`` with per-episode records (kind, trial,
+success, duration, kept) and the trial counters; collecting again into the same folder resumes after the
+last saved trial and redoes exactly the ones not saved, so a resumed collection equals an uninterrupted one
+(bit for bit on the CPU). A kill during a save loses nothing saved before it (:func:`recover`).
 """
 
 from __future__ import annotations
@@ -29,12 +33,13 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.envs import TransformedEnv
 from tqdm import tqdm
 
+from sidiff import layout as L
 from sidiff.config import TaskConfig, load_scene_config, load_task_config
 from sidiff.data import DatasetError, load_buffer, make_buffer, save_buffer
 from sidiff.env import PegInHoleEnv
 from sidiff.teachers import InsertionTeacher, SearchTeacher
 
-__all__ = ["CollectConfig", "collect", "filter_episode", "make_collector", "make_env", "make_teacher"]
+__all__ = ["CollectConfig", "collect", "filter_episode", "make_collector", "make_env", "make_teacher", "recover"]
 
 
 @dataclass(frozen=True)
@@ -77,11 +82,10 @@ def filter_episode(kind: str, success: bool, duration: float, max_duration: floa
     raise ValueError(f"unknown episode kind {kind!r}")
 
 
-def _episodes(collector, total_needed: int):
+def _episodes(collector):
     """Yield finished episodes (TensorDict [T]) from a collector's [env, time] batches (or the
-    [worker, env, time] batches of a ``MultiSyncCollector`` with ``cat_results="stack"``)."""
+    [worker, env, time] batches of a ``MultiSyncCollector`` with ``cat_results="stack"``), without end."""
     pending: dict[tuple[int, int], list[TensorDictBase]] = defaultdict(list)
-    finished = 0
     for batch in collector:
         if batch.ndim == 3:
             batch = batch.reshape(-1, batch.shape[-1])
@@ -94,21 +98,21 @@ def _episodes(collector, total_needed: int):
                 key = (i, int(traj[k]))  # a trajectory is unique per row of the batch
                 pending[key].append(row[k])
                 if bool(done[k]):
-                    steps = pending.pop(key)
-                    yield torch.stack(steps)
-                    finished += 1
-                    if finished >= total_needed:
-                        return
+                    yield torch.stack(pending.pop(key))
 
 
-def make_env(kind: str, cfg: CollectConfig, seed: int) -> PegInHoleEnv:
-    """The env of one collection ``kind`` ("search" or "insertion"); a module-level function, so
-    that ``functools.partial(make_env, ...)`` pickles into collector worker processes."""
+def make_env(kind: str, cfg: CollectConfig, seed: int, worker: int = 0, first_trial: int = 0) -> PegInHoleEnv:
+    """The env of one collection ``kind`` ("search" or "insertion") in worker ``worker``: its worlds run the
+    trials ``worker * num_envs + i + j * workers * num_envs`` from ``first_trial`` on, each placed from its own
+    seed (``PegInHoleEnv(trial_seed=...)``). A module-level function, so that ``functools.partial(make_env,
+    ...)`` pickles into collector worker processes."""
+    ids = dict(trial_seed=seed, trial_offset=worker * cfg.num_envs, trial_stride=cfg.workers * cfg.num_envs,
+               trial_start=first_trial)
     if kind == "search":
-        return PegInHoleEnv(cfg.shape, num_envs=cfg.num_envs, seed=seed, schedule="search_only", task=cfg.task)
+        return PegInHoleEnv(cfg.shape, num_envs=cfg.num_envs, seed=seed, schedule="search_only", task=cfg.task, **ids)
     if kind == "insertion":
         task = dataclasses.replace(cfg.task, max_offset=max(cfg.task.insertion_offset, 1e-9))
-        return PegInHoleEnv(cfg.shape, num_envs=cfg.num_envs, seed=seed, schedule="single_stage", task=task)
+        return PegInHoleEnv(cfg.shape, num_envs=cfg.num_envs, seed=seed, schedule="single_stage", task=task, **ids)
     raise ValueError(f"unknown collection kind {kind!r}")
 
 
@@ -127,16 +131,16 @@ def make_teacher(kind: str, cfg: CollectConfig, seed: int):
     raise ValueError(f"unknown collection kind {kind!r}")
 
 
-def make_collector(kind: str, cfg: CollectConfig, seed: int):
+def make_collector(kind: str, cfg: CollectConfig, seed: int, first_trial: int = 0):
     """``(collector, env or None)``: a ``Collector`` over one env in this process (a ``TransformedEnv`` with a
     :class:`~sidiff.viz.RerunRecorder` when ``cfg.record``), or with
     ``cfg.workers > 1`` a ``MultiSyncCollector`` with one env and one teacher per worker process,
-    each seeded apart (seed + 7919 * worker)."""
+    numbering the trials apart (:func:`make_env`). The teachers draw per trial, so one ``seed`` serves all."""
     from torchrl.collectors import Collector, MultiSyncCollector  # noqa: PLC0415
 
     frames = cfg.num_envs * 50
     if cfg.workers == 1:
-        env = make_env(kind, cfg, seed)
+        env = make_env(kind, cfg, seed, 0, first_trial)
         if cfg.record and cfg.record_worlds > 0:
             from sidiff.viz import RerunRecorder  # noqa: PLC0415
 
@@ -144,10 +148,9 @@ def make_collector(kind: str, cfg: CollectConfig, seed: int):
             path = path.with_name(f"{path.stem}_{kind}{path.suffix or '.rrd'}")
             env = TransformedEnv(env, RerunRecorder(path, worlds=list(range(min(cfg.record_worlds, cfg.num_envs)))))
         return Collector(env, policy=make_teacher(kind, cfg, seed), frames_per_batch=frames, total_frames=-1), env
-    seeds = [seed + 7919 * w for w in range(cfg.workers)]
     collector = MultiSyncCollector(
-        [partial(make_env, kind, cfg, s) for s in seeds],
-        policy_factory=[partial(make_teacher, kind, cfg, s) for s in seeds],
+        [partial(make_env, kind, cfg, seed, w, first_trial) for w in range(cfg.workers)],
+        policy_factory=[partial(make_teacher, kind, cfg, seed) for _ in range(cfg.workers)],
         frames_per_batch=frames * cfg.workers, total_frames=-1, cat_results="stack",
     )
     return collector, None
@@ -164,6 +167,7 @@ def collect(out_dir: str | Path, cfg: CollectConfig | None = None, *, progress: 
     scratch = out.with_name(out.name + ".scratch")  # live memmaps; the saved buffer is ``out``
     if scratch.exists():
         shutil.rmtree(scratch)
+    recover(out)
     rb = None
     if (out / "sidiff_buffer.json").is_file():
         meta = json.loads((out / "sidiff_buffer.json").read_text())
@@ -197,38 +201,49 @@ def collect(out_dir: str | Path, cfg: CollectConfig | None = None, *, progress: 
             os.replace(tmp, out)
 
     for kind, target in (("search", cfg.search_trials), ("insertion", cfg.insertion_trials)):
-        remaining = target - int(state["trials"][kind])
-        if remaining <= 0:
+        done = int(state["trials"][kind])  # trials 0..done-1 of this kind are in the buffer, in order
+        if done >= target:
             continue
-        # a fresh seed per resumed chunk, so a resumed run does not replay the trials it already ran
-        seed = cfg.seed * 1000 + (0 if kind == "search" else 500) + int(state["trials"][kind])
-        collector, env = make_collector(kind, cfg, seed)
-        bar = tqdm(total=target, initial=target - remaining, desc=f"{kind} trials", unit="ep", disable=not progress)
+        # one seed per kind: trial k is placed and (Teacher-R) drawn from (seed, k), so a resumed run redoes
+        # exactly the trials it had not saved
+        seed = cfg.seed * 1000 + (0 if kind == "search" else 500)
+        collector, env = make_collector(kind, cfg, seed, first_trial=done)
+        bar = tqdm(total=target, initial=done, desc=f"{kind} trials", unit="ep", disable=not progress)
         since_save = 0
+        finished: dict[int, TensorDictBase] = {}  # trials done out of order, waiting for the ones before them
         try:
-            for ep in _episodes(collector, remaining):
-                nxt = ep["next"]
-                success = bool(nxt["success"][-1])
-                duration = float(nxt["time"][-1])
-                keep = filter_episode(kind, success, duration, cfg.max_duration)
-                if keep:
+            for ep in _episodes(collector):
+                trial = int(ep[L.TRIAL][0])
+                if not done <= trial < target:
+                    continue  # a world past the last trial: not counted, not kept
+                finished[trial] = ep
+                while done in finished:
+                    ep = finished.pop(done)
+                    nxt = ep["next"]
+                    success = bool(nxt["success"][-1])
+                    duration = float(nxt["time"][-1])
+                    keep = filter_episode(kind, success, duration, cfg.max_duration)
                     steps = ep.batch_size[0]
-                    rb.extend(TensorDict({
-                        "observation": ep["observation"].float(),
-                        "action": ep["action"].float(),
-                        "mode": ep["mode"].reshape(steps).long(),
-                        "episode": torch.full((steps,), next_episode, dtype=torch.long),
-                        "time": ep["time"].reshape(steps).float(),
-                    }, [steps]))
-                state["episodes"].append({"id": next_episode, "kind": kind, "success": success,
-                                          "duration": duration, "kept": keep, "steps": int(ep.batch_size[0])})
-                state["trials"][kind] = int(state["trials"][kind]) + 1
-                next_episode += 1
-                since_save += 1
-                bar.update(1)
-                if since_save >= save_every:
-                    save()
-                    since_save = 0
+                    if keep:
+                        rb.extend(TensorDict({
+                            "observation": ep["observation"].float(),
+                            "action": ep["action"].float(),
+                            "mode": ep["mode"].reshape(steps).long(),
+                            "episode": torch.full((steps,), next_episode, dtype=torch.long),
+                            "time": ep["time"].reshape(steps).float(),
+                        }, [steps]))
+                    state["episodes"].append({"id": next_episode, "kind": kind, "trial": done, "success": success,
+                                              "duration": duration, "kept": keep, "steps": int(steps)})
+                    done += 1
+                    state["trials"][kind] = done
+                    next_episode += 1
+                    since_save += 1
+                    bar.update(1)
+                    if since_save >= save_every:
+                        save()
+                        since_save = 0
+                if done >= target:
+                    break
         finally:
             collector.shutdown()
             bar.close()
@@ -241,6 +256,23 @@ def collect(out_dir: str | Path, cfg: CollectConfig | None = None, *, progress: 
     rb = None  # release the live memmaps before removing them
     shutil.rmtree(scratch, ignore_errors=True)
     return summary
+
+
+def recover(out: Path) -> None:
+    """Bring ``out`` back to its last complete save after a kill during :func:`collect`'s save, which writes
+    ``out.partial`` (its sidecar last), then renames ``out`` to ``out.old`` and ``out.partial`` to ``out``,
+    then removes ``out.old``. A folder with a sidecar is complete; the newest complete one wins."""
+    partial, old = out.with_name(out.name + ".partial"), out.with_name(out.name + ".old")
+    complete = [(p / "sidiff_buffer.json").is_file() for p in (out, partial, old)]
+    if not complete[0]:
+        source = partial if complete[1] else old if complete[2] else None
+        if source is not None:
+            if out.exists():
+                shutil.rmtree(out)
+            os.replace(source, out)
+    for p in (partial, old):
+        if p.exists():
+            shutil.rmtree(p)
 
 
 def summarize(episodes: list[dict], rb) -> dict:

@@ -14,7 +14,7 @@ from tensordict import TensorDict
 
 from sidiff.layout import ACT_DIM, OBS_DIM
 
-__all__ = ["SCHEMA", "DatasetError", "make_buffer", "save_buffer", "load_buffer", "synthetic_two_mode"]
+__all__ = ["SCHEMA", "DatasetError", "make_buffer", "save_buffer", "load_buffer", "synthetic_two_mode", "file_sha256"]
 
 FORMAT_VERSION = 1
 
@@ -55,6 +55,17 @@ def check_schema(td: TensorDict, where: str = "buffer") -> None:
         raise DatasetError(f"{where}: non-finite observations or actions")
 
 
+def file_sha256(path: Path) -> str:
+    """Hex SHA-256 of a file (read in 8 MiB blocks)."""
+    import hashlib  # noqa: PLC0415
+
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 23), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
 def save_buffer(rb, path: str | Path, **extra) -> Path:
     """Dump ``rb`` to ``path`` (``rb.dumps``) with a ``sidiff_buffer.json`` sidecar: format version,
     capacity, item count, schema and ``extra`` (e.g. per-episode bookkeeping)."""
@@ -65,8 +76,9 @@ def save_buffer(rb, path: str | Path, **extra) -> Path:
     if len(rb):  # an empty buffer is only its sidecar (nothing was kept yet)
         check_schema(rb.storage[: len(rb)], "buffer to save")
         rb.dumps(str(path))
+    sums = {key: file_sha256(path / "storage" / f"{key}.memmap") for key in SCHEMA} if len(rb) else {}
     meta = {"format_version": FORMAT_VERSION, "max_size": int(rb.storage.max_size), "len": len(rb),
-            "schema": {k: list(v[0]) for k, v in SCHEMA.items()}, **extra}
+            "schema": {k: list(v[0]) for k, v in SCHEMA.items()}, "sha256": sums, **extra}
     tmp = path / "sidiff_buffer.json.tmp"
     tmp.write_text(json.dumps(meta, indent=2))
     tmp.replace(path / "sidiff_buffer.json")
@@ -84,10 +96,15 @@ def load_buffer(path: str | Path, *, sampler=None, batch_size: int | None = None
     sidecar = path / "sidiff_buffer.json"
     if not sidecar.is_file():
         raise DatasetError(f"{path} is not a sidiff demonstration buffer (no sidiff_buffer.json)")
-    info = json.loads(sidecar.read_text())
+    try:
+        info = json.loads(sidecar.read_text())
+        max_size, length = int(info["max_size"]), int(info["len"])
+    except (json.JSONDecodeError, KeyError, TypeError, ValueError) as exc:
+        raise DatasetError(f"{sidecar}: damaged sidecar ({type(exc).__name__}: {exc}); cut short?") from exc
     if info.get("format_version") != FORMAT_VERSION:
         raise DatasetError(f"{path}: buffer format version {info.get('format_version')!r}, expected {FORMAT_VERSION}")
-    max_size = int(info["max_size"])
+    if length == 0:
+        raise DatasetError(f"{path}: the buffer is empty (no episode was kept)")
     for key, (shape, dtype) in SCHEMA.items():
         f = path / "storage" / f"{key}.memmap"
         want = max_size * int(torch.Size(shape).numel()) * torch.empty((), dtype=dtype).element_size()
@@ -95,23 +112,26 @@ def load_buffer(path: str | Path, *, sampler=None, batch_size: int | None = None
             raise DatasetError(f"{path}: storage file for {key!r} is missing")
         if f.stat().st_size < want:
             raise DatasetError(f"{path}: {f.name} holds {f.stat().st_size} bytes, expected {want}; truncated?")
+        expected = info.get("sha256", {}).get(key)
+        if expected is not None and file_sha256(f) != expected:
+            raise DatasetError(f"{f}: checksum mismatch (the file changed after it was saved: corrupted?)")
     rb = make_buffer(max_size, sampler=sampler, batch_size=batch_size, seed=seed)
     try:
         rb.loads(str(path))
         data = rb.storage[: len(rb)]
     except Exception as exc:  # noqa: BLE001 - any reader failure means a damaged dump
         raise DatasetError(f"{path}: cannot read the buffer ({type(exc).__name__}: {exc}); truncated?") from exc
-    if len(rb) != int(info["len"]):
-        raise DatasetError(f"{path}: holds {len(rb)} items, its sidecar says {info['len']}; truncated?")
-    if len(rb) == 0:
-        raise DatasetError(f"{path}: the buffer is empty")
+    if len(rb) != length:
+        raise DatasetError(f"{path}: holds {len(rb)} items, its sidecar says {length}; truncated?")
     check_schema(data, str(path))
     return rb
 
 
 def synthetic_two_mode(n: int, *, seed: int = 0, noise: float = 0.05) -> TensorDict:
     """A two-mode dataset whose action depends on the observation differently in each mode:
-    mode 0: a = [2 o0, -o1, 3, 0, 0, 0]; mode 1: a = [-2 o0, o1, -3, o2, 0, 0] (+ noise)."""
+    mode 0: a = [2 o0, -o1, 3, 0, 0, 0]; mode 1: a = [-2 o0, o1, -3, o2, 0, 0] (+ noise). ``n`` >= 2."""
+    if isinstance(n, bool) or not isinstance(n, int) or n < 2:
+        raise ValueError(f"synthetic_two_mode needs n >= 2 samples (one per mode), got {n!r}")
     g = torch.Generator().manual_seed(seed)
     obs = torch.randn(n, OBS_DIM, generator=g)
     mode = (torch.arange(n) % 2).long()

@@ -11,6 +11,7 @@ Keys (all with leading dimension ``num_envs``; names in :mod:`sidiff.layout`, fr
 | ``wrench_ext_mean`` | (n, 6) | float32 | tau_ext averaged over the tick's 1 kHz steps [N, N m] |
 | ``time`` | (n, 1) | float32 | time since the trial's start [s] |
 | ``success`` | (n, 1) | bool | reached the insertion depth |
+| ``trial`` | (n, 1) | int64 | id of the world's current trial (``trial_seed`` given), else -1 |
 | ``action`` | (n, 6) | float32 | F_ff [N, N m] in E, held for ``decimation`` 1 kHz steps through the low-pass filter |
 | ``reward`` | (n, 1) | float32 | progress into the hole per tick / insertion depth, +1 on success |
 | ``done``, ``terminated``, ``truncated`` | (n, 1) | bool | success terminates; the cut-off or a blow-up truncates |
@@ -19,6 +20,11 @@ The task (switch depth and hold, cut-off, success tolerance, offset range) is on
 :class:`~sidiff.config.TaskConfig` (``envs/task.toml``). Reset inputs (optional, in the reset TensorDict):
 ``offset`` (n, 2) [m], the x-y misalignment per world (evaluation); without it offsets are drawn uniformly
 over the disk of radius ``task.max_offset``.
+
+Trial ids (``trial_seed``): world i runs trials ``trial_offset + i + j * trial_stride`` (j = 0, 1, ...,
+from the first id >= ``trial_start``), one per reset, and trial k's misalignment is drawn from its own
+generator, seeded by ``(trial_seed, k)``. A trial is then the same whichever world runs it and whenever:
+collection keeps trials by id and resumes exactly (:mod:`sidiff.collection`).
 """
 
 from __future__ import annotations
@@ -64,6 +70,8 @@ class PegInHoleEnv(EnvBase):
         scene_cfg: scene config override.
         switch_depth, switch_hold, max_time, max_offset, success_tolerance: overrides of the task's
             fields of those names (``None``: the task's value).
+        trial_seed, trial_offset, trial_stride, trial_start: per-trial placements (module docstring);
+            ``trial_stride`` defaults to ``num_envs``.
     """
 
     batch_locked = True
@@ -74,7 +82,8 @@ class PegInHoleEnv(EnvBase):
                  scene_cfg: SceneConfig | None = None, backend: str = "auto", graph: str = "auto",
                  switch_depth: float | None = None, switch_hold: float | None = None,
                  max_time: float | None = None, max_offset: float | None = None,
-                 success_tolerance: float | None = None) -> None:
+                 success_tolerance: float | None = None, trial_seed: int | None = None, trial_offset: int = 0,
+                 trial_stride: int | None = None, trial_start: int = 0) -> None:
         backend = resolve_backend(backend, device)
         device = torch.device(device)
         if graph not in GRAPH_MODES:
@@ -117,7 +126,33 @@ class PegInHoleEnv(EnvBase):
         self._z_prev = torch.zeros(n, dtype=fdt, device=dev)
         self._success = torch.zeros(n, dtype=torch.bool, device=dev)
         self._reached = torch.full((n,), float("inf"), dtype=fdt, device=dev)  # time z first passed switch_depth
+        self.trial_seed = trial_seed
+        stride = num_envs if trial_stride is None else trial_stride
+        for name, val in (("trial_offset", trial_offset), ("trial_stride", stride), ("trial_start", trial_start)):
+            if isinstance(val, bool) or not isinstance(val, int) or val < (1 if name == "trial_stride" else 0):
+                raise ValueError(f"{name} must be a {'positive' if name == 'trial_stride' else 'non-negative'} int, "
+                                 f"got {val!r}")
+        base = torch.arange(n, dtype=torch.long) + trial_offset
+        skip = torch.clamp(torch.div(trial_start - base + stride - 1, stride, rounding_mode="floor"), min=0)
+        self._next_trial = base + skip * stride  # host: the next id each world runs
+        self._trial_stride = stride
+        self._trial = torch.full((n,), -1, dtype=torch.long, device=dev)
         self._make_specs()
+
+    def _trial_offsets(self, mask: torch.Tensor) -> torch.Tensor:
+        """Misalignments (n, 2) [m] of the next trial of every world in ``mask`` (host bool), drawn from each
+        trial's own generator; advances those worlds' trial ids."""
+        n = self.num_envs
+        off = torch.zeros(n, 2, dtype=torch.float64)
+        ids = self._trial.cpu()
+        for i in torch.nonzero(mask).flatten().tolist():
+            k = int(self._next_trial[i])
+            g = torch.Generator().manual_seed(int(self.trial_seed) * 1_000_003 + k)
+            off[i] = sample_offsets(1, self.max_offset, g)[0]
+            ids[i] = k
+            self._next_trial[i] = k + self._trial_stride
+        self._trial.copy_(ids.to(self._trial.device))
+        return off
 
     # -- specs ------------------------------------------------------------------------------------
     def _make_specs(self) -> None:
@@ -133,6 +168,7 @@ class PegInHoleEnv(EnvBase):
             wrench_res=Unbounded((n, 6), dtype=f32),
             time=Unbounded((n, 1), dtype=f32),
             success=Categorical(2, (n, 1), dtype=torch.bool),
+            trial=Unbounded((n, 1), dtype=torch.int64),
             shape=(n,),
         )
         # Bounded only so that random policies draw sensible wrenches; the env accepts any finite F_ff.
@@ -166,6 +202,7 @@ class PegInHoleEnv(EnvBase):
             "wrench_ext_mean": self.sim.f_ext_mean.to(f32, copy=True),
             "time": self.sim.time[:, None].to(f32, copy=True),
             "success": self._success[:, None].clone(),
+            "trial": self._trial[:, None].clone(),
         }, batch_size=self.batch_size)
 
     # -- EnvBase ----------------------------------------------------------------------------------
@@ -178,6 +215,9 @@ class PegInHoleEnv(EnvBase):
                 mask = tensordict["_reset"].reshape(n).to(self.sim.device, torch.bool)
             if "offset" in tensordict.keys():
                 offsets = tensordict["offset"]
+                if not (offsets.is_floating_point() or offsets.dtype in (torch.int32, torch.int64)):
+                    raise ValueError(f"reset 'offset' must be a real (n, 2) tensor [m], got dtype {offsets.dtype}")
+                offsets = offsets.to(torch.float64)
                 if tuple(offsets.shape) != (n, 2) or not bool(torch.isfinite(offsets).all()):
                     raise ValueError(f"reset 'offset' must be a finite ({n}, 2) tensor [m], got shape "
                                      f"{tuple(offsets.shape)}")
@@ -185,10 +225,11 @@ class PegInHoleEnv(EnvBase):
                 if bool(too_far.any()):
                     worlds = torch.nonzero(too_far).flatten().tolist()
                     raise ValueError(f"reset 'offset' beyond 20 mm for worlds {worlds}")
-                offsets = offsets.to(torch.float64)
         if mask is None:
             mask = torch.ones(n, dtype=torch.bool, device=self.sim.device)
-        if offsets is None:
+        if offsets is None and self.trial_seed is not None:
+            offsets = self._trial_offsets(mask.cpu())
+        elif offsets is None:
             offsets = sample_offsets(n, self.max_offset, self._rng)
         self.sim.reset(offsets, mask=mask)
         p, _ = self.sim.tcp_pose()
@@ -202,6 +243,12 @@ class PegInHoleEnv(EnvBase):
         out = self._obs_td(p[:, 2])
         false = torch.zeros(n, 1, dtype=torch.bool, device=self.sim.device)
         out.update({"done": false, "terminated": false.clone(), "truncated": false.clone()})
+        if tensordict is not None and not bool(mask.all()):
+            # TorchRL merges a partial reset into the input TensorDict and pads the keys it lacks with zeros:
+            # give it the current state of every world, so the worlds not reset keep theirs
+            for key, val in out.items():
+                if key not in tensordict.keys():
+                    tensordict.set(key, val.clone())
         return out
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:

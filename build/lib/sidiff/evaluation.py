@@ -55,14 +55,27 @@ def run_trials(policy: str | Path | Callable[[int], Callable], offsets: torch.Te
         schedule: the env's schedule (default: the registry's for a method name, else ``"two_stage"``).
         record: ``.rrd`` path: record the first ``record_worlds`` trials to Rerun
             (:class:`sidiff.viz.RerunRecorder`).
-        seed: seed of a randomized teacher's draws (the same for every batch).
+        seed: seeds the randomized teachers' draws and a diffusion policy's sampling noise (torch's RNG is
+            forked per batch and seeded with ``seed`` + the batch's first trial: the caller's RNG is left as it
+            was, and the same call gives the same trials).
         env_kwargs: more :class:`~sidiff.env.PegInHoleEnv` arguments (``device``, ``task``, ``max_time``, ...).
     """
-    from sidiff.policies import make_policy, policy_schedule  # noqa: PLC0415
+    from sidiff.policies import policy_schedule  # noqa: PLC0415
 
     named = isinstance(policy, (str, Path))
     if schedule is None:
         schedule = policy_schedule(policy) if named else "two_stage"
+    device = torch.device(env_kwargs.get("device", "cpu"))
+    with torch.random.fork_rng(devices=[device.index or 0] if device.type == "cuda" else []):
+        return _run_trials(policy, offsets, named, shape=shape, clearance=clearance, num_envs=num_envs,
+                           schedule=schedule, progress=progress, record=record, record_worlds=record_worlds,
+                           seed=seed, **env_kwargs)
+
+
+def _run_trials(policy, offsets: torch.Tensor, named: bool, *, shape, clearance, num_envs, schedule, progress,
+                record, record_worlds, seed, **env_kwargs) -> TrialResults:
+    from sidiff.policies import make_policy  # noqa: PLC0415
+
     total = offsets.shape[0]
     succ = torch.zeros(total, dtype=torch.bool)
     times = torch.zeros(total, dtype=torch.float64)
@@ -85,6 +98,7 @@ def run_trials(policy: str | Path | Callable[[int], Callable], offsets: torch.Te
         done = torch.zeros(n, dtype=torch.bool)
         ok = torch.zeros(n, dtype=torch.bool)
         t_end = torch.full((n,), base.max_time, dtype=torch.float64)
+        torch.manual_seed(seed + start)  # inside run_trials' fork of the caller's RNG
         while not bool(done.all()):
             td = pol(td)
             out = env.step(td)["next"]

@@ -16,7 +16,7 @@ __all__ = [
     "OBS_KEYS", "FRAME_DIM", "OBS_DIM", "ACT_DIM", "WRENCH_DIM", "ACTION_AXES",
     "SEARCH", "INSERTION", "MODES", "NUM_MODES", "mode_name",
     "obs_index", "obs_slice", "tick_seconds",
-    "OBSERVATION", "ACTION", "MODE", "Z_DISP", "TIME", "SUCCESS", "OFFSET", "OUTCOME",
+    "OBSERVATION", "ACTION", "MODE", "Z_DISP", "TIME", "SUCCESS", "OFFSET", "OUTCOME", "TRIAL",
     "WRENCH_EXT", "WRENCH_EXT_MEAN", "WRENCH_IN", "WRENCH_RES",
 ]
 
@@ -47,6 +47,7 @@ TIME = "time"
 SUCCESS = "success"
 OFFSET = "offset"
 OUTCOME = "outcome"
+TRIAL = "trial"
 WRENCH_EXT = "wrench_ext"
 WRENCH_EXT_MEAN = "wrench_ext_mean"
 WRENCH_IN = "wrench_in"

@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from sidiff.config import CHAMFER_ANGLE_RANGE, ENVS_DIR, load_scene_config
+from sidiff.config import CHAMFER_ANGLE_RANGE, ENVS_DIR, load_scene_config, load_task_config
 
 __all__ = [
     "ShapeSpec",
@@ -93,6 +93,21 @@ class ShapeSpec:
     def __post_init__(self) -> None:
         if self.kind not in _KINDS:
             raise ShapeSpecError(f"shape {self.name!r}: unknown kind {self.kind!r}; expected one of {_KINDS}")
+        for key in ("length", "chamfer", "chamfer_angle", "insertion_depth", "single_stage_depth", "hole_depth",
+                    "wall_thickness", "peg_inflation", "apothem", "diameter"):
+            v = getattr(self, key)
+            if v is not None and (isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v)):
+                raise ShapeSpecError(f"shape {self.name!r}: {key} must be a finite number, got {v!r}")
+        for key in ("size", "clearance"):
+            vals = getattr(self, key)
+            if vals is not None and any(isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v)
+                                        for v in vals):
+                raise ShapeSpecError(f"shape {self.name!r}: {key} must be finite numbers, got {vals!r}")
+        reach = load_task_config().max_offset
+        if self.wall_thickness <= reach:
+            raise ShapeSpecError(f"shape {self.name!r}: wall_thickness {self.wall_thickness!r} m must exceed the "
+                                 f"largest misalignment, task.max_offset = {reach} m (a misaligned peg must rest on "
+                                 "the top surface)")
         for cl in self.clearance:
             if not math.isfinite(cl) or cl <= 0.0:
                 raise ShapeSpecError(f"shape {self.name!r}: clearance must be positive, got {cl!r} m")
@@ -170,13 +185,37 @@ class ShapeSpec:
         return (r, r)
 
 
+def _is_number(v) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+
 def _as_pair(value, name: str) -> tuple[float, float]:
-    if isinstance(value, (int, float)):
+    if _is_number(value):
         return (float(value), float(value))
-    vals = tuple(float(v) for v in value)
-    if len(vals) != 2:
-        raise ShapeSpecError(f"shape {name!r}: clearance must be a number or two numbers, got {value!r}")
-    return vals
+    if isinstance(value, (list, tuple)) and len(value) == 2 and all(_is_number(v) for v in value):
+        return (float(value[0]), float(value[1]))
+    raise ShapeSpecError(f"shape {name!r}: clearance must be a number or two numbers [m], got {value!r}")
+
+
+def _get(raw: dict, key: str, path: Path, kind=float, default=None):
+    """``raw[key]`` as ``kind`` (float or int; a list of floats for ``kind=list``), or a ShapeSpecError naming
+    the file, the key and the value: strings and booleans are not numbers."""
+    if key not in raw:
+        if default is None:
+            raise ShapeSpecError(f"{path}: missing key {key!r}")
+        return default
+    v = raw[key]
+    if kind is list:
+        if not isinstance(v, list) or not all(_is_number(x) for x in v):
+            raise ShapeSpecError(f"{path}: {key} must be a list of numbers [m], got {v!r}")
+        return tuple(float(x) for x in v)
+    if kind is int:
+        if isinstance(v, bool) or not isinstance(v, int):
+            raise ShapeSpecError(f"{path}: {key} must be an integer, got {v!r}")
+        return v
+    if not _is_number(v) or not math.isfinite(v):
+        raise ShapeSpecError(f"{path}: {key} must be a finite number, got {v!r}")
+    return float(v)
 
 
 #: Environment variable with extra shape folders (``os.pathsep``-separated), searched after the shipped one.
@@ -237,23 +276,27 @@ def load_shape(
     if raw.get("name", name) != name:
         raise ShapeSpecError(f"{path}: name {raw.get('name')!r} does not match the file name {name!r}")
     kind = raw.get("kind")
+    if kind not in _KINDS:
+        raise ShapeSpecError(f"{path}: kind must be one of {_KINDS}, got {kind!r}")
     kw: dict = {}
     if kind == "prism":
-        sides = int(raw["sides"])
+        sides = _get(raw, "sides", path, int)
+        if sides < 3:
+            raise ShapeSpecError(f"{path}: sides must be >= 3, got {sides!r}")
         if "flat_to_flat" in raw:
-            apothem = 0.5 * float(raw["flat_to_flat"])
+            apothem = 0.5 * _get(raw, "flat_to_flat", path)
         elif "side" in raw:
-            apothem = float(raw["side"]) / (2.0 * math.tan(math.pi / sides))
+            apothem = _get(raw, "side", path) / (2.0 * math.tan(math.pi / sides))
         else:
             raise ShapeSpecError(f"{path}: a prism needs 'flat_to_flat' or 'side'")
         kw.update(sides=sides, apothem=apothem)
     elif kind == "box":
-        kw.update(size=tuple(float(v) for v in raw.get("size", ())))
+        kw.update(size=_get(raw, "size", path, list))
     elif kind == "cylinder":
-        kw.update(diameter=float(raw.get("diameter", 0.0)), hole_sides=int(raw.get("hole_sides", 128)))
+        kw.update(diameter=_get(raw, "diameter", path), hole_sides=_get(raw, "hole_sides", path, int, 128))
     if chamfer is None and "chamfer" in raw:
-        chamfer = float(raw["chamfer"])
-    angle = float(raw["chamfer_angle"]) if "chamfer_angle" in raw else default_chamfer_angle
+        chamfer = _get(raw, "chamfer", path)
+    angle = _get(raw, "chamfer_angle", path) if "chamfer_angle" in raw else default_chamfer_angle
     if (chamfer is None and default_chamfer is None) or angle is None:  # the scene's calibrated defaults
         hole = load_scene_config().hole
         default_chamfer = hole.chamfer if default_chamfer is None else default_chamfer
@@ -266,22 +309,30 @@ def load_shape(
     unknown = set(raw) - known
     if unknown:
         raise ShapeSpecError(f"{path}: unknown keys {sorted(unknown)}")
+    if clearance is None:
+        if "clearance" not in raw:
+            raise ShapeSpecError(f"{path}: missing key 'clearance'")
+        try:
+            clearance = _as_pair(raw["clearance"], name)
+        except ShapeSpecError as exc:
+            raise ShapeSpecError(f"{path}: {exc}") from None
+    depth = _get(raw, "insertion_depth", path)
     try:
         return ShapeSpec(
             name=name,
             kind=str(kind),
-            length=float(raw["length"]),
-            clearance=_as_pair(raw["clearance"] if clearance is None else clearance, name),
+            length=_get(raw, "length", path),
+            clearance=_as_pair(clearance, name),
             chamfer=float(chamfer),
             chamfer_angle=angle,
-            insertion_depth=float(raw["insertion_depth"]),
-            single_stage_depth=float(raw.get("single_stage_depth", raw["insertion_depth"])),
-            hole_depth=float(raw.get("hole_depth", 0.030)),
-            wall_thickness=float(raw.get("wall_thickness", 0.030)),
+            insertion_depth=depth,
+            single_stage_depth=_get(raw, "single_stage_depth", path, float, depth),
+            hole_depth=_get(raw, "hole_depth", path, float, 0.030),
+            wall_thickness=_get(raw, "wall_thickness", path, float, 0.030),
             **kw,
         )
-    except KeyError as exc:
-        raise ShapeSpecError(f"{path}: missing key {exc.args[0]!r}") from None
+    except ShapeSpecError as exc:
+        raise ShapeSpecError(f"{path}: {exc}") from None
 
 
 def _regular_polygon(sides: int, apothem: float, phase: float) -> np.ndarray:

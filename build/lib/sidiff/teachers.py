@@ -146,6 +146,7 @@ class SearchTeacher(TensorDictModuleBase):
         self.d_f_z = float(d_f_z)
         self.dead_band = float(dead_band)
         self._tick_check = _TickCheck("SearchTeacher", self.tick_dt)
+        self.seed = int(seed)
         self._gen = torch.Generator().manual_seed(seed)
         n = num_envs
         z = lambda: torch.zeros(n, dtype=_F64)  # noqa: E731
@@ -158,13 +159,14 @@ class SearchTeacher(TensorDictModuleBase):
 
     _STATE = ("p_s", "d_x", "d_y", "a", "b", "c", "theta", "d_theta", "f_z", "stopped", "stop_time", "last")
 
-    def draw(self, n: int) -> dict[str, torch.Tensor]:
-        """Parameters for ``n`` worlds: Algorithm 1's distributions (Teacher-R) or ``params``."""
+    def draw(self, n: int, generator: torch.Generator | None = None) -> dict[str, torch.Tensor]:
+        """Parameters for ``n`` worlds: Algorithm 1's distributions (Teacher-R, from ``generator``, default the
+        teacher's own) or ``params``."""
         if not self.randomized:
             p = self.params
             return {k: torch.full((n,), float(getattr(p, k)), dtype=_F64)
                     for k in ("p_s", "d_x", "d_y", "a", "b", "c", "theta", "d_theta")}
-        g = self._gen
+        g = self._gen if generator is None else generator
 
         def sign():
             return torch.randint(0, 2, (n,), generator=g).to(_F64) * 2.0 - 1.0
@@ -174,6 +176,12 @@ class SearchTeacher(TensorDictModuleBase):
 
         return {"p_s": sign(), "d_x": sign(), "d_y": sign(), "a": uni(-0.2, -0.1), "b": uni(-0.2, -0.1),
                 "c": uni(-10.0, -5.0), "theta": uni(-60.0, -40.0), "d_theta": uni(-5.0e-2, -1.0e-2)}
+
+    def draw_trials(self, ids: torch.Tensor) -> dict[str, torch.Tensor]:
+        """Teacher-R's parameters for the trials ``ids`` (k,), each from its own generator seeded by
+        ``(seed, id)``: a trial draws the same whichever world runs it and whenever (collection resumes)."""
+        draws = [self.draw(1, torch.Generator().manual_seed(self.seed * 1_000_003 + int(k))) for k in ids.tolist()]
+        return {key: torch.cat([d[key] for d in draws]) for key in draws[0]}
 
     def reset(self, mask: torch.Tensor | None = None, params: dict[str, torch.Tensor] | None = None) -> None:
         """Initialise the worlds in ``mask`` (default all) with fresh (or the given) parameters."""
@@ -215,7 +223,12 @@ class SearchTeacher(TensorDictModuleBase):
         self._tick_check(time)
         starting = time < 0.5 * self.tick_dt
         if bool(starting.any()):
-            self.reset(starting)
+            trial = td.get(L.TRIAL, None)
+            ids = None if trial is None else trial.reshape(-1)[starting].cpu()
+            if self.randomized and ids is not None and bool((ids >= 0).all()):
+                self.reset(starting, self.draw_trials(ids))   # per-trial draws (the env numbers its trials)
+            else:
+                self.reset(starting)
         z = td["z_disp"].reshape(-1).to(_F64)
         newly = ~self.stopped & (z >= self.z_max)
         self.stop_time = torch.where(newly, time, self.stop_time)

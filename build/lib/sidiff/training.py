@@ -6,7 +6,17 @@ buffer, samples its ``batch_size / N`` share of each global batch from its own s
 balanced sampler (so every rank's batch is balanced), and ``DistributedDataParallel`` averages the
 gradients (NCCL on CUDA, gloo on the CPU). Rank 0 alone writes the log and the checkpoints; the
 other ranks' sampler generators are gathered into the checkpoint, so a resumed run continues every
-rank's draws."""
+rank's draws.
+
+Determinism: the trainer owns its generators (the batch draws on the host, the diffusion noise on the
+training device), seeded from ``TrainConfig.seed`` and the rank, and saves them with the optimiser and the
+schedule; a resumed run equals an uninterrupted one bit for bit on the CPU.
+
+The learning-rate schedule is a cosine from ``lr`` to ``min_lr`` over the run's ``epochs``. Resuming with
+another ``epochs`` is refused unless ``extend=True`` (``recipes/train.py --extend``): the schedule is then
+re-planned as one cosine over the new ``epochs`` and the run goes on at the current step of it (so the rate
+jumps from where it was, e.g. from 0 at the end of a finished run, to that cosine's value there). A non-finite loss
+stops training with a ``FloatingPointError``; the last checkpoint, written before it, stays."""
 
 from __future__ import annotations
 
@@ -25,7 +35,17 @@ from tqdm import tqdm
 from sidiff.checkpoint import load_checkpoint, save_checkpoint
 from sidiff.diffusion import DiffusionConfig, ForceDiffusionPolicy
 
-__all__ = ["TrainConfig", "train", "distributed_context"]
+__all__ = ["TrainConfig", "train", "distributed_context", "lr_at"]
+
+
+def lr_at(step: int, segments: list[list[float]]) -> float:
+    """The learning rate at optimiser step ``step`` of a piecewise cosine schedule: ``segments`` are
+    ``[start_step, end_step, lr_start, lr_end]``, in order; past the last segment, its ``lr_end``."""
+    for k0, k1, a, b in segments:
+        if step < k1:
+            frac = (step - k0) / max(1.0, k1 - k0)
+            return b + 0.5 * (a - b) * (1.0 + math.cos(math.pi * frac))
+    return float(segments[-1][3])
 
 
 class _Loss(torch.nn.Module):
@@ -35,8 +55,9 @@ class _Loss(torch.nn.Module):
         super().__init__()
         self.policy = policy
 
-    def forward(self, obs: torch.Tensor, mode: torch.Tensor | None, act: torch.Tensor) -> torch.Tensor:
-        return self.policy.loss(obs, mode, act)
+    def forward(self, obs: torch.Tensor, mode: torch.Tensor | None, act: torch.Tensor,
+                generator: torch.Generator | None = None) -> torch.Tensor:
+        return self.policy.loss(obs, mode, act, generator=generator)
 
 
 def distributed_context(device: str) -> tuple[int, int, torch.device, bool]:
@@ -83,14 +104,22 @@ class TrainConfig:
             raise ValueError(f"epochs and batch_size must be >= 1, got {self.epochs}, {self.batch_size}")
         if not (self.lr > 0 and math.isfinite(self.lr)):
             raise ValueError(f"lr must be positive, got {self.lr!r}")
+        for key in ("save_every", "log_every"):
+            v = getattr(self, key)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                raise ValueError(f"{key} must be a positive integer (epochs), got {v!r}")
+        if not 0.0 <= self.bbs_ratio <= 1.0:
+            raise ValueError(f"bbs_ratio must lie in [0, 1], got {self.bbs_ratio!r}")
 
 
 def train(data, out_dir: str | Path, policy_cfg: DiffusionConfig | None = None, cfg: TrainConfig | None = None, *,
-          provenance: dict | None = None, resume: bool = True, progress: bool = True) -> ForceDiffusionPolicy:
+          provenance: dict | None = None, resume: bool = True, progress: bool = True,
+          extend: bool = False) -> ForceDiffusionPolicy:
     """Train on ``data`` (a replay buffer from :func:`sidiff.data.load_buffer`, or a TensorDict with
     observation (N, 36), action (N, 6), mode (N,)) and write
     checkpoints to ``out_dir`` (``last/`` every ``save_every`` epochs and at the end, plus
-    ``train_log.jsonl``). With ``resume`` an existing ``out_dir/last`` is continued."""
+    ``train_log.jsonl``). With ``resume`` an existing ``out_dir/last`` is continued; ``extend`` allows a
+    resumed run to have another ``epochs`` (module docstring)."""
     from sidiff.sampler import BalancedModeSampler  # noqa: PLC0415
 
     cfg = cfg or TrainConfig()
@@ -101,7 +130,7 @@ def train(data, out_dir: str | Path, policy_cfg: DiffusionConfig | None = None, 
     lead = rank == 0
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    torch.manual_seed(cfg.seed + rank)  # the diffusion noise differs per rank
+    noise_gen = torch.Generator(device=dev).manual_seed(cfg.seed * 7919 + 17 + rank)  # diffusion noise, per rank
     from tensordict import TensorDictBase  # noqa: PLC0415
 
     if isinstance(data, TensorDictBase):
@@ -122,7 +151,9 @@ def train(data, out_dir: str | Path, policy_cfg: DiffusionConfig | None = None, 
         state = torch.load(last / "trainer.pt", weights_only=False)
         start_epoch = int(state["epoch"])
     else:
-        policy = ForceDiffusionPolicy(policy_cfg or DiffusionConfig()).to(dev)
+        with torch.random.fork_rng(devices=[]):  # the initial weights from the seed, the caller's RNG untouched
+            torch.manual_seed(cfg.seed)
+            policy = ForceDiffusionPolicy(policy_cfg or DiffusionConfig()).to(dev)
         policy.set_normalization(obs.to(dev), act.to(dev))
         state = None
     module: torch.nn.Module = _Loss(policy)
@@ -133,23 +164,45 @@ def train(data, out_dir: str | Path, policy_cfg: DiffusionConfig | None = None, 
     opt = torch.optim.Adam(policy.parameters(), lr=cfg.lr)
     steps_per_epoch = max(1, math.ceil(n / cfg.batch_size))
     total = cfg.epochs * steps_per_epoch
-    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=total, eta_min=cfg.min_lr)
+    segments: list[list[float]] = [[0, total, cfg.lr, cfg.min_lr]]
     gen = torch.Generator().manual_seed(cfg.seed + 104729 * rank)
     sampler = BalancedModeSampler(ratio=cfg.bbs_ratio, rank=rank, world_size=world, generator=gen)
     if state is not None:
         opt.load_state_dict(state["optimizer"])
-        sched.load_state_dict(state["scheduler"])
+        segments = state.get("lr_segments") or [[0, int(state.get("total_steps", total)), cfg.lr, cfg.min_lr]]
+        planned = int(segments[-1][1])
+        if planned != total:
+            if not extend:
+                raise ValueError(f"{last} was planned for {planned // steps_per_epoch} epochs ({planned} steps), "
+                                 f"this run asks for {cfg.epochs}: pass extend=True (recipes/train.py --extend) to "
+                                 "continue its schedule to the new end, or start over (--no-resume)")
+            if total <= start_epoch * steps_per_epoch:
+                raise ValueError(f"cannot extend {last} (at epoch {start_epoch}) to {cfg.epochs} epochs: none left")
+            segments = [[0, total, cfg.lr, cfg.min_lr]]  # re-planned: one cosine over the new epochs
         gens = state.get("generators", [state["generator"]])
+        noise = state.get("noise_generators")
         if len(gens) == world:
             gen.set_state(gens[rank])
+            if noise is not None and len(noise) == world:
+                noise_gen.set_state(noise[rank].to(noise_gen.get_state().device))
         else:
             gen.manual_seed(cfg.seed + 104729 * rank + start_epoch)
+            noise_gen.manual_seed(cfg.seed * 7919 + 17 + rank + start_epoch)
             if lead:
                 warnings.warn(f"checkpoint was trained on {len(gens)} ranks, resuming on {world}: "
                               "the samplers are re-seeded", stacklevel=2)
+    for group in opt.param_groups:
+        group["lr"] = lr_at(start_epoch * steps_per_epoch, segments)
+    step_count = start_epoch * steps_per_epoch
     by_mode = [int((mode == m).sum()) for m in (0, 1)]
     obs, act, mode = obs.to(dev), act.to(dev), mode.to(dev)
-    log = (out / "train_log.jsonl").open("a") if lead else None
+    log_path = out / "train_log.jsonl"
+    if lead and start_epoch > 0 and log_path.is_file():  # drop the lines of epochs the resumed run redoes
+        kept = [ln for ln in log_path.read_text().splitlines() if ln.strip() and json.loads(ln)["epoch"] <= start_epoch]
+        log_path.write_text("".join(ln + "\n" for ln in kept))
+    elif lead and start_epoch == 0 and log_path.is_file():
+        log_path.unlink()  # a fresh run starts a fresh log
+    log = log_path.open("a") if lead else None
     train_meta = {**asdict(cfg), "num_samples": n, "mode_counts": by_mode, "world_size": world}
     bar = tqdm(range(start_epoch, cfg.epochs), desc="training", unit="epoch", disable=not (progress and lead),
                initial=start_epoch, total=cfg.epochs)
@@ -162,12 +215,21 @@ def train(data, out_dir: str | Path, policy_cfg: DiffusionConfig | None = None, 
             else:
                 idx = torch.randint(0, n, (local_batch,), generator=gen)
             idx = idx.to(dev)
-            loss = module(obs[idx], mode[idx] if policy.cfg.use_mode else None, act[idx])
+            loss = module(obs[idx], mode[idx] if policy.cfg.use_mode else None, act[idx], noise_gen)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
-            sched.step()
+            step_count += 1
+            for group in opt.param_groups:
+                group["lr"] = lr_at(step_count, segments)
             running += loss.detach()
+        if not math.isfinite(float(running)):  # one host sync per epoch
+            if log is not None:
+                log.close()
+            raise FloatingPointError(
+                f"the training loss became non-finite at epoch {epoch + 1} (lr {opt.param_groups[0]['lr']:.3g}); "
+                f"nothing of this epoch was saved: {last} keeps the last good checkpoint"
+                + ("" if (last / "trainer.pt").is_file() else " (none was written yet)"))
         logging = (epoch + 1) % cfg.log_every == 0 or epoch + 1 == cfg.epochs
         saving = (epoch + 1) % cfg.save_every == 0 or epoch + 1 == cfg.epochs
         if logging and world > 1:
@@ -177,19 +239,21 @@ def train(data, out_dir: str | Path, policy_cfg: DiffusionConfig | None = None, 
             wall = time.perf_counter() - t0
             done_samples = (epoch + 1 - start_epoch) * steps_per_epoch * cfg.batch_size
             mean_loss = float(running) / steps_per_epoch
-            log.write(json.dumps({"epoch": epoch + 1, "loss": mean_loss, "lr": sched.get_last_lr()[0],
+            log.write(json.dumps({"epoch": epoch + 1, "loss": mean_loss, "lr": opt.param_groups[0]["lr"],
                                   "wall_s": wall, "samples_per_s": done_samples / wall, "world_size": world}) + "\n")
             log.flush()
             bar.set_postfix(loss=f"{mean_loss:.4f}")
         if saving:
-            gens = [gen.get_state()]
+            gens, noise = [gen.get_state()], [noise_gen.get_state().cpu()]
             if world > 1:
-                gens = [None] * world
+                gens, noise = [None] * world, [None] * world
                 dist.all_gather_object(gens, gen.get_state())
+                dist.all_gather_object(noise, noise_gen.get_state().cpu())
             if lead:
                 save_checkpoint(last, policy, train=train_meta, provenance=provenance,
-                                state={"epoch": epoch + 1, "optimizer": opt.state_dict(),
-                                       "scheduler": sched.state_dict(), "generator": gens[0], "generators": gens})
+                                state={"epoch": epoch + 1, "optimizer": opt.state_dict(), "lr_segments": segments,
+                                       "total_steps": total, "generator": gens[0], "generators": gens,
+                                       "noise_generators": noise})
             if world > 1:
                 dist.barrier()
     if log is not None:

@@ -115,8 +115,9 @@ class PhysicsBackend(ABC):
         """World poses of the bodies of :meth:`body_names`: positions (num_envs, nb, 3) [m] and quaternions
         (num_envs, nb, 4) (w, x, y, z), in B; host copies (for recording)."""
 
-    def joined_capture(self, stream) -> AbstractContextManager:
-        """A context in which the backend's launches join a torch CUDA-graph capture on ``stream``."""
+    def joined_capture(self, stream, torch_capture: AbstractContextManager) -> AbstractContextManager:
+        """A context that enters ``torch_capture`` (a ``torch.cuda.graph`` capturing on ``stream``) inside the
+        backend's own stream scope, so that the backend's launches join that capture."""
         raise NotImplementedError(f"the {self.name} backend cannot join a CUDA-graph capture")
 
     def capture_physics(self, stream) -> Callable[[], None]:

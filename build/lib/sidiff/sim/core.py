@@ -252,7 +252,16 @@ class PegInHoleSim:
     def set_desired_pose(self, p_des: torch.Tensor, r_des: torch.Tensor | None = None,
                          mask: torch.Tensor | None = None) -> None:
         """Desired TCP position (n, 3) [m] and E orientation (n, 3, 3) in B of Eq. 2."""
-        m = (torch.ones(self.num_envs, dtype=torch.bool, device=self.device) if mask is None
+        n = self.num_envs
+        p_des = torch.as_tensor(p_des)
+        r_shape = None if r_des is None else tuple(torch.as_tensor(r_des).shape)
+        if tuple(p_des.shape) != (n, 3) or (r_shape is not None and r_shape != (n, 3, 3)):
+            raise ValueError(f"desired pose must be p_des ({n}, 3) [m] and r_des ({n}, 3, 3), got "
+                             f"{tuple(p_des.shape)} and {r_shape}")
+        if p_des.device.type == "cpu" and not bool(torch.isfinite(p_des).all()):  # free on the host
+            raise ValueError(f"desired pose p_des must be finite, got non-finite values in worlds "
+                             f"{torch.nonzero(~torch.isfinite(p_des).all(dim=1)).flatten().tolist()}")
+        m = (torch.ones(n, dtype=torch.bool, device=self.device) if mask is None
              else mask.reshape(-1).to(self.device))
         # in place: a captured CUDA graph reads these very tensors
         self.p_des.copy_(torch.where(m[:, None], p_des.to(self.p_des), self.p_des))
@@ -340,8 +349,12 @@ class PegInHoleSim:
         low-pass filter (a CUDA-graph replay where the backend can capture). Returns the signals of the
         last step; ``f_ext_mean`` (num_envs, 6) holds the external wrench averaged over the tick, as a
         1 kHz force reading integrates it."""
+        if decimation is None:
+            decimation = self.cfg.controller.decimation
+        if isinstance(decimation, bool) or not isinstance(decimation, int) or decimation < 1:
+            raise ValueError(f"decimation must be a positive int (1 kHz steps per tick), got {decimation!r}")
         f_ff = check_wrench(f_ff, self.num_envs).to(self.p_des)
-        return self.graphs.tick(f_ff, decimation or self.cfg.controller.decimation)
+        return self.graphs.tick(f_ff, decimation)
 
     def eager_tick(self, f_ff: torch.Tensor, steps: int) -> Signals:
         """``steps`` filtered 1 kHz steps holding a validated ``f_ff``, without graphs; state updated in place

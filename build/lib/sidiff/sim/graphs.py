@@ -82,8 +82,8 @@ class TickGraphs:
         sim = self.sim
         stream = self._stream()
         graph = torch.cuda.CUDAGraph()
-        with torch.cuda.graph(graph, stream=stream, capture_error_mode="thread_local"), \
-                sim.backend.joined_capture(stream):
+        capture = torch.cuda.graph(graph, stream=stream, capture_error_mode="thread_local")
+        with sim.backend.joined_capture(stream, capture):
             sim.eager_tick(self._f_hold, steps)
         torch.cuda.current_stream(sim.device).wait_stream(stream)
         self._refs.append((graph, stream))

@@ -153,16 +153,20 @@ class MujocoWarpBackend(PhysicsBackend):
         return pos, quat
 
     # -- CUDA graphs --------------------------------------------------------------------------------
-    @contextmanager
-    def joined_capture(self, stream):
+    def joined_capture(self, stream, torch_capture):
         wp = self._wp
-        wstream = wp.stream_from_torch(stream)
-        with wp.ScopedStream(wstream):
-            wp.capture_begin(stream=wstream, external=True)
-            try:
-                yield
-            finally:
-                self._graph_refs.append(wp.capture_end(stream=wstream))  # Warp frees a capture's memory with it
+        wstream = wp.stream_from_torch(stream)  # before the capture begins: making a Warp stream is not capturable
+
+        @contextmanager
+        def joined():
+            with wp.ScopedStream(wstream), torch_capture:
+                wp.capture_begin(stream=wstream, external=True)
+                try:
+                    yield
+                finally:
+                    self._graph_refs.append(wp.capture_end(stream=wstream))  # Warp frees a capture's memory with it
+
+        return joined()
 
     def capture_physics(self, stream) -> Callable[[], None]:
         wp = self._wp

@@ -63,11 +63,14 @@ def main(argv: list[str] | None = None) -> dict:
     full_s = time.perf_counter() - t0
     rng = random.Random(args.seed)
     kills = []
+    progress = []
     for _ in range(args.kills):
-        at = rng.uniform(0.3, 0.9) * full_s / max(1, args.kills) + 2.0  # after the imports, inside the run
+        at = rng.uniform(0.2, 0.45) * full_s  # from the process's start, imports included
         if _collect(root / "cut", args, timeout=at):
             break
         kills.append(round(at, 2))
+        side = root / "cut" / "sidiff_buffer.json"
+        progress.append(json.loads(side.read_text())["trials"] if side.is_file() else None)
     _collect(root / "cut", args)
     from sidiff.data import SCHEMA, load_buffer  # noqa: PLC0415
 
@@ -77,6 +80,7 @@ def main(argv: list[str] | None = None) -> dict:
     ea = json.loads((root / "full" / "sidiff_buffer.json").read_text())["episodes"]
     eb = json.loads((root / "cut" / "sidiff_buffer.json").read_text())["episodes"]
     result = {"machine": machine_name("cpu"), "uninterrupted_s": round(full_s, 1), "kills_at_s": kills,
+              "saved_trials_after_each_kill": progress,
               "episodes": [len(ea), len(eb)], "items": [len(a), len(b)], "episode_records_equal": ea == eb,
               "buffers_bit_identical": same}
     print(json.dumps(result, indent=1))

@@ -239,3 +239,38 @@ def test_evaluate_keys_two_checkpoints_apart(tmp_path):
                     "--trials", "1", "--distances-mm", "2", "--max-time", "0.05", "--regions", "2",
                     "--num-envs", "2", "--out", str(tmp_path / "eval"), "--no-progress"])
     assert len(res) == 2 and len(list((tmp_path / "eval").glob("heatmap_*.png"))) == 2
+
+
+def test_a_world_reset_does_not_depend_on_the_worlds_reset_with_it():
+    """The start configuration of a world is solved per world: resetting it alone or with others gives the
+    same bits (collection's exact resumes rely on it)."""
+    from sidiff.sim import PegInHoleSim
+
+    off = torch.tensor([[0.004, -0.001], [0.0, 0.0], [-0.002, 0.003]], dtype=torch.float64)
+    a = PegInHoleSim("cuboid", num_envs=3)
+    a.reset(off)
+    b = PegInHoleSim("cuboid", num_envs=3)
+    b.reset(torch.zeros(3, 2, dtype=torch.float64))
+    b.reset(off, mask=torch.tensor([True, False, False]))
+    assert np.array_equal(a.qpos()[0], b.qpos()[0])
+
+
+def test_nothing_of_a_world_previous_trial_reaches_its_next_one():
+    """A reset world's signals and tick-mean wrench are those measured at rest, as in a fresh sim (the
+    teachers read them on the first tick of a trial)."""
+    from sidiff.sim import PegInHoleSim
+
+    off = torch.tensor([[0.003, 0.0], [0.0, 0.002]], dtype=torch.float64)
+    used = PegInHoleSim("cuboid", num_envs=2)
+    used.reset(off)
+    f = torch.zeros(2, 6, dtype=torch.float64)
+    f[:, 2] = -7.0
+    for _ in range(20):
+        used.policy_step(f)
+    used.reset(off, mask=torch.tensor([True, False]))
+    fresh = PegInHoleSim("cuboid", num_envs=2)
+    fresh.reset(off)
+    assert torch.equal(used.f_ext_mean[0], fresh.f_ext_mean[0])
+    for name in ("f_ext", "f_in", "twist", "f_ff", "tcp_pos"):
+        assert torch.equal(getattr(used.signals, name)[0], getattr(fresh.signals, name)[0]), name
+    assert torch.equal(used.observation()[0], fresh.observation()[0])

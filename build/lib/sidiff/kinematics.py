@@ -151,13 +151,17 @@ class ArmKinematics:
         """
         q = q0.clone()
         eye6 = torch.eye(6, dtype=q.dtype, device=q.device)
+        active = torch.ones(q.shape[0], dtype=torch.bool, device=q.device)
         for _ in range(iterations):
             p, r, jac = self.forward(q)
             err = torch.cat([p_target - p, orientation_error(r_target, r)], dim=1)
-            if check and float(err.abs().max()) < tol:
-                break
+            if check:  # each row stops at its own convergence: a row's result does not depend on the others
+                active = active & (err.abs().amax(dim=1) >= tol)
+                if not bool(active.any()):
+                    break
             jjt = jac @ jac.transpose(1, 2) + damping * eye6
-            q = q + (jac.transpose(1, 2) @ torch.linalg.solve_ex(jjt, err[:, :, None])[0])[..., 0]
+            step = (jac.transpose(1, 2) @ torch.linalg.solve_ex(jjt, err[:, :, None])[0])[..., 0]
+            q = torch.where(active[:, None], q + step, q) if check else q + step
         if not check:
             return q
         p, r, _ = self.forward(q)

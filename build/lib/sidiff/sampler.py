@@ -75,7 +75,10 @@ class BalancedModeSampler(Sampler):
                 continue
             if idx.numel() == 0:
                 where = "storage" if self.world_size == 1 else f"rank {self.rank}'s shard of {self.world_size}"
-                raise RuntimeError(f"no samples of mode {m} in {where}, but the batch asks for {k}")
+                other = 1.0 if m == 0 else 0.0
+                raise ValueError(f"no samples of mode {m} in {where}, but the balanced batch asks for {k} (ratio "
+                                 f"{self.ratio}): a buffer of one mode trains with uniform batches (TrainConfig("
+                                 f"balanced=False), recipes/train.py --no-bbs) or ratio {other} (--bbs-ratio {other})")
             pick = torch.randint(0, idx.numel(), (k,), generator=self._rng)
             parts.append(idx[pick])
         self._draws += 1

@@ -244,10 +244,21 @@ class PegInHoleSim:
         self.filter.reset(mask=mask)
         self.time.masked_fill_(mask, 0.0)
         self.blown_up.copy_(torch.where(mask, ~finite.to(dev), self.blown_up))
-        # fill the observation history with the measured frame at rest
-        _, _, _, _, jac_e, twist, f_in = self.control(torch.zeros(n, 6, dtype=dt, device=dev))
-        frame = self._frame(jac_e, f_in, twist)[1]
+        # fill the observation history, the signals and the tick's mean wrench of the reset worlds with what
+        # is measured at rest: nothing of a world's previous trial reaches its next one
+        zero = torch.zeros(n, 6, dtype=dt, device=dev)
+        cmd, err, p_now, r_now, jac_e, twist, f_in = self.control(zero)
+        f_ext, frame = self._frame(jac_e, f_in, twist)
         self._history.copy_(torch.where(m1[None], frame[None], self._history))
+        self.f_ext_mean.copy_(torch.where(m1, f_ext, self.f_ext_mean))
+        fresh = Signals(f_ext=f_ext, f_in=f_in, twist=twist, command=cmd, f_ff=zero, error=err, tcp_pos=p_now,
+                        rot=r_now)
+        if self.signals is None:
+            self.signals = fresh
+        else:  # in place: a captured CUDA graph replays into these tensors
+            for name in ("f_ext", "f_in", "twist", "command", "f_ff", "error", "tcp_pos"):
+                getattr(self.signals, name).copy_(torch.where(m1, getattr(fresh, name), getattr(self.signals, name)))
+            self.signals.rot.copy_(torch.where(mask[:, None, None], r_now, self.signals.rot))
 
     def set_desired_pose(self, p_des: torch.Tensor, r_des: torch.Tensor | None = None,
                          mask: torch.Tensor | None = None) -> None:

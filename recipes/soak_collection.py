@@ -23,16 +23,17 @@ CHILD = """
 import dataclasses, sys
 from sidiff.collection import CollectConfig, collect
 from sidiff.config import load_task_config
-out, s, i, n, t = sys.argv[1], int(sys.argv[2]), int(sys.argv[3]), int(sys.argv[4]), float(sys.argv[5])
+out, s, i, n, t = sys.argv[1], int(sys.argv[2]), int(sys.argv[3]), int(sys.argv[4]), float(sys.argv[5])  # noqa
 task = dataclasses.replace(load_task_config(), max_time=t)
-collect(out, CollectConfig(search_trials=s, insertion_trials=i, num_envs=n, task=task), progress=False, save_every=4)
+e = int(sys.argv[6])
+collect(out, CollectConfig(search_trials=s, insertion_trials=i, num_envs=n, task=task), progress=False, save_every=e)
 """
 
 
 def _collect(out: Path, args, timeout: float | None = None) -> bool:
     """Run one collection process; True when it finished, False when it was killed at ``timeout`` [s]."""
     cmd = [sys.executable, "-c", CHILD, str(out), str(args.search_trials), str(args.insertion_trials),
-           str(args.num_envs), str(args.max_time)]
+           str(args.num_envs), str(args.max_time), str(args.save_every)]
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
         proc.wait(timeout=timeout)
@@ -52,6 +53,9 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--num-envs", type=positive_int, default=4)
     ap.add_argument("--max-time", type=float, default=2.0, help="trial cut-off [s]")
     ap.add_argument("--kills", type=int, default=5, help="SIGKILLs at random moments")
+    ap.add_argument("--save-every", type=positive_int, default=4, help="trials between saves")
+    ap.add_argument("--kill-range", type=float, nargs=2, default=(0.2, 0.45), metavar=("LO", "HI"),
+                    help="each kill at a uniform share of the uninterrupted run's time (default 0.2 0.45)")
     ap.add_argument("--seed", type=int, default=0, help="seed of the kill times")
     ap.add_argument("--out", default="outputs/soak")
     args = ap.parse_args(argv)
@@ -65,7 +69,7 @@ def main(argv: list[str] | None = None) -> dict:
     kills = []
     progress = []
     for _ in range(args.kills):
-        at = rng.uniform(0.2, 0.45) * full_s  # from the process's start, imports included
+        at = rng.uniform(*args.kill_range) * full_s  # from the process's start, imports included
         if _collect(root / "cut", args, timeout=at):
             break
         kills.append(round(at, 2))

@@ -28,8 +28,15 @@ print("ok", td["observation"].shape, ENVS_DIR)
 
 
 def test_wheel_installs_and_builds_an_env_outside_the_checkout(tmp_path):
+    import shutil
+
+    src = tmp_path / "src"  # a copy: setuptools writes build/ beside the sources it builds
+    src.mkdir()
+    for name in ("pyproject.toml", "README.md"):
+        shutil.copy(ROOT / name, src / name)
+    shutil.copytree(ROOT / "sidiff", src / "sidiff", ignore=shutil.ignore_patterns("__pycache__"))
     dist = tmp_path / "dist"
-    cmd = [sys.executable, "-m", "pip", "wheel", "--no-deps", "-q", "-w", str(dist), str(ROOT)]
+    cmd = [sys.executable, "-m", "pip", "wheel", "--no-deps", "-q", "-w", str(dist), str(src)]
     try:
         import setuptools
 

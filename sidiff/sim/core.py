@@ -272,7 +272,11 @@ class PegInHoleSim:
         if p_des.device.type == "cpu" and not bool(torch.isfinite(p_des).all()):  # free on the host
             raise ValueError(f"desired pose p_des must be finite, got non-finite values in worlds "
                              f"{torch.nonzero(~torch.isfinite(p_des).all(dim=1)).flatten().tolist()}")
-        m = (torch.ones(n, dtype=torch.bool, device=self.device) if mask is None
+        self._write_desired(p_des, r_des, mask)
+
+    def _write_desired(self, p_des: torch.Tensor, r_des: torch.Tensor | None, mask: torch.Tensor | None) -> None:
+        """The masked write of the desired pose, unchecked (the env's stage switch calls it every tick)."""
+        m = (torch.ones(self.num_envs, dtype=torch.bool, device=self.device) if mask is None
              else mask.reshape(-1).to(self.device))
         # in place: a captured CUDA graph reads these very tensors
         self.p_des.copy_(torch.where(m[:, None], p_des.to(self.p_des), self.p_des))
@@ -282,7 +286,7 @@ class PegInHoleSim:
     def shift_desired_along_z(self, dz: float | torch.Tensor, mask: torch.Tensor | None = None) -> None:
         """Move the desired pose by ``dz`` [m] along z_E of the desired frame (negative = into the hole)."""
         dz = torch.as_tensor(dz).to(self.p_des).reshape(-1, 1).expand(self.num_envs, 1)
-        self.set_desired_pose(self.p_des + dz * self.r_des[:, :, 2], mask=mask)
+        self._write_desired(self.p_des + dz * self.r_des[:, :, 2], None, mask)
 
     # -- one 1 kHz step: begin_step, control, backend.end_step, finish_step ---------------------------
     # (public pieces: the CUDA-graph capture of sidiff.sim.graphs records them one by one)

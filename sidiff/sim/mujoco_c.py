@@ -76,33 +76,36 @@ class MujocoCBackend(PhysicsBackend):
         self.tau_fingers = t_tau[:, fs]
 
     # -- protocol -----------------------------------------------------------------------------------
+    def _read(self, i: int, d) -> None:
+        """World ``i``'s positions, velocities and bias torques into the views."""
+        self._qpos[i] = d.qpos
+        self._qvel[i] = d.qvel
+        self._bias[i] = d.qfrc_bias
+
+    def _step2(self, i: int, d) -> None:
+        """Apply world ``i``'s torques and finish its step; the views show the state after it (tcp_pose)."""
+        d.qfrc_applied[:] = self._tau[i]
+        self._mj.mj_step2(self.mj_model, d)
+        self._qpos[i] = d.qpos
+        self._qvel[i] = d.qvel
+
     def begin_step(self) -> None:
         mj, m = self._mj, self.mj_model
         for i, d in enumerate(self.datas):
             mj.mj_step1(m, d)
-            self._qpos[i] = d.qpos
-            self._qvel[i] = d.qvel
-            self._bias[i] = d.qfrc_bias
+            self._read(i, d)
 
     def sense(self) -> None:
         for i, d in enumerate(self.datas):
             self._cons[i] = self._contact_torques(d)
 
     def physics(self) -> None:
-        mj, m = self._mj, self.mj_model
         for i, d in enumerate(self.datas):
-            d.qfrc_applied[:] = self._tau[i]
-            mj.mj_step2(m, d)
-            self._qpos[i] = d.qpos  # the views show the state after the step (tcp_pose, depth)
-            self._qvel[i] = d.qvel
+            self._step2(i, d)
 
     def end_step(self) -> None:
-        mj, m = self._mj, self.mj_model  # one pass over the worlds: physics and sensing per world
-        for i, d in enumerate(self.datas):
-            d.qfrc_applied[:] = self._tau[i]
-            mj.mj_step2(m, d)
-            self._qpos[i] = d.qpos
-            self._qvel[i] = d.qvel
+        for i, d in enumerate(self.datas):  # one pass over the worlds: physics and sensing per world
+            self._step2(i, d)
             self._cons[i] = self._contact_torques(d)
 
     def reset(self, q_arm: torch.Tensor, mask: torch.Tensor) -> None:
@@ -119,9 +122,7 @@ class MujocoCBackend(PhysicsBackend):
         # every world's views (the state after mj_forward for the reset ones), contact torques included
         for i, d in enumerate(self.datas):
             self._cons[i] = self._contact_torques(d)
-            self._qpos[i] = d.qpos
-            self._qvel[i] = d.qvel
-            self._bias[i] = d.qfrc_bias
+            self._read(i, d)
 
     def restore(self, mask: torch.Tensor) -> None:
         mj, m = self._mj, self.mj_model
@@ -130,9 +131,7 @@ class MujocoCBackend(PhysicsBackend):
             mj.mj_resetData(m, d)
             d.qpos[:] = self._start_qpos[i]
             mj.mj_step1(m, d)
-            self._qpos[i] = d.qpos
-            self._qvel[i] = d.qvel
-            self._bias[i] = d.qfrc_bias
+            self._read(i, d)
 
     def qpos(self) -> np.ndarray:
         return np.stack([d.qpos[self._order] for d in self.datas])

@@ -15,6 +15,8 @@ __all__ = [
     "ContactConfig",
     "ControllerConfig",
     "SafetyConfig",
+    "SensorConfig",
+    "PoseErrorConfig",
     "SceneConfig",
     "TaskConfig",
     "ProtocolConfig",
@@ -22,6 +24,7 @@ __all__ = [
     "SCENE_FILE",
     "TASK_FILE",
     "CHAMFER_ANGLE_RANGE",
+    "INSERTION_Z_MODES",
     "load_scene_config",
     "load_task_config",
     "load_protocol_config",
@@ -144,12 +147,97 @@ class ControllerConfig:
                              f"{self.decimation}, {self.history_steps}")
 
 
+def _number(owner: str, key: str, val, *, lo: float | None = None, hi: float | None = None,
+            lo_open: bool = False) -> None:
+    """``val`` must be a real number (not a bool, not a string) within the bounds, else a ValueError naming
+    ``owner.key`` and the value."""
+    if isinstance(val, bool) or not isinstance(val, (int, float)) or not math.isfinite(val):
+        raise ValueError(f"{owner}.{key} must be a finite number, got {val!r}")
+    if lo is not None and (val <= lo if lo_open else val < lo):
+        raise ValueError(f"{owner}.{key} must be {'>' if lo_open else '>='} {lo}, got {val!r}")
+    if hi is not None and val > hi:
+        raise ValueError(f"{owner}.{key} must be <= {hi}, got {val!r}")
+
+
+def _vector(owner: str, key: str, val, n: int, *, positive: bool = True) -> None:
+    """``val`` must hold ``n`` finite real numbers (> 0 with ``positive``, else >= 0)."""
+    ok = isinstance(val, (tuple, list)) and len(val) == n and all(
+        not isinstance(v, bool) and isinstance(v, (int, float)) and math.isfinite(v) and (v > 0 if positive else v >= 0)
+        for v in val)
+    if not ok:
+        raise ValueError(f"{owner}.{key} needs {n} {'positive' if positive else 'non-negative'} finite numbers, "
+                         f"got {val!r}")
+
+
 @dataclass(frozen=True)
 class SafetyConfig:
+    """Blow-up detection and the Franka-like reflex (docs/physics.md, "Reflexes and blow-ups").
+
+    Attributes:
+        max_joint_velocity: an arm or finger joint faster than this [rad/s, m/s] means the numerics failed
+            (a blow-up: the world is restored and flagged; a bug to find, never an outcome).
+        reflex: stop a trial as a ``reflex`` outcome when a limit below is exceeded (the Franka's reflex).
+        reflex_joint_velocity: joint speed limits of joints 1-7 [rad/s] (the Panda's datasheet).
+        reflex_wrench: limits of |sensed external wrench| per axis of E [N, N N N, N m N m N m].
+    """
+
     max_joint_velocity: float = 10.0
+    reflex: bool = True
+    reflex_joint_velocity: tuple[float, ...] = (2.175, 2.175, 2.175, 2.175, 2.61, 2.61, 2.61)
+    reflex_wrench: tuple[float, ...] = (20.0, 20.0, 20.0, 25.0, 25.0, 25.0)
 
     def __post_init__(self) -> None:
         _positive("safety", max_joint_velocity=self.max_joint_velocity)
+        if not isinstance(self.reflex, bool):
+            raise ValueError(f"safety.reflex must be true or false, got {self.reflex!r}")
+        _vector("safety", "reflex_joint_velocity", self.reflex_joint_velocity, 7)
+        _vector("safety", "reflex_wrench", self.reflex_wrench, 6)
+
+
+@dataclass(frozen=True)
+class SensorConfig:
+    """Model of the Franka's external-wrench estimate (``O_F_ext_hat_K``) that the observation's f_ext and
+    m_ext come from (docs/physics.md, "The wrench sensor model"); the raw contact wrench stays available.
+
+    Attributes:
+        cutoff: -3 dB frequency of the second-order low-pass on the contact wrench [Hz] (0: unfiltered).
+        force_noise, torque_noise: standard deviation of white noise added per 1 kHz sample [N], [N m].
+    """
+
+    cutoff: float = 0.0
+    force_noise: float = 0.0
+    torque_noise: float = 0.0
+
+    def __post_init__(self) -> None:
+        for key in ("cutoff", "force_noise", "torque_noise"):
+            v = getattr(self, key)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0:
+                raise ValueError(f"sensor.{key} must be a non-negative finite number, got {v!r}")
+
+
+@dataclass(frozen=True)
+class PoseErrorConfig:
+    """Per-trial pose errors of the peg in the grasp and of the hole on the table (docs/physics.md, "Pose
+    errors"); each drawn per trial from the trial's generator. Angles [deg].
+
+    Attributes:
+        grasp_tilt: the peg's tilt in the fingers about x_TCP, y_TCP: uniform over the disk of this radius.
+        hole_tilt: the hole's axis tilted from z_B about a horizontal axis: uniform over the disk of this radius.
+        hole_yaw: the hole turned about its axis: uniform in [-hole_yaw, hole_yaw].
+    """
+
+    grasp_tilt: float = 0.0
+    hole_tilt: float = 0.0
+    hole_yaw: float = 0.0
+
+    def __post_init__(self) -> None:
+        for key in ("grasp_tilt", "hole_tilt", "hole_yaw"):
+            _number("pose_error", key, getattr(self, key), lo=0.0, hi=10.0)
+
+    @property
+    def any(self) -> bool:
+        """Whether any error is drawn."""
+        return self.grasp_tilt > 0 or self.hole_tilt > 0 or self.hole_yaw > 0
 
 
 @dataclass(frozen=True)
@@ -159,6 +247,8 @@ class SceneConfig:
     contact: ContactConfig = ContactConfig()
     controller: ControllerConfig = ControllerConfig()
     safety: SafetyConfig = SafetyConfig()
+    sensor: SensorConfig = SensorConfig()
+    pose_error: PoseErrorConfig = PoseErrorConfig()
 
 
 def _section(cls, raw: dict, name: str, path: str = "scene config"):
@@ -186,7 +276,8 @@ def _read_toml(path: str) -> dict:
 def _load(path: str) -> SceneConfig:
     raw = _read_toml(path)
     parts = {"robot": RobotConfig, "hole": HoleConfig, "contact": ContactConfig,
-             "controller": ControllerConfig, "safety": SafetyConfig}
+             "controller": ControllerConfig, "safety": SafetyConfig, "sensor": SensorConfig,
+             "pose_error": PoseErrorConfig}
     unknown = set(raw) - set(parts)
     if unknown:
         raise ValueError(f"{path}: unknown sections {sorted(unknown)}")
@@ -200,16 +291,8 @@ def load_scene_config(path: Path | None = None) -> SceneConfig:
 
 # -- the task and the evaluation protocol ------------------------------------------------------------
 
-def _number(owner: str, key: str, val, *, lo: float | None = None, hi: float | None = None,
-            lo_open: bool = False) -> None:
-    """``val`` must be a real number (not a bool, not a string) within the bounds, else a ValueError naming
-    ``owner.key`` and the value."""
-    if isinstance(val, bool) or not isinstance(val, (int, float)) or not math.isfinite(val):
-        raise ValueError(f"{owner}.{key} must be a finite number, got {val!r}")
-    if lo is not None and (val <= lo if lo_open else val < lo):
-        raise ValueError(f"{owner}.{key} must be {'>' if lo_open else '>='} {lo}, got {val!r}")
-    if hi is not None and val > hi:
-        raise ValueError(f"{owner}.{key} must be <= {hi}, got {val!r}")
+#: How the insertion stage drives the z axis (:attr:`TaskConfig.insertion_z`).
+INSERTION_Z_MODES = ("impedance", "feedforward")
 
 
 @dataclass(frozen=True)
@@ -228,6 +311,9 @@ class TaskConfig:
             approaches its desired pose asymptotically).
         max_offset: radius of the uniformly drawn x-y misalignment of a training trial.
         insertion_offset: radius of the misalignment of an insertion demonstration (near-aligned).
+        insertion_z: how the insertion stage drives z: ``"impedance"`` (Eq. 2 towards the desired pose
+            shifted into the hole, the default) or ``"feedforward"`` (z stiffness 0 from the switch on, as the
+            real 1kHz-BT expert ran: the push is the policy's F_ff,z alone).
     """
 
     switch_depth: float = 3.0e-3
@@ -237,8 +323,11 @@ class TaskConfig:
     success_tolerance: float = 5.0e-4
     max_offset: float = 5.0e-3
     insertion_offset: float = 2.0e-4
+    insertion_z: str = "impedance"
 
     def __post_init__(self) -> None:
+        if self.insertion_z not in INSERTION_Z_MODES:
+            raise ValueError(f"task.insertion_z must be one of {INSERTION_Z_MODES}, got {self.insertion_z!r}")
         _number("task", "switch_depth", self.switch_depth, lo=0.0, lo_open=True, hi=0.05)
         _number("task", "search_hold", self.search_hold, lo=0.0)
         _number("task", "switch_hold", self.switch_hold, lo=0.0)

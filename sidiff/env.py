@@ -9,21 +9,30 @@ Keys (all with leading dimension ``num_envs``; names in :mod:`sidiff.layout`, fr
 | ``z_disp`` | (n, 1) | float32 | TCP displacement into the hole since the trial's start [m] |
 | ``wrench_ext`` / ``wrench_in`` / ``wrench_res`` | (n, 6) | float32 | tau_ext, tau_in, F_res = F_in + F_ext [N, N m] |
 | ``wrench_ext_mean`` | (n, 6) | float32 | tau_ext averaged over the tick's 1 kHz steps [N, N m] |
+| ``wrench_ext_raw`` | (n, 6) | float32 | the contact wrench itself, before the sensor model [N, N m] |
+| ``pose_error`` | (n, 5) | float32 | the trial's pose errors [rad]: grasp tilt x, y, hole tilt x, y, hole yaw |
+| ``reflex`` | (n, 1) | bool | the Franka-like reflex stopped the trial (sensed wrench or joint speed beyond limits) |
 | ``time`` | (n, 1) | float32 | time since the trial's start [s] |
 | ``success`` | (n, 1) | bool | reached the insertion depth |
 | ``trial`` | (n, 1) | int64 | id of the world's current trial (``trial_seed`` given), else -1 |
 | ``action`` | (n, 6) | float32 | F_ff [N, N m] in E, held for ``decimation`` 1 kHz steps through the low-pass filter |
 | ``reward`` | (n, 1) | float32 | progress into the hole per tick / insertion depth, +1 on success |
-| ``done``, ``terminated``, ``truncated`` | (n, 1) | bool | success terminates; the cut-off or a blow-up truncates |
+| ``done``, ``terminated``, ``truncated`` | (n, 1) | bool | success terminates; the cut-off, a reflex or a blow-up truncates |
 
 The task (switch depth and hold, cut-off, success tolerance, offset range) is one
 :class:`~sidiff.config.TaskConfig` (``envs/task.toml``). Reset inputs (optional, in the reset TensorDict):
 ``offset`` (n, 2) [m], the x-y misalignment per world (evaluation); without it offsets are drawn uniformly
-over the disk of radius ``task.max_offset``.
+over the disk of radius ``task.max_offset``. ``reset_pose_error`` (n, 5) [rad], the trial's pose errors; without it
+they are drawn from the scene's ``[pose_error]`` (:func:`sidiff.placement.sample_pose_errors`).
+
+Insertion along z (``task.insertion_z``): ``"impedance"`` keeps Eq. 2 with the desired pose shifted into the
+hole; ``"feedforward"`` sets the z stiffness to 0 from the switch (from the start on the single-stage
+schedule), so that the push is the policy's F_ff,z alone, as the real 1kHz-BT expert ran.
 
 Trial ids (``trial_seed``): world i runs trials ``trial_offset + i + j * trial_stride`` (j = 0, 1, ...,
 from the first id >= ``trial_start``), one per reset, and trial k's misalignment is drawn from its own
-generator, seeded by ``(trial_seed, k)``. A trial is then the same whichever world runs it and whenever:
+generator, seeded by ``(trial_seed, k)`` (:func:`sidiff.placement.trial_generator`), and so are its pose
+errors. A trial is then the same whichever world runs it and whenever:
 collection keeps trials by id and resumes exactly (:mod:`sidiff.collection`).
 """
 
@@ -39,7 +48,7 @@ from torchrl.envs import EnvBase
 from sidiff import layout as L
 from sidiff.config import SceneConfig, TaskConfig, load_task_config
 from sidiff.layout import INSERTION, SEARCH
-from sidiff.placement import sample_offsets
+from sidiff.placement import sample_offsets, sample_pose_errors, trial_generator
 from sidiff.sim import GRAPH_MODES, PegInHoleSim, resolve_backend
 
 __all__ = ["PegInHoleEnv", "SEARCH", "INSERTION", "SCHEDULES"]
@@ -139,20 +148,22 @@ class PegInHoleEnv(EnvBase):
         self._trial = torch.full((n,), -1, dtype=torch.long, device=dev)
         self._make_specs()
 
-    def _trial_offsets(self, mask: torch.Tensor) -> torch.Tensor:
-        """Misalignments (n, 2) [m] of the next trial of every world in ``mask`` (host bool), drawn from each
-        trial's own generator; advances those worlds' trial ids."""
+    def _trial_offsets(self, mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Misalignments (n, 2) [m] and pose errors (n, 5) [rad] of the next trial of every world in ``mask``
+        (host bool), drawn from each trial's own generator; advances those worlds' trial ids."""
         n = self.num_envs
         off = torch.zeros(n, 2, dtype=torch.float64)
+        err = torch.zeros(n, 5, dtype=torch.float64)
         ids = self._trial.cpu()
         for i in torch.nonzero(mask).flatten().tolist():
             k = int(self._next_trial[i])
-            g = torch.Generator().manual_seed(int(self.trial_seed) * 1_000_003 + k)
+            g = trial_generator(self.trial_seed, k)
             off[i] = sample_offsets(1, self.max_offset, g)[0]
+            err[i] = sample_pose_errors(1, self.sim.cfg.pose_error, g)[0]
             ids[i] = k
             self._next_trial[i] = k + self._trial_stride
         self._trial.copy_(ids.to(self._trial.device))
-        return off
+        return off, err
 
     # -- specs ------------------------------------------------------------------------------------
     def _make_specs(self) -> None:
@@ -164,6 +175,9 @@ class PegInHoleEnv(EnvBase):
             z_disp=Unbounded((n, 1), dtype=f32),
             wrench_ext=Unbounded((n, 6), dtype=f32),
             wrench_ext_mean=Unbounded((n, 6), dtype=f32),
+            wrench_ext_raw=Unbounded((n, 6), dtype=f32),
+            pose_error=Unbounded((n, 5), dtype=f32),
+            reflex=Categorical(2, (n, 1), dtype=torch.bool),
             wrench_in=Unbounded((n, 6), dtype=f32),
             wrench_res=Unbounded((n, 6), dtype=f32),
             time=Unbounded((n, 1), dtype=f32),
@@ -191,15 +205,19 @@ class PegInHoleEnv(EnvBase):
         f32 = torch.float32
         if sig is None:
             zeros = torch.zeros(n, 6, dtype=f32, device=self.sim.device)
-            ext = inn = zeros
+            ext = inn = raw = zeros
         else:  # copies: the sim updates its buffers in place (and a CUDA graph replays into them)
             ext, inn = sig.f_ext.to(f32, copy=True), sig.f_in.to(f32, copy=True)
+            raw = sig.f_ext_raw.to(f32, copy=True)
         return TensorDict({
             "observation": self.sim.observation().to(f32),
             "mode": self._mode[:, None].clone(),
             "z_disp": self._z_disp(tcp_z)[:, None].to(f32),
             "wrench_ext": ext, "wrench_in": inn, "wrench_res": inn + ext,
             "wrench_ext_mean": self.sim.f_ext_mean.to(f32, copy=True),
+            "wrench_ext_raw": raw,
+            "pose_error": self.sim.pose_error.to(f32, copy=True),
+            "reflex": self.sim.reflexed[:, None].clone(),
             "time": self.sim.time[:, None].to(f32, copy=True),
             "success": self._success[:, None].clone(),
             "trial": self._trial[:, None].clone(),
@@ -209,8 +227,10 @@ class PegInHoleEnv(EnvBase):
     def _reset(self, tensordict: TensorDictBase | None, **kwargs) -> TensorDictBase:
         n = self.num_envs
         mask = None
-        offsets = None
+        offsets = pose_error = None
         if tensordict is not None:
+            if "reset_pose_error" in tensordict.keys():
+                pose_error = tensordict["reset_pose_error"].to(torch.float64)
             if "_reset" in tensordict.keys():
                 mask = tensordict["_reset"].reshape(n).to(self.sim.device, torch.bool)
             if "offset" in tensordict.keys():
@@ -228,13 +248,18 @@ class PegInHoleEnv(EnvBase):
         if mask is None:
             mask = torch.ones(n, dtype=torch.bool, device=self.sim.device)
         if offsets is None and self.trial_seed is not None:
-            offsets = self._trial_offsets(mask.cpu())
-        elif offsets is None:
-            offsets = sample_offsets(n, self.max_offset, self._rng)
-        self.sim.reset(offsets, mask=mask)
+            offsets, drawn = self._trial_offsets(mask.cpu())
+        else:
+            if offsets is None:
+                offsets = sample_offsets(n, self.max_offset, self._rng)
+            drawn = sample_pose_errors(n, self.sim.cfg.pose_error, self._rng)
+        pose_error = drawn if pose_error is None else pose_error
+        self.sim.reset(offsets, mask=mask, pose_error=pose_error.to(self.sim.device, self.sim.dtype))
         p, _ = self.sim.tcp_pose()
         if self.schedule == "single_stage":
             self.sim.shift_desired_along_z(-self.sim.spec.single_stage_depth, mask=mask)
+            if self.task.insertion_z == "feedforward":
+                self._zero_z_stiffness(mask)
         self._mode = torch.where(mask, INSERTION if self.schedule == "single_stage" else SEARCH, self._mode)
         self._start_z = torch.where(mask, p[:, 2], self._start_z)
         self._z_prev = torch.where(mask, 0.0, self._z_prev)
@@ -265,13 +290,15 @@ class PegInHoleEnv(EnvBase):
         if self.schedule == "two_stage":
             switch = (self._mode == SEARCH) & held  # masked updates: no host sync on the hot path
             self.sim.shift_desired_along_z(-(self.sim.spec.insertion_depth - self.switch_depth), mask=switch)
+            if self.task.insertion_z == "feedforward":
+                self._zero_z_stiffness(switch)
             self._mode = torch.where(switch, INSERTION, self._mode)
         reached = held if self.schedule == "search_only" else z >= self.success_depth
         newly = reached & ~self._success
         self._success = self._success | newly
         reward = (z - self._z_prev) / self.sim.spec.insertion_depth + newly.to(z.dtype)
         self._z_prev = z
-        blown = self.sim.blown_up.clone()
+        blown = self.sim.blown_up | self.sim.reflexed
         terminated = self._success.clone()
         truncated = ((self.sim.time >= self.max_time - 1e-9) | blown) & ~terminated
         out = self._obs_td(p[:, 2])
@@ -282,6 +309,12 @@ class PegInHoleEnv(EnvBase):
             "done": (terminated | truncated)[:, None],
         })
         return out
+
+    def _zero_z_stiffness(self, mask: torch.Tensor) -> None:
+        """K_z = 0 for the worlds in ``mask`` (the feed-forward insertion), until their next reset."""
+        k = self.sim.stiffness.clone()
+        k[:, 2] = 0.0
+        self.sim.set_gains(stiffness=k, mask=mask)
 
     def _set_seed(self, seed: int | None) -> None:
         self._rng = torch.Generator().manual_seed(0 if seed is None else int(seed))

@@ -13,9 +13,10 @@ import math
 
 import torch
 
-from sidiff.config import ProtocolConfig, load_protocol_config
+from sidiff.config import PoseErrorConfig, ProtocolConfig, load_protocol_config
 
-__all__ = ["EVAL_DISTANCES", "EVAL_REGIONS", "region_offset", "evaluation_grid", "sample_offsets"]
+__all__ = ["EVAL_DISTANCES", "EVAL_REGIONS", "region_offset", "evaluation_grid", "sample_offsets",
+           "sample_pose_errors", "trial_generator"]
 
 _PROTOCOL = load_protocol_config()
 #: The shipped protocol's distances [m] and region numbers.
@@ -64,3 +65,24 @@ def sample_offsets(n: int, max_offset: float, generator: torch.Generator | None 
     r = max_offset * u[:, 0].sqrt()
     a = 2.0 * math.pi * u[:, 1]
     return torch.stack([r * a.cos(), r * a.sin()], dim=1)
+
+
+def sample_pose_errors(n: int, cfg: PoseErrorConfig, generator: torch.Generator | None = None) -> torch.Tensor:
+    """``n`` pose errors (n, 5) [rad] float64, in the order of ``PegInHoleSim.reset``'s ``pose_error``: grasp
+    tilt about x_TCP, y_TCP (uniform over the disk of radius ``cfg.grasp_tilt``), hole tilt about x_B, y_B
+    (uniform over the disk of radius ``cfg.hole_tilt``), hole yaw (uniform in +-``cfg.hole_yaw``). Always
+    draws the same count of numbers, so that what follows in ``generator`` does not depend on ``cfg``."""
+    u = torch.rand(n, 5, generator=generator, dtype=torch.float64)
+    out = torch.zeros(n, 5, dtype=torch.float64)
+    for col, radius in ((0, cfg.grasp_tilt), (2, cfg.hole_tilt)):
+        r = math.radians(radius) * u[:, col].sqrt()
+        a = 2.0 * math.pi * u[:, col + 1]
+        out[:, col], out[:, col + 1] = r * a.cos(), r * a.sin()
+    out[:, 4] = math.radians(cfg.hole_yaw) * (2.0 * u[:, 4] - 1.0)
+    return out
+
+
+def trial_generator(seed: int, trial: int) -> torch.Generator:
+    """The generator of trial ``trial`` under ``seed``: what a trial draws (its misalignment, its pose errors)
+    depends on the pair alone."""
+    return torch.Generator().manual_seed(int(seed) * 1_000_003 + int(trial))

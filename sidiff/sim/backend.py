@@ -20,6 +20,7 @@ Views: torch tensors of shape ``(num_envs, k)`` on :attr:`device` with :attr:`dt
 | ``contact_arm`` | 7 | joint torques of the contacts alone [N m] (``qfrc_constraint`` less the joints' friction) |
 | ``q_fingers``, ``qd_fingers``, ``bias_fingers`` | 2 | the two finger slides [m, m/s, N] |
 | ``tau_arm``, ``tau_fingers`` | 7, 2 | the core's joint torques for the step [N m, N] |
+| ``tau_grasp`` | 2 or 0 | torques on the grasp's two tilt hinges [N m] (the core's preload that holds a grasp tilt error) |
 | ``q_raw``, ``qd_raw`` | nq | every coordinate in the backend's own order: for order-free checks only |
 
 The one documented coordinate layout of :meth:`qpos` (both backends): columns 0-6 the arm joints 1-7,
@@ -38,7 +39,7 @@ import numpy as np
 import torch
 
 __all__ = ["PhysicsBackend", "BACKENDS", "make_mujoco_solver", "mj_dof_indices", "finger_slice",
-           "canonical_dof_order"]
+           "canonical_dof_order", "quat_multiply", "quat_rotate", "hole_geom_poses", "hole_geom_ids"]
 
 #: Names of the implemented backends.
 BACKENDS = ("mujoco", "warp")
@@ -70,6 +71,7 @@ class PhysicsBackend(ABC):
     bias_fingers: torch.Tensor
     tau_arm: torch.Tensor
     tau_fingers: torch.Tensor
+    tau_grasp: torch.Tensor
     q_raw: torch.Tensor
     qd_raw: torch.Tensor
 
@@ -92,10 +94,17 @@ class PhysicsBackend(ABC):
         """Contact torques of the step just taken into ``contact_arm``."""
 
     @abstractmethod
-    def reset(self, q_arm: torch.Tensor, mask: torch.Tensor) -> None:
+    def reset(self, q_arm: torch.Tensor, mask: torch.Tensor, grasp_tilt: torch.Tensor | None = None) -> None:
         """Put the worlds in ``mask`` (num_envs,) bool at rest at arm configuration ``q_arm`` (num_envs, 7)
-        [rad] (rows outside ``mask`` are ignored), fingers at the holding opening, grasp tilt 0; this becomes
+        [rad] (rows outside ``mask`` are ignored), fingers at the holding opening, grasp tilt ``grasp_tilt``
+        (num_envs, 2) [rad] about x_TCP, y_TCP (default 0; ignored without a compliant grasp); this becomes
         their start state for :meth:`restore`. Afterwards the views show the new state."""
+
+    @abstractmethod
+    def set_hole_pose(self, quat: torch.Tensor, mask: torch.Tensor) -> None:
+        """Turn the hole of the worlds in ``mask`` (num_envs,) bool by the unit quaternions ``quat``
+        (num_envs, 4) (w, x, y, z), in B, about the centre of its top surface (the nominal pose is the
+        identity). Takes effect from the next step's collision detection."""
 
     @abstractmethod
     def restore(self, mask: torch.Tensor) -> None:
@@ -123,6 +132,36 @@ class PhysicsBackend(ABC):
     def capture_physics(self, stream) -> Callable[[], None]:
         """A replay function of :meth:`physics` alone, captured on ``stream`` as the engine's own graph."""
         raise NotImplementedError(f"the {self.name} backend cannot capture its physics")
+
+
+def quat_multiply(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """Hamilton product of quaternions (..., 4) (w, x, y, z)."""
+    aw, ax, ay, az = a.unbind(-1)
+    bw, bx, by, bz = b.unbind(-1)
+    return torch.stack([aw * bw - ax * bx - ay * by - az * bz, aw * bx + ax * bw + ay * bz - az * by,
+                        aw * by - ax * bz + ay * bw + az * bx, aw * bz + ax * by - ay * bx + az * bw], dim=-1)
+
+
+def quat_rotate(q: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+    """Rotate vectors ``v`` (..., 3) by unit quaternions ``q`` (..., 4) (w, x, y, z)."""
+    w, u = q[..., :1], q[..., 1:]
+    t = 2.0 * torch.cross(u, v, dim=-1)
+    return v + w * t + torch.cross(u, t, dim=-1)
+
+
+def hole_geom_poses(pos0: torch.Tensor, quat0: torch.Tensor, quat: torch.Tensor,
+                    pivot: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Poses of the hole's geoms turned by ``quat`` (n, 4) about ``pivot`` (3,): nominal geom positions
+    ``pos0`` (k, 3) and quaternions ``quat0`` (k, 4) in B -> positions (n, k, 3), quaternions (n, k, 4)."""
+    q = quat[:, None, :].expand(-1, pos0.shape[0], 4)
+    pos = pivot + quat_rotate(q, (pos0 - pivot)[None].expand(quat.shape[0], -1, 3))
+    return pos, quat_multiply(q, quat0[None].expand_as(q))
+
+
+def hole_geom_ids(mj_model) -> list[int]:
+    """The colliding geoms of the world body (the hole's walls and floor) in a compiled ``MjModel``."""
+    return [g for g in range(mj_model.ngeom) if mj_model.geom_bodyid[g] == 0
+            and (mj_model.geom_contype[g] or mj_model.geom_conaffinity[g])]
 
 
 def make_mujoco_solver(model, **kwargs):

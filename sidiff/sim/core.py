@@ -12,11 +12,22 @@ hole (up) when the peg is aligned. Every wrench and twist is in E about the TCP.
 Dtype and device: those of the backend (float64 on the CPU for MuJoCo C, float32 for MuJoCo Warp, on its
 device); :attr:`PegInHoleSim.device` and :attr:`PegInHoleSim.dtype` say which.
 
-Blow-ups: a world whose coordinates turn non-finite or whose joint speed exceeds
+Blow-ups: a world whose coordinates turn non-finite or whose arm or finger joint speed exceeds
 ``safety.max_joint_velocity`` is restored to its start state at rest and flagged in :attr:`blown_up`. On a
 CPU device the core also records ``(world, time, why)`` in :attr:`blowup_events` and warns
 (:class:`SimulationBlowUp`); on CUDA it does neither (that would need a host sync per step): read
-:attr:`blown_up`.
+:attr:`blown_up`. A blow-up is a failure of the numerics, never an outcome of the task.
+
+Reflexes (the Franka's): a world whose sensed external wrench or arm joint speed exceeds its limits
+(:attr:`reflex_wrench`, :attr:`reflex_joint_velocity`, per world, defaults from ``[safety]``) is flagged in
+:attr:`reflexed` (events in :attr:`reflex_events` on the CPU); the env ends its trial as a ``reflex`` outcome.
+
+Sensing (``[sensor]``): the f_ext of the observation is a model of the Franka's external-wrench estimate, the
+contact wrench through a second-order low-pass plus white noise; the raw contact wrench is
+:attr:`Signals.f_ext_raw`.
+
+Pose errors (``[pose_error]``, drawn by the env per trial): the peg's tilt in the grasp (held by a preload
+of the grasp's tilt springs) and the hole's tilt and yaw about the centre of its top surface.
 """
 
 from __future__ import annotations
@@ -59,7 +70,9 @@ class Signals:
     """Signals of the last control step, all (num_envs, ...) tensors of the sim's dtype and device.
 
     Attributes:
-        f_ext: external wrench on the EE, applied by the environment (num_envs, 6) [N, N m] in E.
+        f_ext: sensed external wrench on the EE (the sensor model on the contact wrench) (num_envs, 6)
+            [N, N m] in E.
+        f_ext_raw: the contact wrench itself, unfiltered and noise-free (num_envs, 6) [N, N m] in E.
         f_in: internal wrench from the applied torques, Eq. 4 (num_envs, 6) [N, N m] in E.
         twist: EE twist (num_envs, 6) [m/s, rad/s] in E.
         command: the wrench F_ff + K e + D e_dot the controller commanded (num_envs, 6) in E.
@@ -69,6 +82,7 @@ class Signals:
     """
 
     f_ext: torch.Tensor
+    f_ext_raw: torch.Tensor
     f_in: torch.Tensor
     twist: torch.Tensor
     command: torch.Tensor
@@ -142,8 +156,28 @@ class PegInHoleSim:
         ctl = cfg.controller
         self.kin = ArmKinematics(dev, dt)
         self._kin64 = self.kin if dt == torch.float64 and self._host else ArmKinematics("cpu", torch.float64)
-        self.stiffness = torch.tensor(ctl.stiffness, dtype=dt, device=dev)
-        self.damping = torch.tensor(ctl.damping, dtype=dt, device=dev)
+        self._stiffness0 = torch.tensor(ctl.stiffness, dtype=dt, device=dev)
+        self._damping0 = torch.tensor(ctl.damping, dtype=dt, device=dev)
+        #: Eq. 2's K and D per world (n, 6) (reset to ``[controller]`` for every new trial; :meth:`set_gains`).
+        self.stiffness = self._stiffness0.repeat(n, 1)
+        self.damping = self._damping0.repeat(n, 1)
+        sf = cfg.safety
+        self._reflex_on = sf.reflex
+        #: Reflex limits per world: |sensed wrench| per axis of E (n, 6) [N, N m], |arm joint speed| (n, 7) [rad/s].
+        self.reflex_wrench = torch.tensor(sf.reflex_wrench, dtype=dt, device=dev).repeat(n, 1)
+        self.reflex_joint_velocity = torch.tensor(sf.reflex_joint_velocity, dtype=dt, device=dev).repeat(n, 1)
+        self.reflexed = torch.zeros(n, dtype=torch.bool, device=dev)
+        self.reflex_events: list[tuple[int, float, str]] = []
+        sc = cfg.sensor
+        self.sensor_filter = (LowPassFilter(sc.cutoff, self.dt, (n, 6), dtype=dt, device=dev) if sc.cutoff > 0
+                              else None)
+        self._noise = (torch.tensor([sc.force_noise] * 3 + [sc.torque_noise] * 3, dtype=dt, device=dev)
+                       if sc.force_noise > 0 or sc.torque_noise > 0 else None)
+        self._noise_gen = torch.Generator(device=dev).manual_seed(seed) if self._host else None
+        #: Per-world pose errors of the current trial (n, 5) [rad]: grasp tilt about x_TCP, y_TCP, hole tilt
+        #: about x_B, y_B, hole yaw about z_B.
+        self.pose_error = torch.zeros(n, 5, dtype=dt, device=dev)
+        self._grasp_k = cfg.robot.grasp_stiffness
         self.q_home = torch.tensor(cfg.robot.home_q, dtype=dt, device=dev)
         self.effort = torch.tensor(cfg.robot.effort_limit, dtype=dt, device=dev)
         self.filter = LowPassFilter(ctl.filter_cutoff, self.dt, (n, 6), dtype=dt, device=dev)
@@ -199,10 +233,14 @@ class PegInHoleSim:
         return self._q_start_guess
 
     def reset(self, offsets_xy: torch.Tensor | None = None, *, mask: torch.Tensor | None = None,
-              lift: float = 1.0e-4) -> None:
+              lift: float = 1.0e-4, pose_error: torch.Tensor | None = None) -> None:
         """Place the worlds in ``mask`` (default: all) at rest with the peg tip ``lift`` above the hole's top
         surface, shifted by ``offsets_xy`` (num_envs, 2) [m] in B's x-y (default: 0). The desired pose is
-        set to the start pose and the filter to zero.
+        set to the start pose, the filters to zero, the gains to ``[controller]``'s and the reflex cleared.
+
+        ``pose_error`` (num_envs, 5) [rad] (default 0): the peg's tilt in the grasp about x_TCP, y_TCP (needs
+        a compliant grasp), the hole's tilt about x_B, y_B and its yaw about z_B (both about the centre of
+        its top surface). A tilted peg or hole starts higher, by what the tilt lowers the lowest corner.
 
         On the host (float64) the IK is solved to 1e-10 and checked; on a float32 backend it is a fixed 12
         damped least-squares steps on the sim's device from the centred start configuration, without a
@@ -217,13 +255,24 @@ class PegInHoleSim:
             raise ValueError(f"offsets_xy must be a finite ({n}, 2) tensor [m], got shape {tuple(offsets_xy.shape)}")
         mask = (torch.ones(n, dtype=torch.bool, device=dev) if mask is None
                 else torch.as_tensor(mask).to(dev, torch.bool).reshape(n))
+        err = self._check_pose_error(pose_error)
+        self.pose_error.copy_(torch.where(mask[:, None], err.to(dev, dt), self.pose_error))
+        grasp = self.pose_error[:, :2]
+        if self._grasp_k <= 0 and pose_error is not None and bool((err[:, :2] != 0).any()):
+            raise ValueError("a grasp tilt error needs a compliant grasp (robot.grasp_stiffness > 0)")
+        self.backend.set_hole_pose(self._hole_quat(self.pose_error[:, 2:]), mask)
+        # raise a tilted peg (or a peg over a tilted hole) so that no corner starts in the surface
+        reach = self.spec.peg_half_widths()
+        reach = float((reach[0] ** 2 + reach[1] ** 2) ** 0.5)
+        tilt = grasp.norm(dim=1).sin() + self.pose_error[:, 2:4].norm(dim=1).sin()
+        lift_w = lift + (reach + offsets_xy.to(tilt).norm(dim=1).to(tilt.device)) * tilt  # (n,) [m]
         q0 = self._start_configuration(lift)
         eye = torch.eye(3, dtype=dt, device=dev).expand(n, 3, 3)
         if self._host and dt == torch.float64:  # exact and checked, for the masked worlds only
             idx = torch.nonzero(mask).flatten()
             if idx.numel() == 0:
                 return
-            p_idx = self.start_pose(offsets_xy[idx], lift)
+            p_idx = self.start_pose(offsets_xy[idx], lift_w[idx].cpu())
             q = torch.zeros(n, 7, dtype=dt)
             q[idx] = self.kin.inverse(p_idx, eye[: idx.numel()].clone(), q0.repeat(idx.numel(), 1))
             p = torch.zeros(n, 3, dtype=dt)
@@ -236,29 +285,77 @@ class PegInHoleSim:
             centre = self.start_pose(torch.zeros(1, 2, dtype=torch.float64), lift)
             p = centre.to(dev, dt).expand(n, 3).clone()
             p[:, :2] += offsets_xy
+            p[:, 2] += lift_w - lift
             q = self.kin.inverse(p, eye, q0.to(dev, dt).expand(n, 7), iterations=12, check=False)
-        self.backend.reset(q, mask)
+        self.backend.reset(q, mask, grasp_tilt=grasp)
         m1 = mask[:, None]
         self.p_des.copy_(torch.where(m1, p, self.p_des))
         self.r_des.copy_(torch.where(mask[:, None, None], eye, self.r_des))
         self.filter.reset(mask=mask)
+        self.stiffness.copy_(torch.where(m_gain := mask[:, None], self._stiffness0, self.stiffness))
+        self.damping.copy_(torch.where(m_gain, self._damping0, self.damping))
+        self.reflexed.masked_fill_(mask, False)
         self.time.masked_fill_(mask, 0.0)
         self.blown_up.copy_(torch.where(mask, ~finite.to(dev), self.blown_up))
         # fill the observation history, the signals and the tick's mean wrench of the reset worlds with what
         # is measured at rest: nothing of a world's previous trial reaches its next one
         zero = torch.zeros(n, 6, dtype=dt, device=dev)
-        cmd, err, p_now, r_now, jac_e, twist, f_in = self.control(zero)
-        f_ext, frame = self._frame(jac_e, f_in, twist)
+        cmd, err_now, p_now, r_now, jac_e, twist, f_in = self.control(zero)
+        f_raw = self._contact_wrench(jac_e)
+        if self.sensor_filter is not None:  # the estimate starts settled on what is measured at rest
+            self.sensor_filter.reset(f_raw, mask=mask)
+        frame = torch.cat([f_raw, f_in, twist], dim=1)
         self._history.copy_(torch.where(m1[None], frame[None], self._history))
-        self.f_ext_mean.copy_(torch.where(m1, f_ext, self.f_ext_mean))
-        fresh = Signals(f_ext=f_ext, f_in=f_in, twist=twist, command=cmd, f_ff=zero, error=err, tcp_pos=p_now,
-                        rot=r_now)
+        self.f_ext_mean.copy_(torch.where(m1, f_raw, self.f_ext_mean))
+        fresh = Signals(f_ext=f_raw, f_ext_raw=f_raw.clone(), f_in=f_in, twist=twist, command=cmd, f_ff=zero,
+                        error=err_now, tcp_pos=p_now, rot=r_now)
         if self.signals is None:
             self.signals = fresh
         else:  # in place: a captured CUDA graph replays into these tensors
-            for name in ("f_ext", "f_in", "twist", "command", "f_ff", "error", "tcp_pos"):
+            for name in ("f_ext", "f_ext_raw", "f_in", "twist", "command", "f_ff", "error", "tcp_pos"):
                 getattr(self.signals, name).copy_(torch.where(m1, getattr(fresh, name), getattr(self.signals, name)))
             self.signals.rot.copy_(torch.where(mask[:, None, None], r_now, self.signals.rot))
+
+    def _check_pose_error(self, pose_error: torch.Tensor | None) -> torch.Tensor:
+        n = self.num_envs
+        if pose_error is None:
+            return torch.zeros(n, 5, dtype=self.dtype, device=self.device)
+        err = torch.as_tensor(pose_error)
+        if tuple(err.shape) != (n, 5) or not err.is_floating_point():
+            raise ValueError(f"pose_error must be a real ({n}, 5) tensor [rad] (grasp tilt x, y, hole tilt x, y, "
+                             f"hole yaw), got shape {tuple(err.shape)} and dtype {err.dtype}")
+        if err.device.type == "cpu":
+            big = ~torch.isfinite(err) | (err.abs() > 0.2)
+            if bool(big.any()):
+                raise ValueError(f"pose_error must be finite and within 0.2 rad, got {err[big].tolist()} in worlds "
+                                 f"{torch.nonzero(big.any(dim=1)).flatten().tolist()}")
+        return err
+
+    @staticmethod
+    def _hole_quat(tilt_yaw: torch.Tensor) -> torch.Tensor:
+        """Quaternions (n, 4) (w, x, y, z) of the hole's turn: tilt (axis-angle about a horizontal axis,
+        components about x_B, y_B) after yaw about z_B, from ``tilt_yaw`` (n, 3) [rad]."""
+        t = tilt_yaw.to(torch.float64)
+        tx, ty, yaw = t.unbind(-1)
+        ang = torch.sqrt(tx * tx + ty * ty)
+        s = torch.where(ang > 0, torch.sin(0.5 * ang) / torch.where(ang > 0, ang, 1.0), 0.5)
+        q_tilt = torch.stack([torch.cos(0.5 * ang), s * tx, s * ty, torch.zeros_like(ang)], dim=-1)
+        z = torch.zeros_like(yaw)
+        q_yaw = torch.stack([torch.cos(0.5 * yaw), z, z, torch.sin(0.5 * yaw)], dim=-1)
+        from sidiff.sim.backend import quat_multiply  # noqa: PLC0415
+
+        return quat_multiply(q_tilt, q_yaw)
+
+    def set_gains(self, stiffness: torch.Tensor | None = None, damping: torch.Tensor | None = None,
+                  mask: torch.Tensor | None = None) -> None:
+        """Eq. 2's K and/or D (each (6,) or (num_envs, 6)) for the worlds in ``mask`` (default all), until
+        their next reset. In place: graph-safe."""
+        m = (torch.ones(self.num_envs, dtype=torch.bool, device=self.device) if mask is None
+             else mask.reshape(-1, 1).to(self.device)).reshape(-1, 1)
+        for name, val in (("stiffness", stiffness), ("damping", damping)):
+            if val is not None:
+                cur = getattr(self, name)
+                cur.copy_(torch.where(m, torch.as_tensor(val).to(cur).expand_as(cur), cur))
 
     def set_desired_pose(self, p_des: torch.Tensor, r_des: torch.Tensor | None = None,
                          mask: torch.Tensor | None = None) -> None:
@@ -296,14 +393,16 @@ class PegInHoleSim:
         b.begin_step()
         vmax = self.cfg.safety.max_joint_velocity
         q, qd = b.q_raw, b.qd_raw
-        bad = ~torch.isfinite(q.sum(dim=1) + qd.sum(dim=1)) | (qd.abs().amax(dim=1) > vmax)
+        # the arm's and fingers' speeds: the peg may swing faster in a compliant grasp without any fault
+        fast = torch.maximum(b.qd_arm.abs().amax(dim=1), b.qd_fingers.abs().amax(dim=1)) > vmax
+        bad = ~torch.isfinite(q.sum(dim=1) + qd.sum(dim=1)) | fast
         if self._host:
             idx = torch.nonzero(bad).flatten()
             if idx.numel() == 0:
                 return
             for i in idx.tolist():
                 finite = bool(torch.isfinite(q[i]).all() & torch.isfinite(qd[i]).all())
-                why = "non-finite state" if not finite else f"joint speed above {vmax} rad/s"
+                why = "non-finite state" if not finite else f"arm or finger joint speed above {vmax} rad/s"
                 t = float(self.time[i])
                 self.blowup_events.append((i, t, why))
                 warnings.warn(f"world {i} blew up at t={t:.3f} s ({why}); reset to its start state",
@@ -326,15 +425,38 @@ class PegInHoleSim:
                                 ns_damping=ctl.nullspace_damping, effort_limit=self.effort)
         f_in = wrench_from_joint_torques(tau - bias, jac_e)
         b.tau_arm.copy_(tau)
+        if b.tau_grasp.shape[1]:  # the preload that holds the trial's grasp tilt error: k (theta - theta_0)
+            b.tau_grasp.copy_(self._grasp_k * self.pose_error[:, :2])
         rc = self.cfg.robot
         b.tau_fingers.copy_(rc.finger_kp * (rc.finger_opening - b.q_fingers) - rc.finger_kd * b.qd_fingers
                             + b.bias_fingers)
         return cmd, err, p, r, jac_e, twist, f_in
 
-    def _frame(self, jac_e: torch.Tensor, f_in: torch.Tensor, twist: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """External wrench from the backend's contact torques and the 18-D frame (num_envs, 18)."""
-        f_ext = wrench_from_joint_torques(self.backend.contact_arm, jac_e)
-        return f_ext, torch.cat([f_ext, f_in, twist], dim=1)
+    def _contact_wrench(self, jac_e: torch.Tensor) -> torch.Tensor:
+        """The raw external wrench (num_envs, 6) in E from the backend's contact torques."""
+        return wrench_from_joint_torques(self.backend.contact_arm, jac_e)
+
+    def _sense(self, f_raw: torch.Tensor) -> torch.Tensor:
+        """One 1 kHz sample of the wrench estimate: low-pass and noise on the raw wrench (``[sensor]``)."""
+        f = f_raw if self.sensor_filter is None else self.sensor_filter(f_raw)
+        if self._noise is not None:
+            noise = torch.randn(f.shape, dtype=f.dtype, device=f.device, generator=self._noise_gen)
+            f = f + noise * self._noise
+        return f
+
+    def _reflex(self, f_ext: torch.Tensor) -> None:
+        """Flag the worlds whose sensed wrench or arm joint speed is beyond their reflex limits."""
+        if not self._reflex_on:
+            return
+        over_f = (f_ext.abs() > self.reflex_wrench).any(dim=1)
+        over_v = (self.backend.qd_arm.abs() > self.reflex_joint_velocity).any(dim=1)
+        new = (over_f | over_v) & ~self.reflexed
+        if self._host:
+            for i in torch.nonzero(new).flatten().tolist():
+                why = (f"external wrench {[round(v, 1) for v in f_ext[i].tolist()]} beyond its limits" if over_f[i]
+                       else f"arm joint speed {[round(v, 2) for v in self.backend.qd_arm[i].tolist()]} beyond its limits")
+                self.reflex_events.append((i, float(self.time[i]), why))
+        self.reflexed |= new
 
     def _step(self, f_ff: torch.Tensor) -> Signals:
         """One 1 kHz control + physics step with an already validated ``f_ff`` of the sim's dtype."""
@@ -345,13 +467,16 @@ class PegInHoleSim:
 
     def finish_step(self, f_ff: torch.Tensor, cmd: torch.Tensor, err: torch.Tensor, p: torch.Tensor,
                      r: torch.Tensor, jac_e: torch.Tensor, twist: torch.Tensor, f_in: torch.Tensor) -> Signals:
-        """Sensing after the physics: external wrench, history, clock and :attr:`signals`."""
-        f_ext, frame = self._frame(jac_e, f_in, twist)
+        """Sensing after the physics: external wrench (raw and sensed), reflexes, history, clock and
+        :attr:`signals`."""
+        f_raw = self._contact_wrench(jac_e)
+        f_ext = self._sense(f_raw)
+        self._reflex(f_ext)
         self._history[:-1] = self._history[1:].clone()  # a shift, not a ring index: graph-replayable
-        self._history[-1] = frame
+        self._history[-1] = torch.cat([f_ext, f_in, twist], dim=1)
         self.time += self.dt
-        self.signals = Signals(f_ext=f_ext, f_in=f_in, twist=twist, command=cmd, f_ff=f_ff, error=err,
-                               tcp_pos=p, rot=r)
+        self.signals = Signals(f_ext=f_ext, f_ext_raw=f_raw, f_in=f_in, twist=twist, command=cmd, f_ff=f_ff,
+                               error=err, tcp_pos=p, rot=r)
         return self.signals
 
     def control_step(self, f_ff: torch.Tensor) -> Signals:

@@ -20,6 +20,8 @@ from sidiff.sim.backend import (
     PhysicsBackend,
     canonical_dof_order,
     finger_slice,
+    hole_geom_ids,
+    hole_geom_poses,
     make_mujoco_solver,
     mj_dof_indices,
     patch_contacts_host,
@@ -74,6 +76,20 @@ class MujocoCBackend(PhysicsBackend):
         self.contact_arm, self.tau_arm = t_cons[:, :7], t_tau[:, :7]
         self.q_fingers, self.qd_fingers, self.bias_fingers = t_q[:, fs], t_qd[:, fs], t_bias[:, fs]
         self.tau_fingers = t_tau[:, fs]
+        # the grasp's tilt hinges (MuJoCo's dofs 7, 8 under the hand), in the canonical layout's order
+        self._grasp_dof = self._order[9:]
+        self.tau_grasp = t_tau[:, 7:9] if self._grasp_dof == [7, 8] else t_tau[:, 0:0]
+        if self._grasp_dof not in ([7, 8], []):
+            raise RuntimeError(f"expected the grasp's tilt dofs at 7, 8, got {self._grasp_dof}")
+        # the hole: nominal geom poses, and per world the turned ones (written into the shared model before
+        # each world's position stage while any world's hole is turned)
+        self._hole = hole_geom_ids(m)
+        self._hole_pos0 = torch.from_numpy(m.geom_pos[self._hole].copy())
+        self._hole_quat0 = torch.from_numpy(m.geom_quat[self._hole].copy())
+        self._hole_pos = np.repeat(m.geom_pos[self._hole][None], n, axis=0)
+        self._hole_quat = np.repeat(m.geom_quat[self._hole][None], n, axis=0)
+        self._hole_turned = np.zeros(n, dtype=bool)
+        self._pivot = torch.tensor(cfg.hole.position, dtype=torch.float64)
 
     # -- protocol -----------------------------------------------------------------------------------
     def _read(self, i: int, d) -> None:
@@ -89,9 +105,22 @@ class MujocoCBackend(PhysicsBackend):
         self._qpos[i] = d.qpos
         self._qvel[i] = d.qvel
 
+    def _place_hole(self, i: int) -> None:
+        """World ``i``'s hole pose into the shared model (only while some world's hole is turned)."""
+        if self._any_turned:
+            self.mj_model.geom_pos[self._hole] = self._hole_pos[i]
+            self.mj_model.geom_quat[self._hole] = self._hole_quat[i]
+
+    @property
+    def _any_turned(self) -> bool:
+        return bool(self._hole_turned.any())
+
     def begin_step(self) -> None:
         mj, m = self._mj, self.mj_model
+        turned = self._any_turned
         for i, d in enumerate(self.datas):
+            if turned:
+                self._place_hole(i)
             mj.mj_step1(m, d)
             self._read(i, d)
 
@@ -108,16 +137,20 @@ class MujocoCBackend(PhysicsBackend):
             self._step2(i, d)
             self._cons[i] = self._contact_torques(d)
 
-    def reset(self, q_arm: torch.Tensor, mask: torch.Tensor) -> None:
+    def reset(self, q_arm: torch.Tensor, mask: torch.Tensor, grasp_tilt: torch.Tensor | None = None) -> None:
         mj, m = self._mj, self.mj_model
         idx = torch.nonzero(mask.reshape(-1)).flatten().tolist()
         q = q_arm.detach().to("cpu", torch.float64).numpy()
+        tilt = None if grasp_tilt is None or not self._grasp_dof else grasp_tilt.detach().to("cpu", torch.float64).numpy()
         for i in idx:
             d = self.datas[i]
             mj.mj_resetData(m, d)
             d.qpos[:7] = q[i]
             d.qpos[self._finger_dof] = self.cfg.robot.finger_opening
+            if tilt is not None:
+                d.qpos[m.jnt_qposadr[m.dof_jntid[self._grasp_dof]]] = tilt[i]
             self._start_qpos[i] = d.qpos
+            self._place_hole(i)
             mj.mj_forward(m, d)
         # every world's views (the state after mj_forward for the reset ones), contact torques included
         for i, d in enumerate(self.datas):
@@ -130,8 +163,23 @@ class MujocoCBackend(PhysicsBackend):
             d = self.datas[i]
             mj.mj_resetData(m, d)
             d.qpos[:] = self._start_qpos[i]
+            self._place_hole(i)
             mj.mj_step1(m, d)
             self._read(i, d)
+
+    def set_hole_pose(self, quat: torch.Tensor, mask: torch.Tensor) -> None:
+        idx = torch.nonzero(mask.reshape(-1).cpu()).flatten()
+        if idx.numel() == 0:
+            return
+        q = quat.detach().to("cpu", torch.float64)[idx]
+        pos, qq = hole_geom_poses(self._hole_pos0, self._hole_quat0, q, self._pivot)
+        self._hole_pos[idx.numpy()] = pos.numpy()
+        self._hole_quat[idx.numpy()] = qq.numpy()
+        identity = torch.tensor([1.0, 0.0, 0.0, 0.0], dtype=torch.float64)
+        self._hole_turned[idx.numpy()] = ~torch.isclose(q, identity, rtol=0.0, atol=1e-15).all(dim=1).numpy()
+        if not self._any_turned:  # every hole back at its nominal pose: restore the shared model once
+            self.mj_model.geom_pos[self._hole] = self._hole_pos0.numpy()
+            self.mj_model.geom_quat[self._hole] = self._hole_quat0.numpy()
 
     def qpos(self) -> np.ndarray:
         return np.stack([d.qpos[self._order] for d in self.datas])

@@ -19,7 +19,14 @@ import torch
 from sidiff.config import SceneConfig
 from sidiff.scene import build_model
 from sidiff.shapes import ShapeSpec
-from sidiff.sim.backend import PhysicsBackend, finger_slice, make_mujoco_solver, mj_dof_indices
+from sidiff.sim.backend import (
+    PhysicsBackend,
+    finger_slice,
+    hole_geom_ids,
+    hole_geom_poses,
+    make_mujoco_solver,
+    mj_dof_indices,
+)
 
 __all__ = ["MujocoWarpBackend"]
 
@@ -85,7 +92,16 @@ class MujocoWarpBackend(PhysicsBackend):
         self.contact_arm, self.tau_arm = self._t_cons[:, :7], t_tau[:, :7]
         self.q_fingers, self.qd_fingers, self.bias_fingers = t_q[:, fs], t_qd[:, fs], t_bias[:, fbias]
         self.tau_fingers = t_tau[:, fs]
+        self.tau_grasp = t_tau[:, 9:11]  # Newton's order: the tilt hinges last (empty without a grasp)
         self._start_q = torch.zeros(n, nq, dtype=self.dtype, device=self.device)
+        # the hole's geoms: MuJoCo Warp keeps geom poses per world, so a turned hole is a masked device write
+        mjw = self._solver.mjw_model
+        self._hole = torch.tensor(hole_geom_ids(self.mj_model), dtype=torch.long, device=self.device)
+        self._t_geom_pos = to_t(mjw.geom_pos).view(n, -1, 3)
+        self._t_geom_quat = to_t(mjw.geom_quat).view(n, -1, 4)
+        self._hole_pos0 = self._t_geom_pos[0, self._hole].to(torch.float64).clone()
+        self._hole_quat0 = self._t_geom_quat[0, self._hole].to(torch.float64).clone()
+        self._pivot = torch.tensor(cfg.hole.position, dtype=torch.float64, device=self.device)
         self._graph_refs: list = []  # Warp graphs of captures, kept alive with the captures that use them
 
     def _patch_contacts(self) -> None:
@@ -119,11 +135,13 @@ class MujocoWarpBackend(PhysicsBackend):
             ids = torch.where(rows, self._efc_id, 0).long()
             self._t_cons.scatter_add_(1, ids, -torch.where(rows, self._efc_force, 0.0))
 
-    def reset(self, q_arm: torch.Tensor, mask: torch.Tensor) -> None:
+    def reset(self, q_arm: torch.Tensor, mask: torch.Tensor, grasp_tilt: torch.Tensor | None = None) -> None:
         n = self.num_envs
         full = torch.zeros(n, self.nq, dtype=self.dtype, device=self.device)  # the grasp's tilt starts at 0
         full[:, :7] = q_arm.to(self.device, self.dtype)
         full[:, 7:9] = self.cfg.robot.finger_opening
+        if grasp_tilt is not None and self.nq == 11:
+            full[:, 9:11] = grasp_tilt.to(self.device, self.dtype)
         m1 = mask.reshape(n, 1).to(self.device)
         self._start_q.copy_(torch.where(m1, full, self._start_q))
         self._t_q.copy_(torch.where(m1, full, self._t_q))
@@ -136,6 +154,14 @@ class MujocoWarpBackend(PhysicsBackend):
         q.copy_(torch.where(m1, self._start_q, q))
         qd.copy_(torch.where(m1, torch.zeros_like(qd), qd))
         self._t_bias.copy_(torch.nan_to_num(self._t_bias, nan=0.0, posinf=0.0, neginf=0.0))
+
+    def set_hole_pose(self, quat: torch.Tensor, mask: torch.Tensor) -> None:
+        pos, qq = hole_geom_poses(self._hole_pos0, self._hole_quat0, quat.to(self.device, torch.float64),
+                                  self._pivot)
+        m = mask.reshape(-1, 1, 1).to(self.device)
+        idx = self._hole
+        self._t_geom_pos[:, idx] = torch.where(m, pos.to(self.dtype), self._t_geom_pos[:, idx])
+        self._t_geom_quat[:, idx] = torch.where(m, qq.to(self.dtype), self._t_geom_quat[:, idx])
 
     def qpos(self) -> np.ndarray:
         return self._t_q.detach().cpu().numpy().astype(np.float64)

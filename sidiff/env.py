@@ -17,7 +17,7 @@ Keys (all with leading dimension ``num_envs``; names in :mod:`sidiff.layout`, fr
 | ``trial`` | (n, 1) | int64 | id of the world's current trial (``trial_seed`` given), else -1 |
 | ``action`` | (n, 6) | float32 | F_ff [N, N m] in E, held for ``decimation`` 1 kHz steps through the low-pass filter |
 | ``reward`` | (n, 1) | float32 | progress into the hole per tick / insertion depth, +1 on success |
-| ``done``, ``terminated``, ``truncated`` | (n, 1) | bool | success terminates; the cut-off, a reflex or a blow-up truncates |
+| ``done``, ``terminated``, ``truncated`` | (n, 1) | bool | success terminates; cut-off, reflex, blow-up truncate |
 
 The task (switch depth and hold, cut-off, success tolerance, offset range) is one
 :class:`~sidiff.config.TaskConfig` (``envs/task.toml``). Reset inputs (optional, in the reset TensorDict):

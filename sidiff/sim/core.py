@@ -453,8 +453,9 @@ class PegInHoleSim:
         new = (over_f | over_v) & ~self.reflexed
         if self._host:
             for i in torch.nonzero(new).flatten().tolist():
+                qd = [round(v, 2) for v in self.backend.qd_arm[i].tolist()]
                 why = (f"external wrench {[round(v, 1) for v in f_ext[i].tolist()]} beyond its limits" if over_f[i]
-                       else f"arm joint speed {[round(v, 2) for v in self.backend.qd_arm[i].tolist()]} beyond its limits")
+                       else f"arm joint speed {qd} beyond its limits")
                 self.reflex_events.append((i, float(self.time[i]), why))
         self.reflexed |= new
 

@@ -141,7 +141,8 @@ class MujocoCBackend(PhysicsBackend):
         mj, m = self._mj, self.mj_model
         idx = torch.nonzero(mask.reshape(-1)).flatten().tolist()
         q = q_arm.detach().to("cpu", torch.float64).numpy()
-        tilt = None if grasp_tilt is None or not self._grasp_dof else grasp_tilt.detach().to("cpu", torch.float64).numpy()
+        tilt = (None if grasp_tilt is None or not self._grasp_dof
+                else grasp_tilt.detach().to("cpu", torch.float64).numpy())
         for i in idx:
             d = self.datas[i]
             mj.mj_resetData(m, d)

@@ -13,6 +13,7 @@ from torchrl.envs import TransformedEnv
 from tqdm import tqdm
 
 from sidiff.env import PegInHoleEnv
+from sidiff.placement import sample_pose_errors, trial_generator
 
 __all__ = ["TrialResults", "run_trials"]
 
@@ -20,11 +21,32 @@ __all__ = ["TrialResults", "run_trials"]
 @dataclass
 class TrialResults:
     """Per-trial outcome: ``offsets`` (T, 2) [m], ``success`` (T,) bool, ``time`` (T,) [s] (6 s for a
-    failure)."""
+    failure), ``reflex`` (T,) bool (a reflex stopped the trial), ``blown_up`` (T,) bool (a numerical blow-up
+    ended it: a bug, counted apart), ``pose_error`` (T, 5) [rad] (the trial's pose errors). A failure that is
+    neither reflex nor blow-up is a timeout."""
 
     offsets: torch.Tensor
     success: torch.Tensor
     time: torch.Tensor
+    reflex: torch.Tensor | None = None
+    blown_up: torch.Tensor | None = None
+    pose_error: torch.Tensor | None = None
+
+    def __post_init__(self) -> None:
+        t = self.success.shape[0]
+        if self.reflex is None:
+            self.reflex = torch.zeros(t, dtype=torch.bool)
+        if self.blown_up is None:
+            self.blown_up = torch.zeros(t, dtype=torch.bool)
+        if self.pose_error is None:
+            self.pose_error = torch.zeros(t, 5, dtype=torch.float64)
+
+    @property
+    def outcomes(self) -> dict[str, int]:
+        """Counts of ``success``, ``timeout``, ``reflex`` and ``blow_up``."""
+        s, r, b = self.success, self.reflex & ~self.success, self.blown_up & ~self.success & ~self.reflex
+        return {"success": int(s.sum()), "timeout": int((~s & ~r & ~b).sum()), "reflex": int(r.sum()),
+                "blow_up": int(b.sum())}
 
     @property
     def success_rate(self) -> float:
@@ -44,7 +66,7 @@ class TrialResults:
 def run_trials(policy: str | Path | Callable[[int], Callable], offsets: torch.Tensor, *, shape: str = "cuboid",
                clearance: float | None = None, num_envs: int = 32, schedule: str | None = None,
                progress: bool = True, record: str | Path | None = None, record_worlds: int = 0, seed: int = 0,
-               **env_kwargs) -> TrialResults:
+               on_step: Callable | None = None, **env_kwargs) -> TrialResults:
     """Run one trial per row of ``offsets`` (T, 2) [m], ``num_envs`` at a time, until each ends (success,
     the task's cut-off or a blow-up).
 
@@ -55,9 +77,14 @@ def run_trials(policy: str | Path | Callable[[int], Callable], offsets: torch.Te
         schedule: the env's schedule (default: the registry's for a method name, else ``"two_stage"``).
         record: ``.rrd`` path: record the first ``record_worlds`` trials to Rerun
             (:class:`sidiff.viz.RerunRecorder`).
-        seed: seeds the randomized teachers' draws and a diffusion policy's sampling noise (torch's RNG is
+        seed: seeds each trial's pose errors (trial k's from :func:`sidiff.placement.trial_generator` of
+            ``(seed, k)``: the same trials for every method), the randomized teachers' draws and a diffusion
+            policy's sampling noise (torch's RNG is
             forked per batch and seeded with ``seed`` + the batch's first trial: the caller's RNG is left as it
             was, and the same call gives the same trials).
+        on_step: called as ``on_step(td, first)`` after every env step, with the step's TensorDict (the policy's
+            ``action`` and the ``next`` keys) and the index of the batch's first trial (world i runs trial
+            ``first + i``; worlds already done still appear): probes read per-tick signals through it.
         env_kwargs: more :class:`~sidiff.env.PegInHoleEnv` arguments (``device``, ``task``, ``max_time``, ...).
     """
     from sidiff.policies import policy_schedule  # noqa: PLC0415
@@ -69,16 +96,19 @@ def run_trials(policy: str | Path | Callable[[int], Callable], offsets: torch.Te
     with torch.random.fork_rng(devices=[device.index or 0] if device.type == "cuda" else []):
         return _run_trials(policy, offsets, named, shape=shape, clearance=clearance, num_envs=num_envs,
                            schedule=schedule, progress=progress, record=record, record_worlds=record_worlds,
-                           seed=seed, **env_kwargs)
+                           seed=seed, on_step=on_step, **env_kwargs)
 
 
 def _run_trials(policy, offsets: torch.Tensor, named: bool, *, shape, clearance, num_envs, schedule, progress,
-                record, record_worlds, seed, **env_kwargs) -> TrialResults:
+                record, record_worlds, seed, on_step, **env_kwargs) -> TrialResults:
     from sidiff.policies import make_policy  # noqa: PLC0415
 
     total = offsets.shape[0]
     succ = torch.zeros(total, dtype=torch.bool)
+    reflex = torch.zeros(total, dtype=torch.bool)
+    blown = torch.zeros(total, dtype=torch.bool)
     times = torch.zeros(total, dtype=torch.float64)
+    pose_err = torch.zeros(total, 5, dtype=torch.float64)
     env = None
     bar = tqdm(total=total, desc=f"trials {shape}", unit="trial", disable=not progress)
     for start in range(0, total, num_envs):
@@ -94,24 +124,37 @@ def _run_trials(policy, offsets: torch.Tensor, named: bool, *, shape, clearance,
                 env = TransformedEnv(env, RerunRecorder(record, worlds=list(range(min(record_worlds, n)))))
         base = env.base_env if isinstance(env, TransformedEnv) else env
         pol = make_policy(policy, base, seed=seed) if named else policy(n)
-        td = env.reset(TensorDict({"offset": chunk.to(torch.float64)}, [n]))
+        err = torch.cat([sample_pose_errors(1, base.sim.cfg.pose_error, trial_generator(seed, start + i))
+                         for i in range(n)])
+        pose_err[start:start + n] = err
+        td = env.reset(TensorDict({"offset": chunk.to(torch.float64), "reset_pose_error": err}, [n]))
         done = torch.zeros(n, dtype=torch.bool)
         ok = torch.zeros(n, dtype=torch.bool)
+        rx = torch.zeros(n, dtype=torch.bool)
+        bl = torch.zeros(n, dtype=torch.bool)
         t_end = torch.full((n,), base.max_time, dtype=torch.float64)
         torch.manual_seed(seed + start)  # inside run_trials' fork of the caller's RNG
         while not bool(done.all()):
             td = pol(td)
-            out = env.step(td)["next"]
+            stepped = env.step(td)
+            if on_step is not None:
+                on_step(stepped, start)
+            out = stepped["next"]
             d = out["done"].reshape(-1).cpu() & ~done  # bookkeeping on the CPU, whatever the env's device
             ok |= d & out["success"].reshape(-1).cpu()
-            t_end = torch.where(d, out["time"].reshape(-1).to("cpu", torch.float64), t_end)
+            rx |= d & out["reflex"].reshape(-1).cpu()
+            t_now = out["time"].reshape(-1).to("cpu", torch.float64)
+            bl |= d & out["truncated"].reshape(-1).cpu() & ~rx & (t_now < base.max_time - 1e-6)
+            t_end = torch.where(d, t_now, t_end)
             done |= d
             td = out
         t_end = torch.where(ok, t_end, torch.full_like(t_end, base.max_time))
         succ[start:start + n] = ok
+        reflex[start:start + n] = rx & ~ok
+        blown[start:start + n] = bl & ~ok
         times[start:start + n] = t_end
         bar.update(n)
     bar.close()
     if env is not None:
         env.close()
-    return TrialResults(offsets=offsets, success=succ, time=times)
+    return TrialResults(offsets=offsets, success=succ, time=times, reflex=reflex, blown_up=blown, pose_error=pose_err)

@@ -17,7 +17,7 @@ def _run(sim, f_ff, steps=STEPS):
     hist = []
     for _ in range(steps):
         sig = sim.control_step(f_ff)
-        hist.append((sig.f_ext.clone(), sig.f_in.clone(), sig.command.clone()))
+        hist.append((sig.f_ext_raw.clone(), sig.f_in.clone(), sig.command.clone()))
     return depth0, hist
 
 
@@ -179,7 +179,7 @@ def test_joint_friction_is_felt_by_the_arm_but_not_by_the_wrist_sensor():
     for _ in range(100):
         sig = sim.control_step(torch.tensor([[1.0, 0.0, 0.0, 0.0, 0.0, 0.0]], dtype=F64))
     assert np.abs(sim.backend.datas[0].qfrc_constraint[:7]).max() > 0.1  # friction acts on the joints
-    assert float(sig.f_ext.abs().max()) < 1e-9                     # ... and is not an external wrench
+    assert float(sig.f_ext_raw.abs().max()) < 1e-9                 # ... and is not an external wrench
     with pytest.raises(ValueError, match="joint_friction"):
         RobotConfig(joint_friction=(1.0, -1.0, 0, 0, 0, 0, 0))
     with pytest.raises(ValueError, match="grasp_stiffness"):

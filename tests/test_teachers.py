@@ -113,8 +113,8 @@ def test_insertion_teacher_wiggles_only_when_stuck():
     assert torch.allclose(a[[0, 1, 3, 4, 5]], torch.zeros(5))
     a = step(0.7, 1.0, -0.001)  # stuck: the sinusoids of Eq. 11
     t_ins = 0.7 - 0.5
-    assert abs(float(a[0]) - 5.0 * math.sin(2 * math.pi * 1.2 * t_ins)) < 1e-5
-    assert abs(float(a[1]) - 5.0 * math.sin(2 * math.pi * 1.2 * t_ins + math.pi / 2)) < 1e-5
+    assert abs(float(a[0]) - float(t.amp[0]) * math.sin(2 * math.pi * 1.2 * t_ins)) < 1e-5
+    assert abs(float(a[1]) - float(t.amp[1]) * math.sin(2 * math.pi * 1.2 * t_ins + math.pi / 2)) < 1e-5
     assert float(a[2]) == -8.0
 
 

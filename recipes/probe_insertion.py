@@ -1,0 +1,186 @@
+"""Probe (not a test): does the simulator pose the 0.1 mm insertion problem? (docs/results.md, "Fidelity")
+
+Three measurements, each printed as a table with the machine named:
+
+* ``jam``: a peg tilted in the grasp by more than the clearance angle, pushed straight down from an aligned
+  start, next to the same peg with the tilt corrected (0): depth reached and outcome.
+* ``contact``: the peg inside the hole pressed sideways against a wall with 5-20 N: the contacts'
+  interpenetration and the effective clearance (how far the peg's axis moves off the hole's axis, against
+  the geometric 50 um per side of a 0.1 mm clearance); and pressed down on the hole floor.
+* ``starts``: push-down and the wiggle insertion teacher from aligned and near-aligned starts (0, 0.5,
+  1.0 mm x 8 directions by default) with the scene's pose errors: success (95 % Wilson interval),
+  time over successes, outcomes, the share of trials in which the stuck detector fired, and the 99th
+  percentile of |f_ext| (sensed) and of the raw contact force over the insertion ticks.
+
+    python recipes/probe_insertion.py jam contact
+    python recipes/probe_insertion.py starts --distances 0 0.0005 0.001 --grasp-tilt 0.5
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import math
+
+import torch
+
+from sidiff.cli import add_config_args, config_from_args, run_recipe
+from sidiff.config import (
+    ContactConfig,
+    PoseErrorConfig,
+    SafetyConfig,
+    SensorConfig,
+    load_scene_config,
+    load_task_config,
+)
+from sidiff.machine import machine_name
+
+
+def wilson(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
+    """95 % Wilson score interval of k successes in n trials, as fractions."""
+    if n == 0:
+        return (float("nan"), float("nan"))
+    p = k / n
+    den = 1 + z * z / n
+    mid = (p + z * z / (2 * n)) / den
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / den
+    return (mid - half, mid + half)
+
+
+def jam(scene, tilts_deg=(0.0, 0.3, 0.6, 1.0), seconds: float = 3.0) -> list[dict]:
+    """Push-down (7 N) from an aligned start with the peg tilted in the grasp about x_TCP by each of
+    ``tilts_deg``; returns rows of tilt, clearance angle, depth reached, outcome."""
+    from tensordict import TensorDict  # noqa: PLC0415
+
+    from sidiff.env import PegInHoleEnv  # noqa: PLC0415
+    from sidiff.policies import make_policy  # noqa: PLC0415
+
+    n = len(tilts_deg)
+    env = PegInHoleEnv("cuboid", num_envs=n, scene_cfg=scene, schedule="single_stage", max_time=seconds)
+    spec = env.sim.spec
+    err = torch.zeros(n, 5, dtype=torch.float64)
+    err[:, 0] = torch.tensor([math.radians(t) for t in tilts_deg], dtype=torch.float64)
+    td = env.reset(TensorDict({"offset": torch.zeros(n, 2), "reset_pose_error": err}, [n]))
+    pol = make_policy("push-down", env)
+    end = [None] * n
+    while any(e is None for e in end):
+        td = env.step(pol(td))["next"]
+        for i in range(n):
+            if end[i] is None and bool(td["done"][i]):
+                why = "success" if bool(td["success"][i]) else ("reflex" if bool(td["reflex"][i]) else "timeout")
+                end[i] = (why, float(td["time"][i]), float(td["z_disp"][i]))
+    # the clearance angle: the tilt at which a peg of width w fits a hole of width w + c at depth d
+    w = 2 * min(spec.peg_half_widths())
+    rows = []
+    for t, (why, time_s, z) in zip(tilts_deg, end, strict=True):
+        rows.append({"tilt_deg": t, "outcome": why, "time_s": round(time_s, 2), "depth_mm": round(z * 1e3, 2),
+                     "clearance_angle_deg": round(math.degrees(min(spec.clearance) / spec.insertion_depth), 3),
+                     "peg_width_mm": round(w * 1e3, 1)})
+    return rows
+
+
+def contact(scene, forces=(5.0, 10.0, 20.0)) -> list[dict]:
+    """The peg at 10 mm depth in the hole, centred, pressed along +x_E by each force (F_ff, 1.5 s), then on
+    the floor along -z_E: interpenetration (deepest contact) and effective clearance (axis offset)."""
+    from sidiff.sim import make_sim  # noqa: PLC0415
+
+    rows = []
+    for f in forces:
+        for axis in ("x", "z"):
+            sim = make_sim("cuboid", num_envs=1, scene_cfg=scene)
+            sim.reset(torch.zeros(1, 2, dtype=torch.float64), lift=-10e-3 if axis == "x" else -0.5e-3)
+            if axis == "z":  # start just above the floor: the desired pose at the hole's full depth
+                sim.shift_desired_along_z(-(sim.spec.hole_depth - 0.5e-3))
+            wrench = torch.zeros(1, 6, dtype=torch.float64)
+            wrench[0, 0 if axis == "x" else 2] = f if axis == "x" else -f
+            depth = []
+            for _ in range(150):
+                sim.policy_step(wrench)
+                d = sim.backend.datas[0]
+                depth.append(max([-float(d.contact.dist[k]) for k in range(d.ncon)] + [0.0]))
+            pen = max(depth[-50:])
+            half = sim.spec.clearance[0] / 2
+            rows.append({"press": axis, "force_N": f, "penetration_um": round(pen * 1e6, 2),
+                         "peak_penetration_um": round(max(depth) * 1e6, 2),
+                         "clearance_per_side_um": round(half * 1e6, 1) if axis == "x" else None,
+                         "effective_per_side_um": round((half + pen) * 1e6, 1) if axis == "x" else None})
+    return rows
+
+
+def starts(scene, task, distances, methods, seed: int) -> list[dict]:
+    """Each method from ``distances`` [m] x 8 directions (one trial each), with the scene's pose errors."""
+    from sidiff.evaluation import run_trials  # noqa: PLC0415
+
+    offs = torch.tensor([[d * math.cos(a * math.pi / 4), d * math.sin(a * math.pi / 4)]
+                         for d in distances for a in range(8)], dtype=torch.float64)
+    rows = []
+    for method in methods:
+        f_ext: list[torch.Tensor] = []
+        f_raw: list[torch.Tensor] = []
+        fired = torch.zeros(offs.shape[0], dtype=torch.bool)
+
+        def watch(td, first, f_ext=f_ext, f_raw=f_raw, fired=fired):
+            nxt = td["next"]
+            live = ~td["done"].reshape(-1) & (td["mode"].reshape(-1) == 1)
+            f_ext.append(nxt["wrench_ext"][live, :3].norm(dim=1).cpu())
+            f_raw.append(nxt["wrench_ext_raw"][live, :3].norm(dim=1).cpu())
+            wig = (td["action"][:, [0, 1, 3, 4, 5]].abs().sum(dim=1) > 0).cpu() & live.cpu()
+            k = fired[first:first + wig.shape[0]]
+            k |= wig
+
+        res = run_trials(method, offs, num_envs=min(8, offs.shape[0]), progress=False, seed=seed,
+                         scene_cfg=scene, task=task, on_step=watch)
+        k, n = int(res.success.sum()), offs.shape[0]
+        lo, hi = wilson(k, n)
+        fe, fr = torch.cat(f_ext), torch.cat(f_raw)
+        rows.append({"method": method, "successes": f"{k}/{n}", "rate_%": round(100 * k / n, 1),
+                     "ci95_%": f"[{100 * lo:.1f}, {100 * hi:.1f}]", "time_success_s": round(res.mean_success_time, 2),
+                     **res.outcomes, "stuck_fired": f"{int(fired.sum())}/{n}",
+                     "p99_fext_N": round(float(fe.quantile(0.99)), 1) if fe.numel() else None,
+                     "p99_raw_N": round(float(fr.quantile(0.99)), 1) if fr.numel() else None})
+    return rows
+
+
+def _table(rows: list[dict]) -> str:
+    if not rows:
+        return ""
+    keys = list(rows[0])
+    out = ["| " + " | ".join(keys) + " |", "|" + "---|" * len(keys)]
+    out += ["| " + " | ".join(str(r[k]) for k in keys) + " |" for r in rows]
+    return "\n".join(out)
+
+
+def main(argv: list[str] | None = None) -> dict:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("what", nargs="+", choices=("jam", "contact", "starts"))
+    ap.add_argument("--distances", type=float, nargs="+", default=[0.0, 0.0005, 0.001], help="[m]")
+    ap.add_argument("--methods", nargs="+", default=["push-down", "insertion-teacher"])
+    ap.add_argument("--seed", type=int, default=0)
+    add_config_args(ap, SensorConfig, prefix="sensor-", group="sensor")
+    add_config_args(ap, PoseErrorConfig, group="pose errors")
+    add_config_args(ap, ContactConfig, prefix="contact-", group="contact")
+    add_config_args(ap, SafetyConfig, prefix="safety-", group="reflex")
+    ap.add_argument("--insertion-z", choices=("impedance", "feedforward"), default=None)
+    args = ap.parse_args(argv)
+    base = load_scene_config()
+    scene = dataclasses.replace(base, sensor=config_from_args(SensorConfig, args, prefix="sensor-", base=base.sensor),
+                                pose_error=config_from_args(PoseErrorConfig, args, base=base.pose_error),
+                                contact=config_from_args(ContactConfig, args, prefix="contact-", base=base.contact),
+                                safety=config_from_args(SafetyConfig, args, prefix="safety-", base=base.safety))
+    task = load_task_config()
+    if args.insertion_z:
+        task = dataclasses.replace(task, insertion_z=args.insertion_z)
+    print(f"machine: {machine_name('cpu')}; sensor {scene.sensor}; pose errors {scene.pose_error}; "
+          f"solref ({scene.contact.timeconst}, {scene.contact.dampratio}), solimp {scene.contact.solimp}; "
+          f"insertion_z {task.insertion_z}")
+    out = {}
+    for what in args.what:
+        rows = (jam(scene) if what == "jam" else contact(scene) if what == "contact"
+                else starts(scene, task, args.distances, args.methods, args.seed))
+        out[what] = rows
+        print(f"\n## {what}\n" + _table(rows), flush=True)
+    return out
+
+
+if __name__ == "__main__":
+    run_recipe(main)

@@ -84,8 +84,8 @@ def main(argv: list[str] | None = None) -> dict:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     results = {}
-    lines = ["| method | shape | success rate | avg time, all [s] | avg time, successes [s] | timeouts | reflexes | "
-             "blow-ups |", "|---|---|---:|---:|---:|---:|---:|---:|"]
+    lines = ["| method | shape | success rate | 95 % interval | avg time, all [s] | avg time, successes [s] | "
+             "timeouts | reflexes | blow-ups |", "|---|---|---:|---|---:|---:|---:|---:|---:|"]
     for method in methods:
         for shape in shapes:
             key = f"{_key(method)}/{shape}"
@@ -100,12 +100,14 @@ def main(argv: list[str] | None = None) -> dict:
                             "mean_time": res.mean_time, "mean_success_time": res.mean_success_time,
                             "trials": len(res.success), "success": res.success.tolist(), "time": res.time.tolist(),
                             "offsets_m": res.offsets.tolist(), "outcomes": res.outcomes,
+                            "ci95": list(res.interval),
                             "reflex": res.reflex.tolist(), "blown_up": res.blown_up.tolist(),
                             "pose_error_rad": res.pose_error.tolist()}
             succ_t = "-" if res.mean_success_time != res.mean_success_time else f"{res.mean_success_time:.2f}"
-            o = res.outcomes
-            lines.append(f"| {method} | {shape} | {100 * res.success_rate:.1f} % | {res.mean_time:.2f} | {succ_t} | "
-                         f"{o['timeout']} | {o['reflex']} | {o['blow_up']} |")
+            o, (lo, hi) = res.outcomes, res.interval
+            ci = f"[{100 * lo:.1f}, {100 * hi:.1f}] %"
+            lines.append(f"| {method} | {shape} | {100 * res.success_rate:.1f} % | {ci} | {res.mean_time:.2f} | "
+                         f"{succ_t} | {o['timeout']} | {o['reflex']} | {o['blow_up']} |")
             _heatmap(res, protocol.distances, protocol.trials, out / f"heatmap_{key.replace('/', '_')}.png",
                      f"{method} on {shape}")
     (out / "results.json").write_text(json.dumps(results, indent=1))

@@ -36,17 +36,6 @@ from sidiff.config import (
 from sidiff.machine import machine_name
 
 
-def wilson(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
-    """95 % Wilson score interval of k successes in n trials, as fractions."""
-    if n == 0:
-        return (float("nan"), float("nan"))
-    p = k / n
-    den = 1 + z * z / n
-    mid = (p + z * z / (2 * n)) / den
-    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / den
-    return (mid - half, mid + half)
-
-
 def jam(scene, tilts_deg=(0.0, 0.3, 0.6, 1.0), seconds: float = 3.0) -> list[dict]:
     """Push-down (7 N) from an aligned start with the peg tilted in the grasp about x_TCP by each of
     ``tilts_deg``; returns rows of tilt, clearance angle, depth reached, outcome."""
@@ -131,7 +120,7 @@ def starts(scene, task, distances, methods, seed: int) -> list[dict]:
         res = run_trials(method, offs, num_envs=min(8, offs.shape[0]), progress=False, seed=seed,
                          scene_cfg=scene, task=task, on_step=watch)
         k, n = int(res.success.sum()), offs.shape[0]
-        lo, hi = wilson(k, n)
+        lo, hi = res.interval
         fe, fr = torch.cat(f_ext), torch.cat(f_raw)
         rows.append({"method": method, "successes": f"{k}/{n}", "rate_%": round(100 * k / n, 1),
                      "ci95_%": f"[{100 * lo:.1f}, {100 * hi:.1f}]", "time_success_s": round(res.mean_success_time, 2),

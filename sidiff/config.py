@@ -65,15 +65,10 @@ class RobotConfig:
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
                 raise ValueError(f"robot.{name} must be a non-negative finite number, got {v!r}")
-        if len(self.effort_limit) != 7 or not all(
-                isinstance(v, (int, float)) and math.isfinite(v) and v > 0 for v in self.effort_limit):
-            raise ValueError(f"robot.effort_limit needs 7 positive finite values [N m], got {self.effort_limit!r}")
+        _vector("robot", "effort_limit", self.effort_limit, 7)
         if len(self.home_q) != 7:
             raise ValueError(f"robot.home_q needs 7 joint angles, got {len(self.home_q)}")
-        if len(self.joint_friction) != 7 or not all(
-                isinstance(v, (int, float)) and math.isfinite(v) and v >= 0 for v in self.joint_friction):
-            raise ValueError("robot.joint_friction needs 7 non-negative finite values [N m], "
-                             f"got {self.joint_friction!r}")
+        _vector("robot", "joint_friction", self.joint_friction, 7, positive=False)
 
 
 #: Allowed angle of a chamfer face from the hole axis [deg] (here and in every shape spec).

@@ -3,6 +3,7 @@ the task's cut-off, success rate and average times."""
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -15,7 +16,19 @@ from tqdm import tqdm
 from sidiff.env import PegInHoleEnv
 from sidiff.placement import sample_pose_errors, trial_generator
 
-__all__ = ["TrialResults", "run_trials"]
+__all__ = ["TrialResults", "run_trials", "wilson_interval"]
+
+
+def wilson_interval(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
+    """The Wilson score interval (95 % for z = 1.96) of ``k`` successes in ``n`` trials, as fractions
+    (nan, nan) for n = 0."""
+    if n == 0:
+        return (float("nan"), float("nan"))
+    p = k / n
+    den = 1 + z * z / n
+    mid = (p + z * z / (2 * n)) / den
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / den
+    return (mid - half, mid + half)
 
 
 @dataclass
@@ -51,6 +64,11 @@ class TrialResults:
     @property
     def success_rate(self) -> float:
         return float(self.success.float().mean())
+
+    @property
+    def interval(self) -> tuple[float, float]:
+        """95 % Wilson interval of the success rate, as fractions."""
+        return wilson_interval(int(self.success.sum()), int(self.success.numel()))
 
     @property
     def mean_time(self) -> float:

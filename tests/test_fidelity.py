@@ -134,3 +134,13 @@ def test_feedforward_insertion_zeroes_the_z_stiffness():
     assert float(env2.sim.stiffness[0, 2]) > 0  # a new trial starts with [controller]'s gains
     with pytest.raises(ValueError, match="insertion_z"):
         dataclasses.replace(task, insertion_z="zero")
+
+
+def test_wilson_interval_matches_the_tabulated_values():
+    from sidiff.evaluation import wilson_interval  # noqa: PLC0415
+
+    lo, hi = wilson_interval(77, 96)
+    assert (round(100 * lo, 1), round(100 * hi, 1)) == (71.1, 86.9)
+    lo, hi = wilson_interval(91, 96)
+    assert (round(100 * lo, 1), round(100 * hi, 1)) == (88.4, 97.8)
+    assert all(math.isnan(v) for v in wilson_interval(0, 0))

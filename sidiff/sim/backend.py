@@ -20,7 +20,7 @@ Views: torch tensors of shape ``(num_envs, k)`` on :attr:`device` with :attr:`dt
 | ``contact_arm`` | 7 | joint torques of the contacts alone [N m] (``qfrc_constraint`` less the joints' friction) |
 | ``q_fingers``, ``qd_fingers``, ``bias_fingers`` | 2 | the two finger slides [m, m/s, N] |
 | ``tau_arm``, ``tau_fingers`` | 7, 2 | the core's joint torques for the step [N m, N] |
-| ``tau_grasp`` | 2 or 0 | torques on the grasp's two tilt hinges [N m] (the core's preload of a grasp tilt error) |
+| ``tau_grasp`` | 2 or 0 | torques on the grasp's tilt hinges [N m] (the preload of a grasp tilt, kept between steps) |
 | ``q_raw``, ``qd_raw`` | nq | every coordinate in the backend's own order: for order-free checks only |
 
 The one documented coordinate layout of :meth:`qpos` (both backends): columns 0-6 the arm joints 1-7,

@@ -52,7 +52,7 @@ from sidiff.kinematics import ArmKinematics
 from sidiff.layout import FRAME_DIM, tick_seconds
 from sidiff.scene import tip_offset
 from sidiff.shapes import ShapeSpec, resolve_spec
-from sidiff.sim.backend import BACKENDS, PhysicsBackend
+from sidiff.sim.backend import BACKENDS, PhysicsBackend, quat_multiply
 
 __all__ = ["PegInHoleSim", "PegInHoleSimWarp", "Signals", "SimulationBlowUp", "GRAPH_MODES", "make_sim",
            "make_backend", "resolve_backend"]
@@ -265,7 +265,7 @@ class PegInHoleSim:
         reach = self.spec.peg_half_widths()
         reach = float((reach[0] ** 2 + reach[1] ** 2) ** 0.5)
         tilt = grasp.norm(dim=1).sin() + self.pose_error[:, 2:4].norm(dim=1).sin()
-        lift_w = lift + (reach + offsets_xy.to(tilt).norm(dim=1).to(tilt.device)) * tilt  # (n,) [m]
+        lift_w = lift + (reach + offsets_xy.to(tilt).norm(dim=1)) * tilt  # (n,) [m]
         q0 = self._start_configuration(lift)
         eye = torch.eye(3, dtype=dt, device=dev).expand(n, 3, 3)
         if self._host and dt == torch.float64:  # exact and checked, for the masked worlds only
@@ -288,6 +288,8 @@ class PegInHoleSim:
             p[:, 2] += lift_w - lift
             q = self.kin.inverse(p, eye, q0.to(dev, dt).expand(n, 7), iterations=12, check=False)
         self.backend.reset(q, mask, grasp_tilt=grasp)
+        if self.backend.tau_grasp.shape[1]:  # the preload that holds the grasp tilt: k (theta - theta_0); the
+            self.backend.tau_grasp.copy_(self._grasp_k * grasp)  # backends keep it until the next reset
         m1 = mask[:, None]
         self.p_des.copy_(torch.where(m1, p, self.p_des))
         self.r_des.copy_(torch.where(mask[:, None, None], eye, self.r_des))
@@ -342,16 +344,14 @@ class PegInHoleSim:
         q_tilt = torch.stack([torch.cos(0.5 * ang), s * tx, s * ty, torch.zeros_like(ang)], dim=-1)
         z = torch.zeros_like(yaw)
         q_yaw = torch.stack([torch.cos(0.5 * yaw), z, z, torch.sin(0.5 * yaw)], dim=-1)
-        from sidiff.sim.backend import quat_multiply  # noqa: PLC0415
-
         return quat_multiply(q_tilt, q_yaw)
 
     def set_gains(self, stiffness: torch.Tensor | None = None, damping: torch.Tensor | None = None,
                   mask: torch.Tensor | None = None) -> None:
         """Eq. 2's K and/or D (each (6,) or (num_envs, 6)) for the worlds in ``mask`` (default all), until
         their next reset. In place: graph-safe."""
-        m = (torch.ones(self.num_envs, dtype=torch.bool, device=self.device) if mask is None
-             else mask.reshape(-1, 1).to(self.device)).reshape(-1, 1)
+        m = (torch.ones(self.num_envs, 1, dtype=torch.bool, device=self.device) if mask is None
+             else mask.reshape(-1, 1).to(self.device))
         for name, val in (("stiffness", stiffness), ("damping", damping)):
             if val is not None:
                 cur = getattr(self, name)
@@ -425,8 +425,6 @@ class PegInHoleSim:
                                 ns_damping=ctl.nullspace_damping, effort_limit=self.effort)
         f_in = wrench_from_joint_torques(tau - bias, jac_e)
         b.tau_arm.copy_(tau)
-        if b.tau_grasp.shape[1]:  # the preload that holds the trial's grasp tilt error: k (theta - theta_0)
-            b.tau_grasp.copy_(self._grasp_k * self.pose_error[:, :2])
         rc = self.cfg.robot
         b.tau_fingers.copy_(rc.finger_kp * (rc.finger_opening - b.q_fingers) - rc.finger_kd * b.qd_fingers
                             + b.bias_fingers)
@@ -451,7 +449,7 @@ class PegInHoleSim:
         over_f = (f_ext.abs() > self.reflex_wrench).any(dim=1)
         over_v = (self.backend.qd_arm.abs() > self.reflex_joint_velocity).any(dim=1)
         new = (over_f | over_v) & ~self.reflexed
-        if self._host:
+        if self._host and bool(new.any()):
             for i in torch.nonzero(new).flatten().tolist():
                 qd = [round(v, 2) for v in self.backend.qd_arm[i].tolist()]
                 why = (f"external wrench {[round(v, 1) for v in f_ext[i].tolist()]} beyond its limits" if over_f[i]

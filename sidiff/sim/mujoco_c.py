@@ -89,6 +89,7 @@ class MujocoCBackend(PhysicsBackend):
         self._hole_pos = np.repeat(m.geom_pos[self._hole][None], n, axis=0)
         self._hole_quat = np.repeat(m.geom_quat[self._hole][None], n, axis=0)
         self._hole_turned = np.zeros(n, dtype=bool)
+        self._any_turned = False
         self._pivot = torch.tensor(cfg.hole.position, dtype=torch.float64)
 
     # -- protocol -----------------------------------------------------------------------------------
@@ -111,16 +112,10 @@ class MujocoCBackend(PhysicsBackend):
             self.mj_model.geom_pos[self._hole] = self._hole_pos[i]
             self.mj_model.geom_quat[self._hole] = self._hole_quat[i]
 
-    @property
-    def _any_turned(self) -> bool:
-        return bool(self._hole_turned.any())
-
     def begin_step(self) -> None:
         mj, m = self._mj, self.mj_model
-        turned = self._any_turned
         for i, d in enumerate(self.datas):
-            if turned:
-                self._place_hole(i)
+            self._place_hole(i)
             mj.mj_step1(m, d)
             self._read(i, d)
 
@@ -178,6 +173,7 @@ class MujocoCBackend(PhysicsBackend):
         self._hole_quat[idx.numpy()] = qq.numpy()
         identity = torch.tensor([1.0, 0.0, 0.0, 0.0], dtype=torch.float64)
         self._hole_turned[idx.numpy()] = ~torch.isclose(q, identity, rtol=0.0, atol=1e-15).all(dim=1).numpy()
+        self._any_turned = bool(self._hole_turned.any())
         if not self._any_turned:  # every hole back at its nominal pose: restore the shared model once
             self.mj_model.geom_pos[self._hole] = self._hole_pos0.numpy()
             self.mj_model.geom_quat[self._hole] = self._hole_quat0.numpy()

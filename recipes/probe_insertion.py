@@ -96,8 +96,10 @@ def contact(scene, forces=(5.0, 10.0, 20.0)) -> list[dict]:
     return rows
 
 
-def starts(scene, task, distances, methods, seed: int) -> list[dict]:
-    """Each method from ``distances`` [m] x 8 directions (one trial each), with the scene's pose errors."""
+def starts(scene, task, distances, methods, seed: int, wiggle: dict | None = None) -> list[dict]:
+    """Each method from ``distances`` [m] x 8 directions (one trial each), with the scene's pose errors;
+    ``wiggle``: keyword arguments of the insertion teacher (amplitudes, frequencies, ...) for the method
+    ``insertion-teacher`` instead of its defaults."""
     from sidiff.evaluation import run_trials  # noqa: PLC0415
 
     offs = torch.tensor([[d * math.cos(a * math.pi / 4), d * math.sin(a * math.pi / 4)]
@@ -117,8 +119,18 @@ def starts(scene, task, distances, methods, seed: int) -> list[dict]:
             k = fired[first:first + wig.shape[0]]
             k |= wig
 
-        res = run_trials(method, offs, num_envs=min(8, offs.shape[0]), progress=False, seed=seed,
-                         scene_cfg=scene, task=task, on_step=watch)
+        policy, schedule = method, None
+        if method == "insertion-teacher" and wiggle:
+            from sidiff.teachers import InsertionTeacher  # noqa: PLC0415
+
+            tick = scene.controller.tick
+
+            def policy(n, tick=tick):
+                return InsertionTeacher(n, tick_dt=tick, **wiggle)
+
+            schedule = "single_stage"
+        res = run_trials(policy, offs, num_envs=min(8, offs.shape[0]), progress=False, seed=seed,
+                         scene_cfg=scene, task=task, on_step=watch, schedule=schedule)
         k, n = int(res.success.sum()), offs.shape[0]
         lo, hi = res.interval
         fe, fr = torch.cat(f_ext), torch.cat(f_raw)
@@ -144,6 +156,9 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("what", nargs="+", choices=("jam", "contact", "starts"))
     ap.add_argument("--distances", type=float, nargs="+", default=[0.0, 0.0005, 0.001], help="[m]")
     ap.add_argument("--methods", nargs="+", default=["push-down", "insertion-teacher"])
+    ap.add_argument("--wiggle-amplitudes", type=float, nargs=6, default=None, metavar="A",
+                    help="the insertion teacher's amplitudes x y z rx ry rz [N, N m] (default: its own)")
+    ap.add_argument("--wiggle-frequencies", type=float, nargs=6, default=None, metavar="F", help="[Hz]")
     ap.add_argument("--seed", type=int, default=0)
     add_config_args(ap, SensorConfig, prefix="sensor-", group="sensor")
     add_config_args(ap, PoseErrorConfig, group="pose errors")
@@ -161,11 +176,14 @@ def main(argv: list[str] | None = None) -> dict:
         task = dataclasses.replace(task, insertion_z=args.insertion_z)
     print(f"machine: {machine_name('cpu')}; sensor {scene.sensor}; pose errors {scene.pose_error}; "
           f"solref ({scene.contact.timeconst}, {scene.contact.dampratio}), solimp {scene.contact.solimp}; "
-          f"insertion_z {task.insertion_z}")
+          f"insertion_z {task.insertion_z}; wiggle amplitudes {args.wiggle_amplitudes or 'default'}, "
+          f"frequencies {args.wiggle_frequencies or 'default'}")
     out = {}
     for what in args.what:
         rows = (jam(scene) if what == "jam" else contact(scene) if what == "contact"
-                else starts(scene, task, args.distances, args.methods, args.seed))
+                else starts(scene, task, args.distances, args.methods, args.seed, wiggle={
+                    k: v for k, v in (("amplitudes", args.wiggle_amplitudes),
+                                      ("frequencies", args.wiggle_frequencies)) if v is not None}))
         out[what] = rows
         print(f"\n## {what}\n" + _table(rows), flush=True)
     return out

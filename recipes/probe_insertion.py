@@ -96,14 +96,14 @@ def contact(scene, forces=(5.0, 10.0, 20.0)) -> list[dict]:
     return rows
 
 
-def starts(scene, task, distances, methods, seed: int, wiggle: dict | None = None) -> list[dict]:
-    """Each method from ``distances`` [m] x 8 directions (one trial each), with the scene's pose errors;
+def starts(scene, task, distances, methods, seed: int, wiggle: dict | None = None, repeats: int = 1) -> list[dict]:
+    """Each method from ``distances`` [m] x 8 directions x ``repeats`` (each trial its own pose errors);
     ``wiggle``: keyword arguments of the insertion teacher (amplitudes, frequencies, ...) for the method
     ``insertion-teacher`` instead of its defaults."""
     from sidiff.evaluation import run_trials  # noqa: PLC0415
 
     offs = torch.tensor([[d * math.cos(a * math.pi / 4), d * math.sin(a * math.pi / 4)]
-                         for d in distances for a in range(8)], dtype=torch.float64)
+                         for d in distances for a in range(8)] * repeats, dtype=torch.float64)
     rows = []
     for method in methods:
         f_ext: list[torch.Tensor] = []
@@ -160,6 +160,7 @@ def main(argv: list[str] | None = None) -> dict:
                     help="the insertion teacher's amplitudes x y z rx ry rz [N, N m] (default: its own)")
     ap.add_argument("--wiggle-frequencies", type=float, nargs=6, default=None, metavar="F", help="[Hz]")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--repeats", type=int, default=1, help="trials per start (each with its own pose errors)")
     add_config_args(ap, SensorConfig, prefix="sensor-", group="sensor")
     add_config_args(ap, PoseErrorConfig, group="pose errors")
     add_config_args(ap, ContactConfig, prefix="contact-", group="contact")
@@ -183,7 +184,8 @@ def main(argv: list[str] | None = None) -> dict:
         rows = (jam(scene) if what == "jam" else contact(scene) if what == "contact"
                 else starts(scene, task, args.distances, args.methods, args.seed, wiggle={
                     k: v for k, v in (("amplitudes", args.wiggle_amplitudes),
-                                      ("frequencies", args.wiggle_frequencies)) if v is not None}))
+                                      ("frequencies", args.wiggle_frequencies)) if v is not None},
+                    repeats=args.repeats))
         out[what] = rows
         print(f"\n## {what}\n" + _table(rows), flush=True)
     return out

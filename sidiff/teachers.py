@@ -261,7 +261,7 @@ class InsertionTeacher(TensorDictModuleBase):
     in_keys = ["wrench_res", "observation", "mode", "time"]
     out_keys = ["action"]
 
-    def __init__(self, num_envs: int, *, amplitudes=(1.5, 2.4, 0.0, 2.6, 2.6, 1.0),
+    def __init__(self, num_envs: int, *, amplitudes=(1.5, 2.4, 0.0, 2.6, 2.6, 2.6),
                  frequencies=(1.2, 1.2, 0.0, 1.2, 1.2, 1.2),
                  phases=(0.0, math.pi / 2, math.pi / 2, math.pi / 2, 0.0, 0.0),
                  push: float = 8.0, stuck_ratio: float = 1.0, tick_dt: float | None = None) -> None:

@@ -106,7 +106,8 @@ def test_every_shape_file_builds_resets_and_steps_without_nan(name):
     from sidiff.env import PegInHoleEnv
 
     env = PegInHoleEnv(name, num_envs=2, seed=0)
-    td = env.reset(TensorDict({"offset": torch.tensor([[0.0, 0.0], [0.003, 0.001]])}, [2]))
+    td = env.reset(TensorDict({"offset": torch.tensor([[0.0, 0.0], [0.003, 0.001]]),
+                               "reset_pose_error": torch.zeros(2, 5)}, [2]))  # starts on the surface at once
     act = torch.zeros(2, 6)
     act[:, 2] = -7.0
     for _ in range(5):

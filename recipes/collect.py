@@ -3,6 +3,7 @@
     python recipes/collect.py --out outputs/demos                      # 300 search + 1,500 insertion trials
     python recipes/collect.py --out outputs/tiny --search-trials 4 --insertion-trials 4 --num-envs 4
     python recipes/collect.py --out outputs/demos --workers 2           # torchrl MultiSyncCollector, 2 processes
+    python recipes/collect.py --out outputs/demos --device cuda --num-envs 256   # MuJoCo Warp on the GPU
 Running again with the same --out resumes where it stopped. Every CollectConfig and TaskConfig field is a flag.
 """
 

@@ -5,9 +5,12 @@ shape and method) with the task's cut-off (6 s); every field is a flag below. Me
 registry (sidiff.policies): teacher-d, teacher-r, insertion-teacher, push-down, or a checkpoint folder.
 
     python recipes/evaluate.py --method teacher-d --method teacher-r --shape cuboid --out outputs/eval
-    python recipes/evaluate.py --method outputs/run1/last --shape cuboid --shape hexagonal_prism --out outputs/eval
-Writes OUT/results.json, OUT/table.md and OUT/heatmap_<method>_<shape>.png (and, with --record K,
-OUT/episodes_<method>_<shape>.rrd of the first K trials).
+    python recipes/evaluate.py --method ours=outputs/run1/last --shape cuboid --shape hexagonal_prism --out outputs/eval
+A method may carry a label, ``LABEL=METHOD``: the label names it in the results and tables, and a label the
+paper uses (ours, tacdiffusion, teacher-d, teacher-r, ours-no-mode, ours-no-bbs, ours-teacher-d-data) puts
+the paper's figures beside it. Writes OUT/results.json, OUT/table.md, the paper-layout tables
+OUT/table1.md|csv (and OUT/table2.md|csv for the ablations), and OUT/heatmap_<method>_<shape>.png (and,
+with --record K, OUT/episodes_<method>_<shape>.rrd of the first K trials).
 """
 
 from __future__ import annotations
@@ -22,8 +25,11 @@ from sidiff.cli import add_common_args, add_config_args, config_from_args, posit
 from sidiff.config import ProtocolConfig, TaskConfig, load_protocol_config, load_task_config
 from sidiff.env import SCHEDULES
 from sidiff.evaluation import run_trials
+from sidiff.figures import plot_heatmap
 from sidiff.placement import evaluation_grid
 from sidiff.policies import available_policies, is_checkpoint
+from sidiff.report import write_tables
+from sidiff.shapes import load_shape
 
 
 def _key(method: str) -> str:
@@ -33,32 +39,21 @@ def _key(method: str) -> str:
     return Path(method).as_posix().strip("/").replace("/", "_")
 
 
-def _heatmap(res, distances, trials: int, path: Path, title: str) -> None:
-    import matplotlib  # noqa: PLC0415
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt  # noqa: PLC0415
-
-    regions = len(res.success) // (len(distances) * trials)
-    grid = res.success.float().reshape(regions, len(distances), trials).mean(-1).numpy()
-    fig, ax = plt.subplots(figsize=(4.5, 3.5))
-    im = ax.imshow(grid.T, vmin=0, vmax=1, cmap="viridis", origin="lower", aspect="auto")
-    ax.set_xticks(range(regions), [str(r + 1) for r in range(regions)])
-    ax.set_yticks(range(len(distances)), [f"{d * 1e3:g}" for d in distances])
-    ax.set_xlabel("region")
-    ax.set_ylabel("initial misalignment [mm]")
-    ax.set_title(title, fontsize=9)
-    fig.colorbar(im, ax=ax, label="success rate")
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+def split_label(spec: str) -> tuple[str, str]:
+    """``LABEL=METHOD`` -> (label, method); a bare method is its own label (a checkpoint: its key)."""
+    label, sep, method = spec.partition("=")
+    if not sep:
+        return _key(spec), spec
+    if not label or not method:
+        raise SystemExit(f"evaluate.py: --method {spec!r}: expected LABEL=METHOD")
+    return label, method
 
 
 def main(argv: list[str] | None = None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--method", action="append",
-                    help=f"{' | '.join(available_policies())} | a checkpoint folder (repeatable; "
-                         "default teacher-d and teacher-r)")
+    ap.add_argument("--method", action="append", metavar="[LABEL=]METHOD",
+                    help=f"{' | '.join(available_policies())} | a checkpoint folder, optionally labelled "
+                         "(repeatable; default teacher-d and teacher-r)")
     add_common_args(ap, shapes=True)
     ap.add_argument("--num-envs", type=positive_int, default=32, help="worlds simulated at a time (default 32)")
     ap.add_argument("--seed", type=int, default=0,
@@ -86,9 +81,10 @@ def main(argv: list[str] | None = None) -> dict:
     results = {}
     lines = ["| method | shape | success rate | 95 % interval | avg time, all [s] | avg time, successes [s] | "
              "timeouts | reflexes | blow-ups |", "|---|---|---:|---|---:|---:|---:|---:|---:|"]
-    for method in methods:
+    for spec in methods:
+        label, method = split_label(spec)
         for shape in shapes:
-            key = f"{_key(method)}/{shape}"
+            key = f"{label}/{shape}"
             if key in results:
                 raise SystemExit(f"evaluate.py: {method!r} on {shape!r} is given twice")
             rrd = str(out / f"episodes_{key.replace('/', '_')}.rrd") if args.record else None
@@ -96,7 +92,9 @@ def main(argv: list[str] | None = None) -> dict:
                 res = run_trials(method, offsets, shape=shape, clearance=args.clearance, num_envs=args.num_envs,
                                  task=task, device=args.device, record=rrd, record_worlds=args.record,
                                  seed=args.seed, progress=not args.no_progress, schedule=args.schedule)
-            results[key] = {"method": method, "shape": shape, "success_rate": res.success_rate,
+            clearance_mm = 1e3 * (args.clearance if args.clearance is not None else min(load_shape(shape).clearance))
+            results[key] = {"method": label, "source": method, "shape": shape, "clearance_mm": clearance_mm,
+                            "seed": args.seed, "success_rate": res.success_rate,
                             "mean_time": res.mean_time, "mean_success_time": res.mean_success_time,
                             "trials": len(res.success), "success": res.success.tolist(), "time": res.time.tolist(),
                             "offsets_m": res.offsets.tolist(), "outcomes": res.outcomes,
@@ -106,13 +104,14 @@ def main(argv: list[str] | None = None) -> dict:
             succ_t = "-" if res.mean_success_time != res.mean_success_time else f"{res.mean_success_time:.2f}"
             o, (lo, hi) = res.outcomes, res.interval
             ci = f"[{100 * lo:.1f}, {100 * hi:.1f}] %"
-            lines.append(f"| {method} | {shape} | {100 * res.success_rate:.1f} % | {ci} | {res.mean_time:.2f} | "
+            lines.append(f"| {label} | {shape} | {100 * res.success_rate:.1f} % | {ci} | {res.mean_time:.2f} | "
                          f"{succ_t} | {o['timeout']} | {o['reflex']} | {o['blow_up']} |")
-            _heatmap(res, protocol.distances, protocol.trials, out / f"heatmap_{key.replace('/', '_')}.png",
-                     f"{method} on {shape}")
+            plot_heatmap(res.success, res.time, protocol.distances, protocol.trials,
+                         out / f"heatmap_{key.replace('/', '_')}.png", f"{label} on {shape}")
     (out / "results.json").write_text(json.dumps(results, indent=1))
     table = "\n".join(lines) + "\n"
     (out / "table.md").write_text(table)
+    write_tables(results.values(), out)
     print(table)
     return results
 

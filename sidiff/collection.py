@@ -46,6 +46,8 @@ __all__ = ["CollectConfig", "collect", "filter_episode", "make_collector", "make
 class CollectConfig:
     """What to collect. Counts are trials (attempts), as in the paper: 300 search trials, 1,500
     insertion demonstrations. ``max_duration``: search demonstrations finished later are dropped [s].
+    ``device``: the envs' (``cuda`` runs MuJoCo Warp; the teachers follow the env's tensors, no host sync per
+    tick); the buffer is written on the CPU.
     ``task``: offsets, hold and cut-off (``envs/task.toml``)."""
 
     shape: str = "cuboid"
@@ -58,6 +60,7 @@ class CollectConfig:
     record: str | None = None
     record_worlds: int = 0
     workers: int = 1
+    device: str = "cpu"
     task: TaskConfig = field(default_factory=load_task_config)
 
     def __post_init__(self) -> None:
@@ -87,6 +90,7 @@ def _episodes(collector):
     [worker, env, time] batches of a ``MultiSyncCollector`` with ``cat_results="stack"``), without end."""
     pending: dict[tuple[int, int], list[TensorDictBase]] = defaultdict(list)
     for batch in collector:
+        batch = batch.cpu()  # one transfer per batch (a CUDA env's), the per-episode split on the host
         if batch.ndim == 3:
             batch = batch.reshape(-1, batch.shape[-1])
         n, t = batch.batch_size
@@ -109,10 +113,12 @@ def make_env(kind: str, cfg: CollectConfig, seed: int, worker: int = 0, first_tr
     ids = dict(trial_seed=seed, trial_offset=worker * cfg.num_envs, trial_stride=cfg.workers * cfg.num_envs,
                trial_start=first_trial)
     if kind == "search":
-        return PegInHoleEnv(cfg.shape, num_envs=cfg.num_envs, seed=seed, schedule="search_only", task=cfg.task, **ids)
+        return PegInHoleEnv(cfg.shape, num_envs=cfg.num_envs, seed=seed, schedule="search_only", task=cfg.task,
+                            device=cfg.device, **ids)
     if kind == "insertion":
         task = dataclasses.replace(cfg.task, max_offset=max(cfg.task.insertion_offset, 1e-9))
-        return PegInHoleEnv(cfg.shape, num_envs=cfg.num_envs, seed=seed, schedule="single_stage", task=task, **ids)
+        return PegInHoleEnv(cfg.shape, num_envs=cfg.num_envs, seed=seed, schedule="single_stage", task=task,
+                            device=cfg.device, **ids)
     raise ValueError(f"unknown collection kind {kind!r}")
 
 

@@ -14,7 +14,8 @@ from tensordict import TensorDict
 
 from sidiff.layout import ACT_DIM, OBS_DIM
 
-__all__ = ["SCHEMA", "DatasetError", "make_buffer", "save_buffer", "load_buffer", "synthetic_two_mode", "file_sha256"]
+__all__ = ["SCHEMA", "DatasetError", "make_buffer", "save_buffer", "load_buffer", "synthetic_two_mode", "file_sha256",
+           "select_modes"]
 
 FORMAT_VERSION = 1
 
@@ -142,3 +143,15 @@ def synthetic_two_mode(n: int, *, seed: int = 0, noise: float = 0.05) -> TensorD
     act = torch.where(mode[:, None] == 0, a0, a1) + noise * torch.randn(n, ACT_DIM, generator=g)
     return TensorDict({"observation": obs, "action": act, "mode": mode, "episode": torch.arange(n) // 100,
                        "time": torch.zeros(n)}, batch_size=[n])
+
+
+def select_modes(data, modes) -> TensorDict:
+    """The samples of ``data`` (a TensorDict of samples or a replay buffer) whose ``mode`` is in ``modes``,
+    as a TensorDict (M, ...). Raises :class:`DatasetError` naming the modes when none is left."""
+    if not isinstance(data, TensorDict):
+        data = data.storage[: len(data.storage)]
+    keep = torch.isin(data["mode"].reshape(-1).long(), torch.tensor(sorted(set(modes)), dtype=torch.long))
+    if not bool(keep.any()):
+        raise DatasetError(f"no samples of modes {sorted(set(modes))} in the data (modes present: "
+                           f"{sorted(set(data['mode'].reshape(-1).tolist()))})")
+    return data[keep]

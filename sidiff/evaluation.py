@@ -16,7 +16,7 @@ from tqdm import tqdm
 from sidiff.env import PegInHoleEnv
 from sidiff.placement import sample_pose_errors, trial_generator
 
-__all__ = ["TrialResults", "run_trials", "wilson_interval"]
+__all__ = ["TrialResults", "record_trace", "run_trials", "wilson_interval"]
 
 
 def wilson_interval(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
@@ -84,7 +84,7 @@ class TrialResults:
 def run_trials(policy: str | Path | Callable[[int], Callable], offsets: torch.Tensor, *, shape: str = "cuboid",
                clearance: float | None = None, num_envs: int = 32, schedule: str | None = None,
                progress: bool = True, record: str | Path | None = None, record_worlds: int = 0, seed: int = 0,
-               on_step: Callable | None = None, **env_kwargs) -> TrialResults:
+               on_step: Callable | None = None, first_trial: int = 0, **env_kwargs) -> TrialResults:
     """Run one trial per row of ``offsets`` (T, 2) [m], ``num_envs`` at a time, until each ends (success,
     the task's cut-off or a blow-up).
 
@@ -100,6 +100,8 @@ def run_trials(policy: str | Path | Callable[[int], Callable], offsets: torch.Te
             policy's sampling noise (torch's RNG is
             forked per batch and seeded with ``seed`` + the batch's first trial: the caller's RNG is left as it
             was, and the same call gives the same trials).
+        first_trial: the trial index of ``offsets``' first row (its pose errors and seeds are those of that
+            trial of a larger run: a run split into parts gives the same trials).
         on_step: called as ``on_step(td, first)`` after every env step, with the step's TensorDict (the policy's
             ``action`` and the ``next`` keys) and the index of the batch's first trial (world i runs trial
             ``first + i``; worlds already done still appear): probes read per-tick signals through it.
@@ -114,11 +116,11 @@ def run_trials(policy: str | Path | Callable[[int], Callable], offsets: torch.Te
     with torch.random.fork_rng(devices=[device.index or 0] if device.type == "cuda" else []):
         return _run_trials(policy, offsets, named, shape=shape, clearance=clearance, num_envs=num_envs,
                            schedule=schedule, progress=progress, record=record, record_worlds=record_worlds,
-                           seed=seed, on_step=on_step, **env_kwargs)
+                           seed=seed, on_step=on_step, first_trial=first_trial, **env_kwargs)
 
 
 def _run_trials(policy, offsets: torch.Tensor, named: bool, *, shape, clearance, num_envs, schedule, progress,
-                record, record_worlds, seed, on_step, **env_kwargs) -> TrialResults:
+                record, record_worlds, seed, on_step, first_trial, **env_kwargs) -> TrialResults:
     from sidiff.policies import make_policy  # noqa: PLC0415
 
     total = offsets.shape[0]
@@ -141,8 +143,9 @@ def _run_trials(policy, offsets: torch.Tensor, named: bool, *, shape, clearance,
 
                 env = TransformedEnv(env, RerunRecorder(record, worlds=list(range(min(record_worlds, n)))))
         base = env.base_env if isinstance(env, TransformedEnv) else env
-        pol = make_policy(policy, base, seed=seed) if named else policy(n)
-        err = torch.cat([sample_pose_errors(1, base.sim.cfg.pose_error, trial_generator(seed, start + i))
+        pol = make_policy(policy, base, seed=seed + first_trial + start) if named else policy(n)
+        err = torch.cat([sample_pose_errors(1, base.sim.cfg.pose_error,
+                                            trial_generator(seed, first_trial + start + i))
                          for i in range(n)])
         pose_err[start:start + n] = err
         td = env.reset(TensorDict({"offset": chunk.to(torch.float64), "reset_pose_error": err}, [n]))
@@ -151,12 +154,12 @@ def _run_trials(policy, offsets: torch.Tensor, named: bool, *, shape, clearance,
         rx = torch.zeros(n, dtype=torch.bool)
         bl = torch.zeros(n, dtype=torch.bool)
         t_end = torch.full((n,), base.max_time, dtype=torch.float64)
-        torch.manual_seed(seed + start)  # inside run_trials' fork of the caller's RNG
+        torch.manual_seed(seed + first_trial + start)  # inside run_trials' fork of the caller's RNG
         while not bool(done.all()):
             td = pol(td)
             stepped = env.step(td)
             if on_step is not None:
-                on_step(stepped, start)
+                on_step(stepped, first_trial + start)
             out = stepped["next"]
             d = out["done"].reshape(-1).cpu() & ~done  # bookkeeping on the CPU, whatever the env's device
             ok |= d & out["success"].reshape(-1).cpu()
@@ -176,3 +179,26 @@ def _run_trials(policy, offsets: torch.Tensor, named: bool, *, shape, clearance,
     if env is not None:
         env.close()
     return TrialResults(offsets=offsets, success=succ, time=times, reflex=reflex, blown_up=blown, pose_error=pose_err)
+
+
+def record_trace(policy: str | Path | Callable[[int], Callable], offset: torch.Tensor, *, shape: str = "cuboid",
+                 seed: int = 0, trial: int = 0, **kwargs) -> dict:
+    """One trial at ``offset`` (2,) [m], tick by tick: ``time`` (T,) [s], ``action`` (T, 6) (F_ff, EE
+    frame), ``mode`` (T,), ``wrench_ext`` (T, 6) (sensed), ``z_disp`` (T,) [m], and ``success`` (bool).
+    ``trial`` gives it the pose errors of trial ``trial`` of :func:`run_trials` with this ``seed``. Other
+    arguments as :func:`run_trials` (``clearance``, ``schedule``, ``task``, ``device``, ...)."""
+    rows: dict[str, list[torch.Tensor]] = {"time": [], "action": [], "mode": [], "wrench_ext": [], "z_disp": []}
+
+    def keep(td, first):
+        nx = td["next"]
+        rows["action"].append(td["action"][0].detach().to("cpu", torch.float32))
+        rows["time"].append(nx["time"][0, 0].to("cpu", torch.float32))
+        rows["mode"].append(nx["mode"][0, 0].cpu())
+        rows["wrench_ext"].append(nx["wrench_ext"][0].to("cpu", torch.float32))
+        rows["z_disp"].append(nx["z_disp"][0, 0].to("cpu", torch.float32))
+
+    res = run_trials(policy, offset.reshape(1, 2).to(torch.float64), shape=shape, num_envs=1, seed=seed,
+                     first_trial=trial, on_step=keep, progress=False, **kwargs)
+    out = {k: torch.stack(v) for k, v in rows.items()}
+    out["success"] = bool(res.success[0])
+    return out

@@ -77,10 +77,21 @@ def policy_schedule(name: str | Path) -> str:
     if str(name) in _REGISTRY:
         return _REGISTRY[str(name)].schedule
     if is_checkpoint(name):
-        from sidiff.checkpoint import read_config  # noqa: PLC0415
-
-        return "two_stage" if read_config(name).use_mode else "single_stage"
+        return _checkpoint_schedule(Path(name))
     raise _unknown(name)
+
+
+def _checkpoint_schedule(path: Path) -> str:
+    """A checkpoint's schedule: two stages for a mode-conditioned policy or one trained on search samples too
+    (the no-mode-embedding ablation), one stage for an insertion-only, mode-free policy (TacDiffusion's)."""
+    import json  # noqa: PLC0415
+
+    from sidiff.checkpoint import read_config  # noqa: PLC0415
+
+    if read_config(path).use_mode:
+        return "two_stage"
+    counts = json.loads((path / "config.json").read_text()).get("train", {}).get("mode_counts")
+    return "two_stage" if counts and int(counts[0]) > 0 else "single_stage"
 
 
 def make_policy(name: str | Path, env, *, seed: int = 0):

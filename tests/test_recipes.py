@@ -56,3 +56,20 @@ def test_evaluate_recipe(tmp_path):
     assert (tmp_path / "table.md").read_text().count("insertion-teacher") == 1
     assert (tmp_path / "heatmap_insertion-teacher_cuboid.png").stat().st_size > 1000
     assert (tmp_path / "episodes_insertion-teacher_cuboid.rrd").stat().st_size > 10_000
+
+
+@pytest.mark.slow
+def test_reproduce_recipe_chains_and_resumes(tmp_path):
+    argv = ["--preset", "quick", "--out", str(tmp_path), "--search-trials", "4", "--insertion-trials", "2",
+            "--epochs", "1", "--trials", "1", "--regions", "1", "--distances-mm", "2", "--max-time", "2.0"]
+    written = _load("reproduce").main(argv)
+    table = (tmp_path / "table1.md").read_text()
+    assert "| cuboid | 0.1 | ours | sim | 1/1 |" in table or "| cuboid | 0.1 | ours | sim | 0/1 |" in table
+    assert "| cuboid | 0.1 | teacher-r | paper | 22/24 | 22/24 | 21/24 | 20/24 | 88.5 |" in table
+    assert "preset quick: 4 search + 2 insertion" in table
+    assert (tmp_path / "table1.csv").read_text().startswith("shape,clearance_mm,method,source")
+    assert (tmp_path / "runs" / "ours" / "last" / "model.safetensors").is_file()
+    assert set(written) >= {"table1.md", "table1.csv"}
+    n_cmds = len((tmp_path / "commands.jsonl").read_text().splitlines())
+    _load("reproduce").main([*argv, "--stages", "evaluate", "report"])  # finished evaluations are skipped
+    assert len((tmp_path / "commands.jsonl").read_text().splitlines()) == n_cmds

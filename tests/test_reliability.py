@@ -274,3 +274,51 @@ def test_nothing_of_a_world_previous_trial_reaches_its_next_one():
     for name in ("f_ext", "f_in", "twist", "f_ff", "tcp_pos"):
         assert torch.equal(getattr(used.signals, name)[0], getattr(fresh.signals, name)[0]), name
     assert torch.equal(used.observation()[0], fresh.observation()[0])
+
+
+def test_evaluate_labels_and_paper_tables(tmp_path):
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("evaluate", ROOT / "recipes" / "evaluate.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    res = mod.main(["--method", f"ours={ROOT / 'tests' / 'data' / 'tiny_fc'}", "--trials", "1", "--distances-mm",
+                    "2", "--max-time", "0.05", "--regions", "2", "--num-envs", "2", "--out", str(tmp_path)])
+    assert list(res) == ["ours/cuboid"] and res["ours/cuboid"]["clearance_mm"] == pytest.approx(0.1)
+    table = (tmp_path / "table1.md").read_text()
+    assert "| cuboid | 0.1 | ours | sim | 0/2 |" in table and "| ours | paper | 24/24 |" in table
+    with pytest.raises(SystemExit, match="expected LABEL=METHOD"):
+        mod.split_label("=teacher-d")
+
+
+def test_a_split_evaluation_equals_the_whole_one():
+    from sidiff.evaluation import run_trials
+
+    offsets = torch.tensor([[0.002, 0.0], [0.0, 0.003], [-0.002, 0.0], [0.0, -0.004]], dtype=torch.float64)
+    whole = run_trials("teacher-r", offsets, num_envs=2, max_time=0.1, progress=False, seed=3)
+    part = run_trials("teacher-r", offsets[2:], num_envs=2, max_time=0.1, progress=False, seed=3, first_trial=2)
+    assert torch.equal(whole.pose_error[2:], part.pose_error)
+    assert torch.equal(whole.time[2:], part.time)
+
+
+def test_select_modes_and_the_schedule_of_a_mode_free_checkpoint(tmp_path):
+    import shutil
+
+    from sidiff.data import select_modes
+    from sidiff.policies import policy_schedule
+
+    data = synthetic_two_mode(64, seed=0)
+    ins = select_modes(data, [1])
+    assert ins.batch_size[0] == int((data["mode"] == 1).sum()) and bool((ins["mode"] == 1).all())
+    with pytest.raises(DatasetError, match=r"no samples of modes \[0\]"):
+        select_modes(ins, [0])
+    ckpt = tmp_path / "c"
+    shutil.copytree(ROOT / "tests" / "data" / "tiny_fc", ckpt)
+    cfg = json.loads((ckpt / "config.json").read_text())
+    cfg["policy"]["use_mode"] = False
+    cfg["train"]["mode_counts"] = [0, 100]
+    (ckpt / "config.json").write_text(json.dumps(cfg))
+    assert policy_schedule(ckpt) == "single_stage"       # TacDiffusion: insertion-only, mode-free
+    cfg["train"]["mode_counts"] = [50, 100]
+    (ckpt / "config.json").write_text(json.dumps(cfg))
+    assert policy_schedule(ckpt) == "two_stage"          # the no-mode-embedding ablation

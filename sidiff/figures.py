@@ -1,0 +1,91 @@
+"""Figures of the evaluation: heatmaps by region x distance and the F_ff trace of one trial.
+
+Both write PNG files with matplotlib's Agg backend (no display needed). Frames: F_ff is in the EE frame
+(docs/frames.md): f_x, f_y, f_z [N] and m_x, m_y, m_z [N m]; negative f_z pushes into the hole.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import torch
+
+__all__ = ["plot_heatmap", "plot_trace"]
+
+
+def _plt():
+    import matplotlib  # noqa: PLC0415
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt  # noqa: PLC0415
+
+    return plt
+
+
+def plot_heatmap(success: torch.Tensor, time: torch.Tensor, distances, trials: int, path: str | Path,
+                 title: str) -> Path:
+    """Success rate and average time (failures at the cut-off) by region x distance, as the paper's heatmap
+    figure. ``success`` and ``time`` (T,) in the protocol's order: regions x distances x trials."""
+    plt = _plt()
+    nd = len(distances)
+    regions = success.numel() // (nd * trials)
+    if regions * nd * trials != success.numel():
+        raise ValueError(f"plot_heatmap: {success.numel()} trials are not regions x {nd} distances x {trials}")
+    grids = (success.float().reshape(regions, nd, trials).mean(-1).numpy(),
+             time.float().reshape(regions, nd, trials).mean(-1).numpy())
+    fig, axes = plt.subplots(1, 2, figsize=(8.5, 3.5))
+    for ax, grid, label, cmap, vmax in ((axes[0], grids[0], "success rate", "viridis", 1.0),
+                                         (axes[1], grids[1], "average time [s]", "magma_r", None)):
+        im = ax.imshow(grid.T, vmin=0, vmax=vmax, cmap=cmap, origin="lower", aspect="auto")
+        ax.set_xticks(range(regions), [str(r + 1) for r in range(regions)])
+        ax.set_yticks(range(nd), [f"{d * 1e3:g}" for d in distances])
+        ax.set_xlabel("region")
+        ax.set_ylabel("initial misalignment [mm]")
+        fig.colorbar(im, ax=ax, label=label)
+    fig.suptitle(title, fontsize=9)
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def plot_trace(trace: dict, path: str | Path, title: str = "") -> Path:
+    """F_ff of one trial over time with the stage switch marked, as the paper's trace figure, and the
+    sensed f_ext and the z displacement below. ``trace``: :func:`sidiff.evaluation.record_trace`'s dict
+    (``time`` (T,) [s], ``action`` (T, 6), ``mode`` (T,), ``wrench_ext`` (T, 6), ``z_disp`` (T,) [m])."""
+    plt = _plt()
+    t = trace["time"].numpy()
+    a, w = trace["action"].numpy(), trace["wrench_ext"].numpy()
+    mode = trace["mode"].numpy()
+    switch = t[mode.argmax()] if bool((mode == 1).any()) and mode[0] == 0 else None
+    fig, axes = plt.subplots(3, 1, figsize=(7, 7), sharex=True)
+    names = ("f_x", "f_y", "f_z", "m_x", "m_y", "m_z")
+    for j in range(3):
+        axes[0].plot(t, a[:, j], label=f"{names[j]} [N]")
+    for j in range(3, 6):
+        axes[0].plot(t, a[:, j], "--", label=f"{names[j]} [N m]")
+    axes[0].set_ylabel("F_ff")
+    axes[0].legend(ncol=3, fontsize=7)
+    for j in range(3):
+        axes[1].plot(t, w[:, j], label=f"{names[j]} [N]")
+    axes[1].set_ylabel("sensed f_ext [N]")
+    axes[1].legend(ncol=3, fontsize=7)
+    axes[2].plot(t, 1e3 * trace["z_disp"].numpy(), color="k")
+    axes[2].set_ylabel("z displacement [mm]")
+    axes[2].set_xlabel("time [s]")
+    for ax in axes:
+        if switch is not None:
+            ax.axvline(switch, color="r", lw=1, ls=":")
+        ax.grid(alpha=0.3)
+    if switch is not None:
+        axes[0].annotate("search -> insertion", (switch, axes[0].get_ylim()[1]), fontsize=7, color="r",
+                         ha="left", va="top")
+    fig.suptitle(title or ("success" if trace.get("success") else "failure"), fontsize=9)
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path

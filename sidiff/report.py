@@ -1,0 +1,150 @@
+"""Tables in the paper's layout from evaluation results, with the paper's figures side by side.
+
+An evaluation entry (one method on one shape and clearance, as ``recipes/evaluate.py`` writes them to
+``results.json``) is a dict with ``method`` (its label), ``shape``, ``clearance_mm``, ``success`` (T,) bools,
+``time`` (T,) [s] and ``offsets_m`` (T, 2) [m]. :func:`table_i` gives Table I's layout (successes per
+initial misalignment, success rate with its 95 % Wilson interval, average times over all trials and over
+successes) with the paper's row under each measured row; :func:`table_ii` gives the ablation table;
+:func:`write_tables` writes both as Markdown and CSV.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import math
+from collections.abc import Iterable, Sequence
+from pathlib import Path
+
+from sidiff.evaluation import wilson_interval
+from sidiff.paper import PAPER_TABLE_II, TABLE_I_ROWS, paper_row
+
+__all__ = ["per_distance", "table_i", "table_ii", "write_tables"]
+
+_DISTANCE_DECIMALS = 4  # offsets are grouped by distance rounded to 0.1 mm
+
+
+def per_distance(entry: dict) -> list[tuple[float, int, int]]:
+    """``(distance [m], successes, trials)`` per initial misalignment of an evaluation entry, by distance."""
+    groups: dict[float, list[int]] = {}
+    for (x, y), ok in zip(entry["offsets_m"], entry["success"], strict=True):
+        d = round(math.hypot(x, y), _DISTANCE_DECIMALS)
+        g = groups.setdefault(d, [0, 0])
+        g[0] += int(bool(ok))
+        g[1] += 1
+    return [(d, s, n) for d, (s, n) in sorted(groups.items())]
+
+
+def _summary(entry: dict) -> dict:
+    succ = [bool(s) for s in entry["success"]]
+    times = [float(t) for t in entry["time"]]
+    k, n = sum(succ), len(succ)
+    if n == 0:
+        raise ValueError(f"evaluation entry {entry.get('method')!r} on {entry.get('shape')!r} has no trials")
+    lo, hi = wilson_interval(k, n)
+    t_suc = [t for t, s in zip(times, succ, strict=True) if s]
+    return {"successes": k, "trials": n, "rate": 100.0 * k / n, "ci_lo": 100.0 * lo, "ci_hi": 100.0 * hi,
+            "time_all": sum(times) / n, "time_success": sum(t_suc) / len(t_suc) if t_suc else float("nan"),
+            "per_distance": per_distance(entry)}
+
+
+def _fmt_t(t: float) -> str:
+    return "-" if t != t else f"{t:.2f}"
+
+
+def _row_key(entry: dict) -> tuple[str, float]:
+    return entry["shape"], round(float(entry["clearance_mm"]), 3)
+
+
+def _ordered_rows(entries: Sequence[dict]) -> list[tuple[str, float]]:
+    present = {_row_key(e) for e in entries}
+    known = [r for r in TABLE_I_ROWS if r in present]
+    return known + sorted(present - set(known))
+
+
+def table_i(entries: Iterable[dict], *, paper: bool = True) -> tuple[str, list[dict]]:
+    """Table I's layout: one line per (row, method) in the paper's row order, each measured line followed by
+    the paper's figures for that method and row (``paper=True``, where the paper has them).
+
+    Returns the Markdown table and the CSV records (one dict per line, ``source`` = ``sim`` or ``paper``).
+    """
+    entries = list(entries)
+    lines = ["| shape | clearance [mm] | method | source | 2 mm | 3 mm | 4 mm | 5 mm | success [%] | "
+             "95 % interval [%] | avg time, all [s] | avg time, successes [s] |",
+             "|---|---:|---|---|---:|---:|---:|---:|---:|---|---:|---:|"]
+    records: list[dict] = []
+    for shape, clr in _ordered_rows(entries):
+        for e in [e for e in entries if _row_key(e) == (shape, clr)]:
+            s = _summary(e)
+            cells = {f"{d * 1e3:g} mm": f"{k}/{n}" for d, k, n in s["per_distance"]}
+            dist = [cells.get(f"{d} mm", "-") for d in (2, 3, 4, 5)]
+            extra = [f"{d} = {c}" for d, c in cells.items() if d not in {"2 mm", "3 mm", "4 mm", "5 mm"}]
+            method = e["method"] + (f" ({', '.join(extra)})" if extra else "")
+            ci = f"[{s['ci_lo']:.1f}, {s['ci_hi']:.1f}]"
+            lines.append(f"| {shape} | {clr:g} | {method} | sim | {' | '.join(dist)} | {s['rate']:.1f} | {ci} | "
+                         f"{s['time_all']:.2f} | {_fmt_t(s['time_success'])} |")
+            records.append({"shape": shape, "clearance_mm": clr, "method": e["method"], "source": "sim",
+                            "2mm": dist[0], "3mm": dist[1], "4mm": dist[2], "5mm": dist[3],
+                            "successes": s["successes"], "trials": s["trials"], "rate": round(s["rate"], 2),
+                            "ci95_lo": round(s["ci_lo"], 2), "ci95_hi": round(s["ci_hi"], 2),
+                            "time_all": round(s["time_all"], 3), "time_success": round(s["time_success"], 3)})
+            ref = paper_row(shape, clr, e.get("paper_method", e["method"])) if paper else None
+            if ref is not None:
+                pd = [f"{k}/{ref.per_distance}" for k in ref.successes]
+                lines.append(f"| {shape} | {clr:g} | {e['method']} | paper | {' | '.join(pd)} | {ref.rate:.1f} | - | "
+                             f"{ref.time_all:.2f} | {ref.time_success:.2f} |")
+                records.append({"shape": shape, "clearance_mm": clr, "method": e["method"], "source": "paper",
+                                "2mm": pd[0], "3mm": pd[1], "4mm": pd[2], "5mm": pd[3],
+                                "successes": sum(ref.successes), "trials": 4 * ref.per_distance,
+                                "rate": ref.rate, "ci95_lo": "", "ci95_hi": "", "time_all": ref.time_all,
+                                "time_success": ref.time_success})
+    return "\n".join(lines) + "\n", records
+
+
+def table_ii(entries: Iterable[dict]) -> tuple[str, list[dict]]:
+    """Table II's layout (cuboid ablations): the entries whose ``paper_method`` (or ``method``) is one of
+    the ablations of :data:`sidiff.paper.PAPER_TABLE_II`, measured beside the paper."""
+    lines = ["| variant | success [%] | 95 % interval [%] | avg time, all [s] | paper success [%] | "
+             "paper avg time [s] |", "|---|---:|---|---:|---:|---:|"]
+    records: list[dict] = []
+    order = list(PAPER_TABLE_II)
+    chosen = [e for e in entries if e.get("paper_method", e["method"]) in PAPER_TABLE_II and e["shape"] == "cuboid"]
+    for e in sorted(chosen, key=lambda e: order.index(e.get("paper_method", e["method"]))):
+        s = _summary(e)
+        rate, t = PAPER_TABLE_II[e.get("paper_method", e["method"])]
+        lines.append(f"| {e['method']} | {s['rate']:.1f} | [{s['ci_lo']:.1f}, {s['ci_hi']:.1f}] | "
+                     f"{s['time_all']:.2f} | {rate:.1f} | {t:.2f} |")
+        records.append({"variant": e["method"], "rate": round(s["rate"], 2), "ci95_lo": round(s["ci_lo"], 2),
+                        "ci95_hi": round(s["ci_hi"], 2), "time_all": round(s["time_all"], 3),
+                        "paper_rate": rate, "paper_time_all": t})
+    return "\n".join(lines) + "\n", records
+
+
+def _csv(records: list[dict]) -> str:
+    if not records:
+        return ""
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=list(records[0]), lineterminator="\n")
+    w.writeheader()
+    w.writerows(records)
+    return buf.getvalue()
+
+
+def write_tables(entries: Iterable[dict], out: str | Path) -> dict[str, Path]:
+    """Write ``table1.md``/``table1.csv`` and, where ablation entries exist, ``table2.md``/``table2.csv``
+    into ``out``. Returns the written paths by name."""
+    entries = list(entries)
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    md, rec = table_i(entries)
+    paths = {"table1.md": out / "table1.md", "table1.csv": out / "table1.csv"}
+    paths["table1.md"].write_text(md)
+    paths["table1.csv"].write_text(_csv(rec))
+    md2, rec2 = table_ii(entries)
+    if rec2:
+        paths["table2.md"] = out / "table2.md"
+        paths["table2.csv"] = out / "table2.csv"
+        paths["table2.md"].write_text(md2)
+        paths["table2.csv"].write_text(_csv(rec2))
+    return paths
+

@@ -1,0 +1,86 @@
+"""Paper-layout tables: counts per distance, Wilson intervals, the paper's figures beside, CSV."""
+
+from __future__ import annotations
+
+import csv
+import math
+
+import pytest
+
+from sidiff.paper import PAPER_TABLE_I, PAPER_TABLE_II, TABLE_I_ROWS, paper_row
+from sidiff.report import per_distance, table_i, table_ii, write_tables
+
+
+def _entry(method: str, shape: str = "cuboid", clearance_mm: float = 0.1, fails_at: tuple[float, ...] = ()):
+    """8 regions x {2, 3, 4, 5} mm x 3 trials; trials at the distances in ``fails_at`` [mm] fail once per
+    region; successes take 2 s."""
+    offsets, success, time = [], [], []
+    for r in range(8):
+        ang = 2 * math.pi * r / 8
+        for d in (2e-3, 3e-3, 4e-3, 5e-3):
+            for k in range(3):
+                offsets.append([d * math.cos(ang), d * math.sin(ang)])
+                ok = not (k == 0 and round(d * 1e3) in fails_at)
+                success.append(ok)
+                time.append(2.0 if ok else 6.0)
+    return {"method": method, "shape": shape, "clearance_mm": clearance_mm, "offsets_m": offsets,
+            "success": success, "time": time}
+
+
+def test_paper_data_is_consistent():
+    assert set(PAPER_TABLE_I) == set(TABLE_I_ROWS)
+    for row, methods in PAPER_TABLE_I.items():
+        for method, ref in methods.items():
+            # the rate is the counts' share (the paper rounds, sometimes down)
+            assert abs(100 * sum(ref.successes) / 96 - ref.rate) < 0.15, (row, method)
+    assert paper_row("cuboid", 0.1, "ours").rate == 95.8
+    assert paper_row("cuboid", 0.2, "ours") is None and paper_row("cuboid", 0.1, "mine") is None
+    assert PAPER_TABLE_II["ours-no-mode"] == (40.6, 4.23)
+
+
+def test_per_distance_counts():
+    groups = per_distance(_entry("teacher-r", fails_at=(4, 5)))
+    assert [(round(d * 1e3, 3), k, n) for d, k, n in groups] == [(2.0, 24, 24), (3.0, 24, 24), (4.0, 16, 24),
+                                                                  (5.0, 16, 24)]
+
+
+def test_table_i_layout_and_paper_rows():
+    entries = [_entry("teacher-r", fails_at=(5,)), _entry("ours"),
+               _entry("ours", shape="hexagonal_prism", clearance_mm=0.2, fails_at=(2,)), _entry("mine")]
+    md, records = table_i(entries)
+    lines = md.splitlines()
+    # measured line, then the paper's figures for that method and row
+    assert lines[2].startswith("| cuboid | 0.1 | teacher-r | sim | 24/24 | 24/24 | 24/24 | 16/24 | 91.7 |")
+    assert lines[3].startswith("| cuboid | 0.1 | teacher-r | paper | 22/24 | 22/24 | 21/24 | 20/24 | 88.5 |")
+    assert "| cuboid | 0.1 | ours | paper | 24/24 | 23/24 | 23/24 | 22/24 | 95.8 |" in md
+    assert "| hexagonal_prism | 0.2 | ours | sim | 16/24 | 24/24 |" in md
+    assert "| cuboid | 0.1 | mine | sim |" in md and "| mine | paper |" not in md
+    sim = [r for r in records if r["source"] == "sim" and r["method"] == "teacher-r"][0]
+    assert sim["successes"] == 88 and sim["trials"] == 96
+    assert sim["ci95_lo"] < sim["rate"] < sim["ci95_hi"]
+    assert sim["time_all"] == pytest.approx((88 * 2 + 8 * 6) / 96, abs=1e-3)
+    assert sim["time_success"] == pytest.approx(2.0)
+
+
+def test_table_ii_orders_the_ablations():
+    entries = [_entry("ours"), _entry("ours-no-mode", fails_at=(2, 3, 4, 5)), _entry("teacher-r")]
+    md, records = table_ii(entries)
+    assert [r["variant"] for r in records] == ["ours-no-mode", "ours"]
+    assert records[0]["paper_rate"] == 40.6 and records[0]["rate"] == pytest.approx(66.67, abs=0.01)
+    assert "teacher-r" not in md
+
+
+def test_write_tables(tmp_path):
+    paths = write_tables([_entry("ours"), _entry("ours-no-bbs")], tmp_path)
+    assert set(paths) == {"table1.md", "table1.csv", "table2.md", "table2.csv"}
+    rows = list(csv.DictReader(paths["table1.csv"].open()))
+    assert {r["source"] for r in rows} == {"sim", "paper"}
+    assert any(r["method"] == "ours-no-bbs" and r["source"] == "sim" for r in rows)
+    assert "92.7" in paths["table2.md"].read_text()
+
+
+def test_empty_entry_is_named():
+    e = _entry("ours")
+    e.update(success=[], time=[], offsets_m=[])
+    with pytest.raises(ValueError, match="'ours' on 'cuboid' has no trials"):
+        table_i([e])

@@ -1,7 +1,7 @@
 """The policy registry: every method the recipes run, by name, built for one env.
 
 A method is a name in the registry (the teachers and baselines below, and whatever a user registers with
-:func:`register_policy`) or the path of a checkpoint folder. ``make_policy(name, env)`` returns a fresh
+:func:`register_policy`), the path of a checkpoint folder or of an ONNX file. ``make_policy(name, env)`` returns a fresh
 TensorDict policy for the env's worlds (teachers keep per-world state) built with the env's tick and task;
 ``policy_schedule(name)`` is the schedule the method runs under (``PegInHoleEnv(schedule=...)``).
 
@@ -11,7 +11,8 @@ TensorDict policy for the env's worlds (teachers keep per-world state) built wit
 | ``teacher-r`` | two_stage | Algorithm 1 with its randomized parameters, then the wiggle insertion teacher |
 | ``insertion-teacher`` | single_stage | the wiggle insertion teacher alone (1kHz-BT) |
 | ``push-down`` | single_stage | a constant 7 N push along -z_E |
-| a checkpoint folder | two_stage with a mode token, else single_stage | the trained DDPM (``sidiff.diffusion``) |
+| a checkpoint folder | two_stage with a mode token or search data, else single_stage | the trained DDPM (``sidiff.diffusion``) |
+| a ``*.onnx`` file | its sidecar's (default single_stage) | a user's policy, TacDiffusion's interface (``sidiff.onnx_policy``) |
 """
 
 from __future__ import annotations
@@ -24,7 +25,7 @@ from typing import Any
 from sidiff.env import SCHEDULES
 
 __all__ = ["PolicyEntry", "register_policy", "available_policies", "policy_schedule", "make_policy",
-           "is_checkpoint"]
+           "is_checkpoint", "is_onnx"]
 
 
 @dataclass(frozen=True)
@@ -57,6 +58,11 @@ def available_policies() -> list[str]:
     return sorted(_REGISTRY)
 
 
+def is_onnx(name: str | Path) -> bool:
+    """Whether ``name`` is an ONNX policy file (``*.onnx``; :mod:`sidiff.onnx_policy`)."""
+    return str(name).endswith(".onnx")
+
+
 def is_checkpoint(name: str | Path) -> bool:
     """Whether ``name`` is a checkpoint folder (it holds ``model.safetensors``)."""
     return (Path(name) / "model.safetensors").is_file()
@@ -64,7 +70,7 @@ def is_checkpoint(name: str | Path) -> bool:
 
 def _unknown(name: str | Path) -> ValueError:
     return ValueError(f"unknown policy {str(name)!r}: not one of {', '.join(available_policies())} and not a "
-                      "checkpoint folder (a folder with model.safetensors)")
+                      "checkpoint folder (a folder with model.safetensors) and not an ONNX file (*.onnx)")
 
 
 def _canonical(name: str | Path) -> str | Path:
@@ -78,6 +84,10 @@ def policy_schedule(name: str | Path) -> str:
         return _REGISTRY[str(name)].schedule
     if is_checkpoint(name):
         return _checkpoint_schedule(Path(name))
+    if is_onnx(name):
+        from sidiff.onnx_policy import load_mapping  # noqa: PLC0415
+
+        return load_mapping(name).schedule
     raise _unknown(name)
 
 
@@ -106,6 +116,10 @@ def make_policy(name: str | Path, env, *, seed: int = 0):
 
         policy, _ = load_checkpoint(name, device=env.device)
         return make_actor(policy.eval())
+    if is_onnx(name):
+        from sidiff.onnx_policy import OnnxPolicy  # noqa: PLC0415
+
+        return OnnxPolicy(name, seed=seed)
     raise _unknown(name)
 
 

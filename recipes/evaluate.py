@@ -111,8 +111,13 @@ def main(argv: list[str] | None = None) -> dict:
     (out / "results.json").write_text(json.dumps(results, indent=1))
     table = "\n".join(lines) + "\n"
     (out / "table.md").write_text(table)
-    write_tables(results.values(), out)
+    written = write_tables(results.values(), out)
     print(table)
+    print(f"results: {out / 'results.json'}")
+    for name, path in written.items():
+        print(f"{name}: {path}")
+    for f in sorted(out.glob("heatmap_*.png")) + sorted(out.glob("episodes_*.rrd")):
+        print(f"{f.name}: {f}" + (f"  (view: rerun {f})" if f.suffix == ".rrd" else ""))
     return results
 
 

@@ -45,7 +45,7 @@ def main(argv: list[str] | None = None) -> dict:
     policy = None if args.policy == "random" else make_policy(args.policy, env)
     per_batch = max(1, args.ticks // args.reports)
     collector = Collector(env, policy=policy, frames_per_batch=per_batch * args.num_envs,
-                          total_frames=per_batch * args.num_envs * args.reports)
+                          total_frames=per_batch * args.num_envs * args.reports, auto_register_policy_transforms=False)
     cuda = env.device.type == "cuda"
     nan = blowups = trials = 0
     rss0, rows, t0 = _rss_mb(), [], time.perf_counter()

@@ -153,11 +153,13 @@ def make_collector(kind: str, cfg: CollectConfig, seed: int, first_trial: int = 
             path = Path(cfg.record)
             path = path.with_name(f"{path.stem}_{kind}{path.suffix or '.rrd'}")
             env = TransformedEnv(env, RerunRecorder(path, worlds=list(range(min(cfg.record_worlds, cfg.num_envs)))))
-        return Collector(env, policy=make_teacher(kind, cfg, seed), frames_per_batch=frames, total_frames=-1), env
+        return Collector(env, policy=make_teacher(kind, cfg, seed), frames_per_batch=frames, total_frames=-1,
+                         auto_register_policy_transforms=False), env
     collector = MultiSyncCollector(
         [partial(make_env, kind, cfg, seed, w, first_trial) for w in range(cfg.workers)],
         policy_factory=[partial(make_teacher, kind, cfg, seed) for _ in range(cfg.workers)],
         frames_per_batch=frames * cfg.workers, total_frames=-1, cat_results="stack",
+        auto_register_policy_transforms=False,  # the teachers keep their own per-world state
     )
     return collector, None
 

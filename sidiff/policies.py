@@ -11,8 +11,10 @@ TensorDict policy for the env's worlds (teachers keep per-world state) built wit
 | ``teacher-r`` | two_stage | Algorithm 1 with its randomized parameters, then the wiggle insertion teacher |
 | ``insertion-teacher`` | single_stage | the wiggle insertion teacher alone (1kHz-BT) |
 | ``push-down`` | single_stage | a constant 7 N push along -z_E |
-| a checkpoint folder | two_stage with a mode token or search data, else single_stage | the trained DDPM (``sidiff.diffusion``) |
-| a ``*.onnx`` file | its sidecar's (default single_stage) | a user's policy, TacDiffusion's interface (``sidiff.onnx_policy``) |
+| a checkpoint folder | two_stage with a mode token or search data, else single_stage | the trained DDPM |
+| a ``*.onnx`` file | its sidecar's (default single_stage) | a user's policy, TacDiffusion's interface |
+
+Checkpoints load through ``sidiff.diffusion``, ONNX files through ``sidiff.onnx_policy``.
 """
 
 from __future__ import annotations

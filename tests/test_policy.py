@@ -178,3 +178,24 @@ def test_fused_ddpm_chain_equals_the_textbook_chain(batch):
                 a = a + sch.sigma[k] * z[k]
     ref = a * pol.act_std + pol.act_mean
     assert torch.allclose(fast, ref, atol=1e-4), (fast - ref).abs().max()
+
+
+def test_the_shipped_checkpoint_loads_and_acts():
+    """checkpoints/sidiff-cuboid: strict load (format version, checksum), a mode-conditioned FC DDPM-50 that
+    gives finite F_ff for both modes; its model card names its data and figures."""
+    from pathlib import Path
+
+    from tensordict import TensorDict
+
+    from sidiff.policies import policy_schedule
+
+    ckpt = Path(__file__).resolve().parent.parent / "checkpoints" / "sidiff-cuboid"
+    pol, meta = load_checkpoint(ckpt)
+    assert meta["format_version"] == 1 and pol.cfg.use_mode and pol.cfg.steps == 50
+    assert meta["train"]["mode_counts"][0] > 0 and policy_schedule(ckpt) == "two_stage"
+    td = TensorDict({"observation": torch.randn(2, 36), "mode": torch.tensor([[0], [1]])}, [2])
+    torch.manual_seed(0)
+    act = make_actor(pol.eval())(td)["action"]
+    assert act.shape == (2, 6) and bool(torch.isfinite(act).all())
+    card = (ckpt / "README.md").read_text()
+    assert "Teacher-R" in card and "96 trials" in card

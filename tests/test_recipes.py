@@ -2,6 +2,7 @@
 
 import importlib.util
 import json
+import sys
 from pathlib import Path
 
 import pytest
@@ -10,8 +11,9 @@ RECIPES = Path(__file__).resolve().parent.parent / "recipes"
 
 
 def _load(name):
-    spec = importlib.util.spec_from_file_location(name, RECIPES / f"{name}.py")
+    spec = importlib.util.spec_from_file_location(f"recipe_{name}", RECIPES / f"{name}.py")
     mod = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = mod  # dataclasses look their module up while the recipe executes
     spec.loader.exec_module(mod)
     return mod
 
@@ -73,3 +75,16 @@ def test_reproduce_recipe_chains_and_resumes(tmp_path):
     n_cmds = len((tmp_path / "commands.jsonl").read_text().splitlines())
     _load("reproduce").main([*argv, "--stages", "evaluate", "report"])  # finished evaluations are skipped
     assert len((tmp_path / "commands.jsonl").read_text().splitlines()) == n_cmds
+
+
+def test_main_job_evaluates_the_shipped_checkpoint(tmp_path):
+    """The README's main job, at smoke size: the shipped policy on one trial, table, heatmap and recording."""
+    ckpt = RECIPES.parent / "checkpoints" / "sidiff-cuboid"
+    res = _load("evaluate").main(["--method", f"ours={ckpt}", "--trials", "1", "--regions", "1", "--distances-mm", "2",
+                                  "--max-time", "0.3", "--num-envs", "1", "--record", "1", "--out", str(tmp_path),
+                                  "--no-progress"])
+    assert res["ours/cuboid"]["trials"] == 1 and res["ours/cuboid"]["source"] == str(ckpt)
+    paper_row = "| cuboid | 0.1 | ours | paper | 24/24 | 23/24 | 23/24 | 22/24 | 95.8 |"
+    assert paper_row in (tmp_path / "table1.md").read_text()
+    assert (tmp_path / "heatmap_ours_cuboid.png").stat().st_size > 1000
+    assert (tmp_path / "episodes_ours_cuboid.rrd").stat().st_size > 10_000

@@ -288,6 +288,8 @@ def load_scene_config(path: Path | None = None) -> SceneConfig:
 
 #: How the insertion stage drives the z axis (:attr:`TaskConfig.insertion_z`).
 INSERTION_Z_MODES = ("impedance", "feedforward")
+#: Where the insertion stage's desired pose starts (:attr:`TaskConfig.insertion_base`).
+INSERTION_BASES = ("current", "search_start")
 
 
 @dataclass(frozen=True)
@@ -309,6 +311,12 @@ class TaskConfig:
         insertion_z: how the insertion stage drives z: ``"impedance"`` (Eq. 2 towards the desired pose
             shifted into the hole, the default) or ``"feedforward"`` (z stiffness 0 from the switch on, as the
             real 1kHz-BT expert ran: the push is the policy's F_ff,z alone).
+        insertion_base: the position that the switch's shift along z starts from: ``"current"`` (the TCP's
+            position at the switch, the insertion start pose that the real expert takes: desired = that pose
+            - (insertion depth - switch depth) along z_E, 2 cm below the search start in all; the default) or
+            ``"search_start"`` (the search's desired pose, which stays x-y misaligned by the distance the
+            search covered: up to 5 mm, a lateral spring force of K x 5 mm = 2.6 N that presses the peg
+            against the hole's wall through the insertion; the behaviour before 2026-12-15).
     """
 
     switch_depth: float = 3.0e-3
@@ -319,10 +327,13 @@ class TaskConfig:
     max_offset: float = 5.0e-3
     insertion_offset: float = 2.0e-4
     insertion_z: str = "impedance"
+    insertion_base: str = "current"
 
     def __post_init__(self) -> None:
         if self.insertion_z not in INSERTION_Z_MODES:
             raise ValueError(f"task.insertion_z must be one of {INSERTION_Z_MODES}, got {self.insertion_z!r}")
+        if self.insertion_base not in INSERTION_BASES:
+            raise ValueError(f"task.insertion_base must be one of {INSERTION_BASES}, got {self.insertion_base!r}")
         _number("task", "switch_depth", self.switch_depth, lo=0.0, lo_open=True, hi=0.05)
         _number("task", "search_hold", self.search_hold, lo=0.0)
         _number("task", "switch_hold", self.switch_hold, lo=0.0)

@@ -69,8 +69,9 @@ class PegInHoleEnv(EnvBase):
         graph: MuJoCo Warp on CUDA only: ``"auto"``, ``"whole"``, ``"split"`` or ``"off"``, how a step
             uses CUDA graphs (:mod:`sidiff.sim.graphs`).
         schedule: ``"two_stage"`` (SI-Diff: search until the z displacement reaches ``task.switch_depth``
-            and has stayed there ``task.switch_hold``, then mode 1 with the desired pose shifted by
-            ``-(insertion_depth - switch_depth)``) or ``"single_stage"`` (TacDiffusion baseline: mode 1
+            and has stayed there ``task.switch_hold``, then mode 1 with the desired position moved to the
+            TCP's position at the switch and shifted by ``-(insertion_depth - switch_depth)`` along z_E;
+            ``task.insertion_base``) or ``"single_stage"`` (TacDiffusion baseline: mode 1
             throughout, desired pose at ``start - single_stage_depth``) or ``"search_only"`` (search
             demonstrations: mode 0 throughout; success, and the end of the trial, once the z displacement
             has stayed at or beyond ``switch_depth`` for ``task.search_hold``).
@@ -289,7 +290,11 @@ class PegInHoleEnv(EnvBase):
         held = t - self._reached >= self.switch_hold - 1e-9
         if self.schedule == "two_stage":
             switch = (self._mode == SEARCH) & held  # masked updates: no host sync on the hot path
-            self.sim.shift_desired_along_z(-(self.sim.spec.insertion_depth - self.switch_depth), mask=switch)
+            shift = -(self.sim.spec.insertion_depth - self.switch_depth)
+            if self.task.insertion_base == "current":  # the insertion start pose, shifted into the hole
+                self.sim.rebase_desired(shift, mask=switch)
+            else:
+                self.sim.shift_desired_along_z(shift, mask=switch)
             if self.task.insertion_z == "feedforward":
                 self._zero_z_stiffness(switch)
             self._mode = torch.where(switch, INSERTION, self._mode)

@@ -136,6 +136,29 @@ def test_feedforward_insertion_zeroes_the_z_stiffness():
         dataclasses.replace(task, insertion_z="zero")
 
 
+@pytest.mark.parametrize("base", ["current", "search_start"])
+def test_the_insertion_stage_starts_from_the_pose_at_the_switch(base):
+    """task.insertion_base: at the two-stage switch the desired position moves to the TCP's position there
+    ("current", the insertion start pose) or stays the search's ("search_start"), then 17 mm along z_E."""
+    task = dataclasses.replace(load_task_config(), insertion_base=base)
+    env = PegInHoleEnv(num_envs=1, task=task)
+    td = env.reset(TensorDict({"offset": torch.zeros(1, 2)}, [1]))
+    start = env.sim.p_des.clone()
+    pol = make_policy("push-down", env)
+    for _ in range(40):
+        td = env.step(pol(td))["next"]
+        if int(td["mode"][0]) == 1:
+            break
+    assert int(td["mode"][0]) == 1
+    p, _ = env.sim.tcp_pose()
+    shift = -(env.sim.spec.insertion_depth - env.switch_depth) * env.sim.r_des[:, :, 2]
+    expected = (p if base == "current" else start) + shift
+    assert torch.allclose(env.sim.p_des, expected.to(env.sim.p_des), atol=1e-9)
+    assert float(torch.linalg.vector_norm(env.sim.p_des - start - shift)) > (1e-6 if base == "current" else -1)
+    with pytest.raises(ValueError, match="insertion_base"):
+        dataclasses.replace(task, insertion_base="start")
+
+
 def test_wilson_interval_matches_the_tabulated_values():
     from sidiff.evaluation import wilson_interval  # noqa: PLC0415
 

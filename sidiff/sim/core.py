@@ -385,6 +385,14 @@ class PegInHoleSim:
         dz = torch.as_tensor(dz).to(self.p_des).reshape(-1, 1).expand(self.num_envs, 1)
         self._write_desired(self.p_des + dz * self.r_des[:, :, 2], None, mask)
 
+    def rebase_desired(self, dz: float | torch.Tensor, mask: torch.Tensor | None = None) -> None:
+        """Move the desired position to the TCP's current position, then by ``dz`` [m] along z_E of the desired
+        frame (negative = into the hole); the desired orientation is kept. The insertion stage's start: the
+        pose where the insertion begins, shifted into the hole (masked, no host sync)."""
+        p, _ = self.tcp_pose()
+        dz = torch.as_tensor(dz).to(self.p_des).reshape(-1, 1).expand(self.num_envs, 1)
+        self._write_desired(p.to(self.p_des) + dz * self.r_des[:, :, 2], None, mask)
+
     # -- one 1 kHz step: begin_step, control, backend.end_step, finish_step ---------------------------
     # (public pieces: the CUDA-graph capture of sidiff.sim.graphs records them one by one)
     def begin_step(self) -> None:

@@ -48,7 +48,7 @@ class Preset:
 
 _ALL_ROWS = (("cuboid", 0.1), ("hexagonal_prism", 0.1), ("hexagonal_prism", 0.2), ("pentagonal_prism", 0.1),
              ("pentagonal_prism", 0.2), ("triangular_prism", 0.1), ("triangular_prism", 0.2), ("cylinder", 0.1),
-             ("usb_a", 0.1))
+             ("usb_a", 0.5))  # USB-A: its own (nominal) clearance, sidiff.paper.TABLE_I_ROWS
 
 PRESETS = {
     "quick": Preset(search_trials=24, insertion_trials=48, collect_envs=8, epochs=60, batch_size=1024,

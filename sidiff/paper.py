@@ -31,11 +31,13 @@ def _r(s: tuple[int, int, int, int], rate: float, t_all: float, t_suc: float) ->
     return PaperRow(s, rate, t_all, t_suc)
 
 
-#: The nine rows of Table I in the paper's order: (shape name, clearance [mm]).
+#: The nine rows of Table I in the paper's order: (shape name, clearance [mm]). The paper gives no clearance
+#: for the standard USB-A connector (it calls it "a large-clearance task"): its row is keyed by the
+#: clearance of ``envs/shapes/usb_a.toml`` (USB 2.0 nominal dimensions, 0.5 mm across the narrower width).
 TABLE_I_ROWS: tuple[tuple[str, float], ...] = (
     ("cuboid", 0.1), ("hexagonal_prism", 0.1), ("hexagonal_prism", 0.2), ("pentagonal_prism", 0.1),
     ("pentagonal_prism", 0.2), ("triangular_prism", 0.1), ("triangular_prism", 0.2), ("cylinder", 0.1),
-    ("usb_a", 0.1),
+    ("usb_a", 0.5),
 )
 
 #: Table I: method -> PaperRow per row. Method names follow the policy registry (``ours`` = SI-Diff,
@@ -97,7 +99,7 @@ PAPER_TABLE_I: dict[tuple[str, float], dict[str, PaperRow]] = {
         "forge": _r((22, 23, 20, 20), 88.5, 2.55, 2.10),
         "ours": _r((24, 24, 23, 23), 97.9, 1.85, 1.76),
     },
-    ("usb_a", 0.1): {
+    ("usb_a", 0.5): {
         "tacdiffusion": _r((17, 9, 5, 2), 34.3, 4.38, 1.30),
         "teacher-d": _r((21, 20, 19, 19), 82.3, 3.40, 2.84),
         "teacher-r": _r((22, 20, 20, 18), 83.3, 3.39, 2.94),

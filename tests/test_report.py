@@ -84,3 +84,14 @@ def test_empty_entry_is_named():
     e.update(success=[], time=[], offsets_m=[])
     with pytest.raises(ValueError, match="'ours' on 'cuboid' has no trials"):
         table_i([e])
+
+
+def test_table_i_rows_name_real_shapes_at_their_clearances():
+    """Each Table I row is a shipped shape at one of its clearances; USB-A at its own (nominal) one."""
+    from sidiff.paper import PAPER_TABLE_I, TABLE_I_ROWS
+    from sidiff.shapes import load_shape
+
+    assert set(TABLE_I_ROWS) == set(PAPER_TABLE_I) and len(TABLE_I_ROWS) == 9
+    for shape, mm in TABLE_I_ROWS:
+        assert load_shape(shape).name == shape and 0.05 <= mm <= 1.0
+    assert dict(TABLE_I_ROWS)["usb_a"] == round(1e3 * min(load_shape("usb_a").clearance), 6)

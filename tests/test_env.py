@@ -47,7 +47,7 @@ def test_partial_reset_touches_only_masked_worlds():
     assert not bool(out["done"].any())
 
 
-def test_stage_switch_at_3mm_shifts_desired_pose():
+def test_stage_switch_at_3mm_moves_the_desired_pose_into_the_hole():
     env = PegInHoleEnv("cuboid", num_envs=1, seed=0)
     env.reset(TensorDict({"offset": torch.zeros(1, 2)}, [1]))
     start_z = float(env._start_z[0])
@@ -62,7 +62,11 @@ def test_stage_switch_at_3mm_shifts_desired_pose():
             break
     assert modes[-1] == INSERTION and all(m == SEARCH for m in modes[:-1])
     assert z[-1] >= 3e-3 and all(v < 3e-3 for v in z[:-1])
-    assert float(env.sim.p_des[0, 2]) == pytest.approx(start_z - 0.017, abs=1e-9)
+    # the insertion stage starts from the pose where it begins (task.insertion_base "current"): 17 mm below
+    # the TCP at the switch, about 2 cm below the start in all
+    p, _ = env.sim.tcp_pose()
+    assert float(env.sim.p_des[0, 2]) == pytest.approx(float(p[0, 2]) - 0.017, abs=1e-9)
+    assert float(env.sim.p_des[0, 2]) <= start_z - 0.020 + 1e-9
 
 
 def test_truncation_at_6s():

@@ -42,6 +42,11 @@ def plot_heatmap(success: torch.Tensor, time: torch.Tensor, distances, trials: i
         ax.set_xlabel("region")
         ax.set_ylabel("initial misalignment [mm]")
         fig.colorbar(im, ax=ax, label=label)
+    return _save(plt, fig, title, path)
+
+
+def _save(plt, fig, title: str, path: str | Path) -> Path:
+    """Title, lay out, write ``path`` (PNG, parent folders made) and close ``fig``."""
     fig.suptitle(title, fontsize=9)
     fig.tight_layout()
     path = Path(path)
@@ -82,10 +87,4 @@ def plot_trace(trace: dict, path: str | Path, title: str = "") -> Path:
     if switch is not None:
         axes[0].annotate("search -> insertion", (switch, axes[0].get_ylim()[1]), fontsize=7, color="r",
                          ha="left", va="top")
-    fig.suptitle(title or ("success" if trace.get("success") else "failure"), fontsize=9)
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    return _save(plt, fig, title or ("success" if trace.get("success") else "failure"), path)

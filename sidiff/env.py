@@ -12,6 +12,7 @@ Keys (all with leading dimension ``num_envs``; names in :mod:`sidiff.layout`, fr
 | ``wrench_ext_raw`` | (n, 6) | float32 | the contact wrench itself, before the sensor model [N, N m] |
 | ``pose_error`` | (n, 5) | float32 | the trial's pose errors [rad]: grasp tilt x, y, hole tilt x, y, hole yaw |
 | ``reflex`` | (n, 1) | bool | the Franka-like reflex stopped the trial (sensed wrench or joint speed beyond limits) |
+| ``tip_pose`` | (n, 6) | float32 | peg tip centre from the hole's top-surface centre, B [m]; E's rotation vector |
 | ``time`` | (n, 1) | float32 | time since the trial's start [s] |
 | ``success`` | (n, 1) | bool | reached the insertion depth |
 | ``trial`` | (n, 1) | int64 | id of the world's current trial (``trial_seed`` given), else -1 |
@@ -179,6 +180,7 @@ class PegInHoleEnv(EnvBase):
             wrench_ext_raw=Unbounded((n, 6), dtype=f32),
             pose_error=Unbounded((n, 5), dtype=f32),
             reflex=Categorical(2, (n, 1), dtype=torch.bool),
+            tip_pose=Unbounded((n, 6), dtype=f32),
             wrench_in=Unbounded((n, 6), dtype=f32),
             wrench_res=Unbounded((n, 6), dtype=f32),
             time=Unbounded((n, 1), dtype=f32),
@@ -219,6 +221,7 @@ class PegInHoleEnv(EnvBase):
             "wrench_ext_raw": raw,
             "pose_error": self.sim.pose_error.to(f32, copy=True),
             "reflex": self.sim.reflexed[:, None].clone(),
+            "tip_pose": self.sim.tip_pose().to(f32),
             "time": self.sim.time[:, None].to(f32, copy=True),
             "success": self._success[:, None].clone(),
             "trial": self._trial[:, None].clone(),

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import torch
 
-__all__ = ["plot_heatmap", "plot_trace"]
+__all__ = ["plot_heatmap", "plot_trace", "plot_training_curve"]
 
 
 def _plt():
@@ -88,3 +88,29 @@ def plot_trace(trace: dict, path: str | Path, title: str = "") -> Path:
         axes[0].annotate("search -> insertion", (switch, axes[0].get_ylim()[1]), fontsize=7, color="r",
                          ha="left", va="top")
     return _save(plt, fig, title or ("success" if trace.get("success") else "failure"), path)
+
+
+def plot_training_curve(rows: list[dict], path: str | Path, curriculum=(), title: str = "PPO training") -> Path:
+    """The RL training curve: success rate of the trials that ended in each iteration and the mean reward
+    per action against environment frames, curriculum stages shaded. ``rows``: :mod:`sidiff.rl`'s
+    ``train_log.jsonl`` records (``frames``, ``success_rate``, ``reward``, ``stage``)."""
+    plt = _plt()
+    fig, axes = plt.subplots(2, 1, figsize=(7, 5), sharex=True)
+    if rows:
+        x = [r["frames"] for r in rows]
+        axes[0].plot(x, [float("nan") if r["success_rate"] is None else r["success_rate"] for r in rows],
+                     color="tab:green", marker=".", ms=3)
+        axes[1].plot(x, [r["reward"] for r in rows], color="tab:blue")
+        for s in sorted({r["stage"] for r in rows}):
+            xs = [r["frames"] for r in rows if r["stage"] == s]
+            label = f"{curriculum[s] * 1e3:g} mm" if s < len(curriculum) else f"stage {s}"
+            for ax in axes:
+                ax.axvspan(min(xs), max(xs), alpha=0.08 * (s + 1), color="gray")
+            axes[0].annotate(label, (min(xs), 1.0), fontsize=7, va="top")
+    axes[0].set_ylim(-0.02, 1.02)
+    axes[0].set_ylabel("success rate (ended trials)")
+    axes[1].set_ylabel("mean reward per action")
+    axes[1].set_xlabel("environment frames (actions x worlds)")
+    for ax in axes:
+        ax.grid(alpha=0.3)
+    return _save(plt, fig, title, path)

@@ -12,9 +12,11 @@ TensorDict policy for the env's worlds (teachers keep per-world state) built wit
 | ``insertion-teacher`` | single_stage | the wiggle insertion teacher alone (1kHz-BT) |
 | ``push-down`` | single_stage | a constant 7 N push along -z_E |
 | a checkpoint folder | two_stage with a mode token or search data, else single_stage | the trained DDPM |
+| a FORGE checkpoint folder (``kind: forge``) | single_stage | the PPO agent of :mod:`sidiff.forge` |
 | a ``*.onnx`` file | its sidecar's (default single_stage) | a user's policy, TacDiffusion's interface |
 
-Checkpoints load through ``sidiff.diffusion``, ONNX files through ``sidiff.onnx_policy``.
+Checkpoints load through ``sidiff.diffusion`` (FORGE ones through ``sidiff.forge``), ONNX files through
+``sidiff.onnx_policy``.
 """
 
 from __future__ import annotations
@@ -99,7 +101,10 @@ def _checkpoint_schedule(path: Path) -> str:
     import json  # noqa: PLC0415
 
     from sidiff.checkpoint import read_config  # noqa: PLC0415
+    from sidiff.forge import is_forge_checkpoint  # noqa: PLC0415
 
+    if is_forge_checkpoint(path):
+        return "single_stage"
     if read_config(path).use_mode:
         return "two_stage"
     counts = json.loads((path / "config.json").read_text()).get("train", {}).get("mode_counts")
@@ -115,6 +120,11 @@ def make_policy(name: str | Path, env, *, seed: int = 0):
     if is_checkpoint(name):
         from sidiff.checkpoint import load_checkpoint  # noqa: PLC0415
         from sidiff.diffusion import make_actor  # noqa: PLC0415
+        from sidiff.forge import ForgePolicy, is_forge_checkpoint, load_forge  # noqa: PLC0415
+
+        if is_forge_checkpoint(name):
+            net, _, cfg, _ = load_forge(name, device=env.device)
+            return ForgePolicy(net, cfg, env, seed=seed)
 
         policy, _ = load_checkpoint(name, device=env.device)
         return make_actor(policy.eval())

@@ -55,10 +55,20 @@ from sidiff.shapes import ShapeSpec, resolve_spec
 from sidiff.sim.backend import BACKENDS, PhysicsBackend, quat_multiply
 
 __all__ = ["PegInHoleSim", "PegInHoleSimWarp", "Signals", "SimulationBlowUp", "GRAPH_MODES", "make_sim",
-           "make_backend", "resolve_backend"]
+           "make_backend", "resolve_backend", "rotation_vector"]
 
 #: How :meth:`PegInHoleSim.policy_step` uses CUDA graphs on a graph-capable backend (:mod:`sidiff.sim.graphs`).
 GRAPH_MODES = ("auto", "whole", "split", "off")
+
+
+def rotation_vector(r: torch.Tensor) -> torch.Tensor:
+    """Rotation vectors (n, 3) [rad] of rotation matrices (n, 3, 3) (the log map; angles below pi)."""
+    vee = torch.stack([r[:, 2, 1] - r[:, 1, 2], r[:, 0, 2] - r[:, 2, 0], r[:, 1, 0] - r[:, 0, 1]], dim=1) / 2
+    s = vee.norm(dim=1, keepdim=True)
+    c = ((r[:, 0, 0] + r[:, 1, 1] + r[:, 2, 2] - 1) / 2)[:, None]
+    angle = torch.atan2(s, c)
+    scale = torch.where(s > 1e-9, angle / s.clamp_min(1e-12), 1.0 + s * s / 6)  # angle/sin(angle) -> 1 at 0
+    return vee * scale
 
 
 class SimulationBlowUp(RuntimeWarning):
@@ -523,6 +533,14 @@ class PegInHoleSim:
         """Current TCP position (n, 3) [m] and E orientation (n, 3, 3) in B (sim dtype and device)."""
         p, r, _ = self.kin.forward(self.backend.q_arm)
         return p, r
+
+    def tip_pose(self) -> torch.Tensor:
+        """The peg tip's pose (n, 6): its centre relative to the hole's top-surface centre, in B [m], then
+        E's orientation in B as a rotation vector [rad] (zero at a trial's start). Privileged state (a real
+        robot does not know where the hole is): rewards and FORGE-style estimates read it (sidiff.forge)."""
+        p, r = self.tcp_pose()
+        tip = p - self.tip_offset * r[:, :, 2] - self.hole_pos.to(p)
+        return torch.cat([tip, rotation_vector(r)], dim=1)
 
     def depth(self) -> torch.Tensor:
         """Depth of the peg tip below the hole's top surface (n,) [m] (negative: above it)."""

@@ -33,6 +33,7 @@ def main(argv: list[str] | None = None):
     ap.add_argument("--modes", type=int, nargs="+", choices=(0, 1), default=None,
                     help="train only on the samples of these modes (0 search, 1 insertion; default both)")
     ap.add_argument("--no-resume", action="store_true", help="start over instead of resuming OUT/last")
+    ap.add_argument("--no-progress", action="store_true", help="no progress bar")
     ap.add_argument("--extend", action="store_true",
                     help="resume OUT/last with another --epochs: the cosine is re-planned over the new epochs")
     add_config_args(ap, TrainConfig, group="training")
@@ -46,7 +47,8 @@ def main(argv: list[str] | None = None):
     if args.modes is not None:
         data = select_modes(data, args.modes)
         prov["modes"] = sorted(set(args.modes))
-    policy = train(data, args.out, pcfg, tcfg, provenance=prov, resume=not args.no_resume, extend=args.extend)
+    policy = train(data, args.out, pcfg, tcfg, provenance=prov, resume=not args.no_resume, extend=args.extend,
+                   progress=not args.no_progress)
     if os.environ.get("RANK", "0") == "0":
         print(f"checkpoint: {args.out}/last ({sum(p.numel() for p in policy.parameters()):,} parameters)")
     return policy

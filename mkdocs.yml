@@ -12,6 +12,7 @@ nav:
   - Teachers and collection: teachers.md
   - Policy, training, checkpoints: policy.md
   - Evaluation protocol: evaluation.md
+  - The FORGE-style RL baseline: forge.md
   - Scaling out (workers, DDP): distributed.md
   - Playback in Rerun: playback.md
   - Benchmarks: benchmarks.md

@@ -112,7 +112,7 @@ def test_placement_geometry():
 
 def test_collector_with_random_policy():
     env = PegInHoleEnv("cuboid", num_envs=2, seed=0)
-    collector = Collector(env, policy=None, frames_per_batch=8, total_frames=16)
+    collector = Collector(env, policy=None, frames_per_batch=8, total_frames=16, auto_register_policy_transforms=False)
     batches = list(collector)
     collector.shutdown()
     assert len(batches) == 2
@@ -151,7 +151,7 @@ def test_diffusion_actor_drives_a_collector():
 
     env = PegInHoleEnv("cuboid", num_envs=2, seed=0)
     actor = make_actor(ForceDiffusionPolicy(DiffusionConfig(hidden_dim=32)))
-    collector = Collector(env, policy=actor, frames_per_batch=4, total_frames=4)
+    collector = Collector(env, policy=actor, frames_per_batch=4, total_frames=4, auto_register_policy_transforms=False)
     batch = next(iter(collector))
     collector.shutdown()
     assert batch["action"].shape == (2, 2, 6) and bool(torch.isfinite(batch["action"]).all())

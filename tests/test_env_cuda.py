@@ -68,7 +68,8 @@ def test_collector_on_the_cuda_env():
     from torchrl.collectors import Collector
 
     env = _env("auto", 16)
-    coll = Collector(env, policy=None, frames_per_batch=16 * 20, total_frames=16 * 40)
+    coll = Collector(env, policy=None, frames_per_batch=16 * 20, total_frames=16 * 40,
+                     auto_register_policy_transforms=False)
     batches = list(coll)
     coll.shutdown()
     assert len(batches) == 2

@@ -52,7 +52,8 @@ def test_env_recorder_follows_a_collector(tmp_path):
 
     env = TransformedEnv(PegInHoleEnv("cuboid", num_envs=2, schedule="single_stage", max_time=0.05),
                          RerunRecorder(tmp_path / "c.rrd", worlds=[1]))
-    collector = Collector(env, policy=InsertionTeacher(2), frames_per_batch=24, total_frames=24)
+    collector = Collector(env, policy=InsertionTeacher(2), frames_per_batch=24, total_frames=24,
+                          auto_register_policy_transforms=False)
     list(collector)
     collector.shutdown()
     env.transform.close()

@@ -98,9 +98,17 @@ def plot_training_curve(rows: list[dict], path: str | Path, curriculum=(), title
     fig, axes = plt.subplots(2, 1, figsize=(7, 5), sharex=True)
     if rows:
         x = [r["frames"] for r in rows]
-        axes[0].plot(x, [float("nan") if r["success_rate"] is None else r["success_rate"] for r in rows],
-                     color="tab:green", marker=".", ms=3)
-        axes[1].plot(x, [r["reward"] for r in rows], color="tab:blue")
+        rate = [float("nan") if r["success_rate"] is None else r["success_rate"] for r in rows]
+        axes[0].plot(x, rate, color="tab:green", alpha=0.25, lw=0.8)
+        w = max(1, len(rows) // 30)  # a moving window over iterations, successes / ended trials within it
+        wins = [rows[max(0, i - w + 1):i + 1] for i in range(len(rows))]
+        ended = [sum(r["episodes"] for r in win) for win in wins]
+        won = [sum((r["success_rate"] or 0.0) * r["episodes"] for r in win) for win in wins]
+        axes[0].plot(x, [k / e if e else float("nan") for k, e in zip(won, ended, strict=True)], color="tab:green",
+                     label=f"over {w} iterations")
+        axes[0].legend(fontsize=7, loc="lower right")
+        axes[1].plot(x, [r["reward"] for r in rows], color="tab:blue", alpha=0.25, lw=0.8)
+        axes[1].plot(x, [sum(r["reward"] for r in win) / len(win) for win in wins], color="tab:blue")
         for s in sorted({r["stage"] for r in rows}):
             xs = [r["frames"] for r in rows if r["stage"] == s]
             label = f"{curriculum[s] * 1e3:g} mm" if s < len(curriculum) else f"stage {s}"

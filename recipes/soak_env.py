@@ -1,5 +1,6 @@
 """Soak (not a test): many policy ticks of PegInHoleEnv under a TorchRL collector with auto-resets, counting
-NaNs and blow-ups and following the memory (host RSS; on CUDA also the device's allocated memory).
+NaNs, reflex stops (an outcome) and numerical blow-ups (a bug) and following the memory (host RSS; on CUDA
+also the device's allocated memory).
 
     python recipes/soak_env.py --ticks 10000 --num-envs 8 --policy random
     python recipes/soak_env.py --ticks 1000000 --num-envs 4096 --device cuda --policy teacher-r
@@ -47,15 +48,18 @@ def main(argv: list[str] | None = None) -> dict:
     collector = Collector(env, policy=policy, frames_per_batch=per_batch * args.num_envs,
                           total_frames=per_batch * args.num_envs * args.reports, auto_register_policy_transforms=False)
     cuda = env.device.type == "cuda"
-    nan = blowups = trials = 0
+    nan = blowups = trials = reflexes = successes = 0
     rss0, rows, t0 = _rss_mb(), [], time.perf_counter()
     for k, batch in enumerate(collector):
         obs = batch["next", "observation"]
         nan += int((~torch.isfinite(obs)).any(dim=-1).sum())
         done = batch["next", "done"].reshape(-1)
         trials += int(done.sum())
-        early = batch["next", "time"].reshape(-1) < env.max_time - 1e-6  # truncated before the cut-off: a blow-up
-        blowups += int((batch["next", "truncated"].reshape(-1) & early).sum())
+        early = batch["next", "time"].reshape(-1) < env.max_time - 1e-6  # truncated before the cut-off
+        reflex = batch["next", "reflex"].reshape(-1) & done  # the Franka-like reflex stopped it: an outcome
+        reflexes += int(reflex.sum())
+        blowups += int((batch["next", "truncated"].reshape(-1) & early & ~reflex).sum())  # a numerical blow-up: a bug
+        successes += int((batch["next", "success"].reshape(-1) & done).sum())
         row = {"ticks": (k + 1) * per_batch, "rss_mb": round(_rss_mb(), 1),
                "wall_s": round(time.perf_counter() - t0, 1)}
         if cuda:
@@ -64,7 +68,8 @@ def main(argv: list[str] | None = None) -> dict:
         print(json.dumps(row), flush=True)
     collector.shutdown()
     summary = {"machine": machine_name(args.device), "worlds": args.num_envs, "ticks": args.ticks,
-               "policy": args.policy, "non_finite_observations": nan, "blow_ups": blowups, "trials_ended": trials,
+               "policy": args.policy, "non_finite_observations": nan, "blow_ups": blowups, "reflex_stops": reflexes,
+               "successes": successes, "trials_ended": trials,
                "rss_mb_start": round(rss0, 1), "rss_mb_peak": max(r["rss_mb"] for r in rows),
                "rss_mb_drift_second_half": round(rows[-1]["rss_mb"] - rows[len(rows) // 2]["rss_mb"], 1)}
     print(json.dumps(summary, indent=1))

@@ -63,9 +63,13 @@ def test_evaluate_recipe(tmp_path):
 @pytest.mark.slow
 def test_reproduce_recipe_chains_and_resumes(tmp_path):
     argv = ["--preset", "quick", "--out", str(tmp_path), "--search-trials", "4", "--insertion-trials", "2",
-            "--epochs", "1", "--trials", "1", "--regions", "1", "--distances-mm", "2", "--max-time", "2.0"]
+            "--epochs", "1", "--trials", "1", "--regions", "1", "--distances-mm", "2", "--max-time", "2.0",
+            "--forge", "--rl-iterations", "2"]
     written = _load("reproduce").main(argv)
     table = (tmp_path / "table1.md").read_text()
+    assert "| cuboid | 0.1 | forge | sim |" in table  # the FORGE baseline trained (PPO) and evaluated
+    assert "| cuboid | 0.1 | forge | paper | 23/24 | 23/24 | 23/24 | 19/24 | 91.7 |" in table
+    assert json.loads((tmp_path / "runs" / "forge" / "last" / "config.json").read_text())["train"]["iteration"] == 2
     assert "| cuboid | 0.1 | ours | sim | 1/1 |" in table or "| cuboid | 0.1 | ours | sim | 0/1 |" in table
     assert "| cuboid | 0.1 | teacher-r | paper | 22/24 | 22/24 | 21/24 | 20/24 | 88.5 |" in table
     assert "preset quick: 4 search + 2 insertion" in table

@@ -158,8 +158,11 @@ def train_forge(out: str | Path, cfg: ForgeConfig | None = None, ppo: PPOConfig 
                           critic_coeff=ppo.critic_coeff, normalize_advantage=True, loss_critic_type="smooth_l1")
     gae = GAE(gamma=ppo.gamma, lmbda=ppo.lmbda, value_network=critic, average_gae=False)
     optim = torch.optim.Adam(list(net.parameters()) + list(value.parameters()), lr=ppo.lr)
-    it = 0
+    from sidiff.checkpoint import code_revision  # noqa: PLC0415
+
+    it, rev0 = 0, code_revision()
     if state is not None:
+        rev0 = meta["train"].get("code_revision_at_start", "unknown")
         optim.load_state_dict(state["optimizer"])
         it = int(state["iteration"])
         torch.set_rng_state(state["rng"])
@@ -182,7 +185,8 @@ def train_forge(out: str | Path, cfg: ForgeConfig | None = None, ppo: PPOConfig 
         st = {"optimizer": optim.state_dict(), "iteration": it, "rng": torch.get_rng_state(),
               "cuda_rng": torch.cuda.get_rng_state(device) if device.type == "cuda" else None}
         save_forge(last, net, value, cfg, train={"ppo": ppo.to_dict(), "iteration": it, "frames": frames,
-                                                "stage": stage, "device": str(device)}, state=st)
+                                                "stage": stage, "device": str(device),
+                                                "code_revision_at_start": rev0}, state=st)
         from sidiff.figures import plot_training_curve  # noqa: PLC0415
 
         plot_training_curve(_read_log(log_path, it), out / "training_curve.png", ppo.curriculum)

@@ -221,3 +221,24 @@ def test_train_rl_recipe_names_bad_flags(tmp_path, capsys):
         recipe.run_recipe(recipe.main, ["--out", str(tmp_path / "x"), "--max-minutes", "-1"])
     assert exc.value.code == 2
     assert "--max-minutes must be positive, got -1.0" in capsys.readouterr().err
+
+
+def test_the_shipped_forge_checkpoint_loads_and_acts():
+    """checkpoints/forge-cuboid-cpu: strict load, the registry runs it single-stage, its F_ff within 10 N."""
+    from pathlib import Path
+
+    from sidiff.env import PegInHoleEnv
+    from sidiff.policies import make_policy, policy_schedule
+
+    ckpt = Path(__file__).resolve().parent.parent / "checkpoints" / "forge-cuboid-cpu"
+    actor, critic, cfg, meta = load_forge(ckpt)
+    assert meta["train"]["frames"] == 512_000 and meta["train"]["stage"] == 2
+    assert policy_schedule(str(ckpt)) == "single_stage"
+    env = PegInHoleEnv("cuboid", num_envs=2, schedule="single_stage")
+    pol = make_policy(str(ckpt), env)
+    td = env.reset(TensorDict({"offset": torch.tensor([[2e-3, 0.0], [0.0, -3e-3]], dtype=torch.float64)}, [2]))
+    for _ in range(10):
+        stepped = env.step(pol(td))
+        assert float(stepped["action"][:, :3].norm(dim=1).max()) <= cfg.eval_force_threshold + 1e-4
+        assert bool(((stepped["success_prob"] >= 0) & (stepped["success_prob"] <= 1)).all())
+        td = stepped["next"]

@@ -228,9 +228,10 @@ class ForgeTransform(Transform):
         sim = base.sim
         lo, hi = self.cfg.gain_scale
         scale = lo + (hi - lo) * torch.rand(n, 1, generator=self._gen, device=sim.device, dtype=sim.dtype)
-        k = sim._stiffness0 * scale
+        k0, d0 = sim.nominal_gains
+        k = k0 * scale
         k[:, 2] = 0.0
-        d = sim._damping0 * scale.sqrt()
+        d = d0 * scale.sqrt()
         sim.set_gains(stiffness=k, damping=d, mask=mask.to(sim.device))
         tensordict_reset.set(FORGE_OBS, obs.observe(tensordict_reset))
         tensordict_reset.set("force_violation", torch.zeros(n, 1, dtype=torch.bool, device=base.device))

@@ -356,6 +356,11 @@ class PegInHoleSim:
         q_yaw = torch.stack([torch.cos(0.5 * yaw), z, z, torch.sin(0.5 * yaw)], dim=-1)
         return quat_multiply(q_tilt, q_yaw)
 
+    @property
+    def nominal_gains(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """``[controller]``'s K and D (each (6,), sim dtype and device): what a reset restores."""
+        return self._stiffness0, self._damping0
+
     def set_gains(self, stiffness: torch.Tensor | None = None, damping: torch.Tensor | None = None,
                   mask: torch.Tensor | None = None) -> None:
         """Eq. 2's K and/or D (each (6,) or (num_envs, 6)) for the worlds in ``mask`` (default all), until

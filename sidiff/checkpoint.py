@@ -12,7 +12,8 @@ import torch
 
 from sidiff.diffusion import DiffusionConfig, ForceDiffusionPolicy
 
-__all__ = ["FORMAT_VERSION", "CheckpointError", "save_checkpoint", "load_checkpoint", "read_config", "code_revision"]
+__all__ = ["FORMAT_VERSION", "CheckpointError", "save_checkpoint", "load_checkpoint", "read_config", "read_meta",
+           "verify_weights", "write_checkpoint", "code_revision"]
 
 FORMAT_VERSION = 1
 
@@ -30,22 +31,20 @@ def code_revision() -> str:
         return "unknown"
 
 
-def save_checkpoint(path: str | Path, policy: ForceDiffusionPolicy, *, train: dict[str, Any] | None = None,
-                    provenance: dict[str, Any] | None = None, state: dict[str, Any] | None = None) -> Path:
-    """Write the checkpoint folder ``path``; ``state`` (optimiser etc.) goes to ``trainer.pt`` for resuming."""
+def write_checkpoint(path: str | Path, tensors: dict[str, torch.Tensor], meta: dict[str, Any],
+                     state: dict[str, Any] | None = None) -> Path:
+    """Write a checkpoint folder of any kind, each file atomically: ``model.safetensors`` (``tensors``),
+    ``config.json`` (``meta`` plus the weights' SHA-256) and, given ``state``, ``trainer.pt``."""
     from safetensors.torch import save_file  # noqa: PLC0415
+
+    from sidiff.data import file_sha256  # noqa: PLC0415
 
     path = Path(path)
     path.mkdir(parents=True, exist_ok=True)
-    tensors = {k: v.detach().cpu().contiguous() for k, v in policy.state_dict().items()}
     tmp = path / "model.safetensors.tmp"
-    save_file(tensors, str(tmp))
+    save_file({k: v.detach().cpu().contiguous() for k, v in tensors.items()}, str(tmp))
     tmp.replace(path / "model.safetensors")
-    from sidiff.data import file_sha256  # noqa: PLC0415
-
-    meta = {"format_version": FORMAT_VERSION, "policy": policy.cfg.to_dict(), "train": train or {},
-            "provenance": {"code_revision": code_revision(), **(provenance or {})},
-            "sha256": {"model.safetensors": file_sha256(path / "model.safetensors")}}
+    meta = {**meta, "sha256": {"model.safetensors": file_sha256(path / "model.safetensors")}}
     tmp_cfg = path / "config.json.tmp"
     tmp_cfg.write_text(json.dumps(meta, indent=2))
     tmp_cfg.replace(path / "config.json")
@@ -55,18 +54,46 @@ def save_checkpoint(path: str | Path, policy: ForceDiffusionPolicy, *, train: di
     return path
 
 
-def _meta(path: Path) -> tuple[dict, DiffusionConfig]:
-    """``(config_dict, policy config)`` of a checkpoint folder, checked."""
+def save_checkpoint(path: str | Path, policy: ForceDiffusionPolicy, *, train: dict[str, Any] | None = None,
+                    provenance: dict[str, Any] | None = None, state: dict[str, Any] | None = None) -> Path:
+    """Write the checkpoint folder ``path``; ``state`` (optimiser etc.) goes to ``trainer.pt`` for resuming."""
+    meta = {"format_version": FORMAT_VERSION, "policy": policy.cfg.to_dict(), "train": train or {},
+            "provenance": {"code_revision": code_revision(), **(provenance or {})}}
+    return write_checkpoint(path, policy.state_dict(), meta, state)
+
+
+def read_meta(path: str | Path, version: int = FORMAT_VERSION, kind: str = "checkpoint") -> dict:
+    """``config.json`` of a checkpoint folder (any kind: the DDPM's, FORGE's), checked: both files there,
+    valid JSON, format ``version``; ``kind`` names the checkpoint in the errors."""
+    path = Path(path)
     cfg_file, weights = path / "config.json", path / "model.safetensors"
     if not cfg_file.is_file() or not weights.is_file():
-        raise CheckpointError(f"{path} is not a sidiff checkpoint (needs config.json and model.safetensors)")
+        raise CheckpointError(f"{path} is not a sidiff {kind} (needs config.json and model.safetensors)")
     try:
         meta = json.loads(cfg_file.read_text())
     except json.JSONDecodeError as exc:
         raise CheckpointError(f"{cfg_file}: not valid JSON ({exc})") from exc
-    version = meta.get("format_version")
-    if version != FORMAT_VERSION:
-        raise CheckpointError(f"{path}: checkpoint format version {version!r}, this sidiff reads {FORMAT_VERSION}")
+    if meta.get("format_version") != version:
+        raise CheckpointError(f"{path}: {kind} format version {meta.get('format_version')!r}, this sidiff reads "
+                              f"{version}")
+    return meta
+
+
+def verify_weights(path: str | Path, meta: dict, *, required: bool = False) -> Path:
+    """``path/model.safetensors`` after checking it against the SHA-256 in ``meta`` (a checkpoint saved
+    without one passes unless ``required``)."""
+    from sidiff.data import file_sha256  # noqa: PLC0415
+
+    weights = Path(path) / "model.safetensors"
+    expected = meta.get("sha256", {}).get("model.safetensors")
+    if (expected is not None or required) and file_sha256(weights) != expected:
+        raise CheckpointError(f"{weights}: checksum mismatch (the file changed after it was saved: corrupted?)")
+    return weights
+
+
+def _meta(path: Path) -> tuple[dict, DiffusionConfig]:
+    """``(config_dict, policy config)`` of a checkpoint folder, checked."""
+    meta = read_meta(path)
     try:
         cfg = DiffusionConfig(**meta["policy"])
     except (KeyError, TypeError) as exc:
@@ -85,13 +112,7 @@ def load_checkpoint(path: str | Path, device: str | torch.device = "cpu") -> tup
 
     path = Path(path)
     meta, cfg = _meta(path)
-    weights = path / "model.safetensors"
-    expected = meta.get("sha256", {}).get("model.safetensors")
-    if expected is not None:
-        from sidiff.data import file_sha256  # noqa: PLC0415
-
-        if file_sha256(weights) != expected:
-            raise CheckpointError(f"{weights}: checksum mismatch (the file changed after it was saved: corrupted?)")
+    weights = verify_weights(path, meta)
     policy = ForceDiffusionPolicy(cfg)
     try:
         tensors = load_file(str(weights))

@@ -202,7 +202,8 @@ class PegInHoleEnv(EnvBase):
     def _z_disp(self, tcp_z: torch.Tensor) -> torch.Tensor:
         return self._start_z - tcp_z
 
-    def _obs_td(self, tcp_z: torch.Tensor) -> TensorDict:
+    def _obs_td(self, tcp: tuple[torch.Tensor, torch.Tensor]) -> TensorDict:
+        """The observation keys from the sim's state; ``tcp``: the TCP pose (n, 3), (n, 3, 3) just computed."""
         sig = self.sim.signals
         n = self.num_envs
         f32 = torch.float32
@@ -215,13 +216,13 @@ class PegInHoleEnv(EnvBase):
         return TensorDict({
             "observation": self.sim.observation().to(f32),
             "mode": self._mode[:, None].clone(),
-            "z_disp": self._z_disp(tcp_z)[:, None].to(f32),
+            "z_disp": self._z_disp(tcp[0][:, 2])[:, None].to(f32),
             "wrench_ext": ext, "wrench_in": inn, "wrench_res": inn + ext,
             "wrench_ext_mean": self.sim.f_ext_mean.to(f32, copy=True),
             "wrench_ext_raw": raw,
             "pose_error": self.sim.pose_error.to(f32, copy=True),
             "reflex": self.sim.reflexed[:, None].clone(),
-            "tip_pose": self.sim.tip_pose().to(f32),
+            "tip_pose": self.sim.tip_pose(tcp).to(f32),
             "time": self.sim.time[:, None].to(f32, copy=True),
             "success": self._success[:, None].clone(),
             "trial": self._trial[:, None].clone(),
@@ -259,17 +260,18 @@ class PegInHoleEnv(EnvBase):
             drawn = sample_pose_errors(n, self.sim.cfg.pose_error, self._rng)
         pose_error = drawn if pose_error is None else pose_error
         self.sim.reset(offsets, mask=mask, pose_error=pose_error.to(self.sim.device, self.sim.dtype))
-        p, _ = self.sim.tcp_pose()
+        tcp = self.sim.tcp_pose()
+        p = tcp[0]
         if self.schedule == "single_stage":
             self.sim.shift_desired_along_z(-self.sim.spec.single_stage_depth, mask=mask)
             if self.task.insertion_z == "feedforward":
-                self._zero_z_stiffness(mask)
+                self.zero_z_stiffness(mask)
         self._mode = torch.where(mask, INSERTION if self.schedule == "single_stage" else SEARCH, self._mode)
         self._start_z = torch.where(mask, p[:, 2], self._start_z)
         self._z_prev = torch.where(mask, 0.0, self._z_prev)
         self._success = self._success & ~mask
         self._reached = torch.where(mask, float("inf"), self._reached)
-        out = self._obs_td(p[:, 2])
+        out = self._obs_td(tcp)
         false = torch.zeros(n, 1, dtype=torch.bool, device=self.sim.device)
         out.update({"done": false, "terminated": false.clone(), "truncated": false.clone()})
         if tensordict is not None and not bool(mask.all()):
@@ -286,8 +288,8 @@ class PegInHoleEnv(EnvBase):
         if tuple(action.shape) != (n, L.ACT_DIM):
             raise ValueError(f"action must have shape ({n}, {L.ACT_DIM}), got {tuple(action.shape)}")
         self.sim.policy_step(action, self.decimation)  # validated there, cast to the sim's dtype
-        p, _ = self.sim.tcp_pose()
-        z = self._z_disp(p[:, 2])
+        tcp = self.sim.tcp_pose()
+        z = self._z_disp(tcp[0][:, 2])
         t = self.sim.time
         self._reached = torch.where(torch.isinf(self._reached) & (z >= self.switch_depth), t, self._reached)
         held = t - self._reached >= self.switch_hold - 1e-9
@@ -299,7 +301,7 @@ class PegInHoleEnv(EnvBase):
             else:
                 self.sim.shift_desired_along_z(shift, mask=switch)
             if self.task.insertion_z == "feedforward":
-                self._zero_z_stiffness(switch)
+                self.zero_z_stiffness(switch)
             self._mode = torch.where(switch, INSERTION, self._mode)
         reached = held if self.schedule == "search_only" else z >= self.success_depth
         newly = reached & ~self._success
@@ -309,7 +311,7 @@ class PegInHoleEnv(EnvBase):
         blown = self.sim.blown_up | self.sim.reflexed
         terminated = self._success.clone()
         truncated = ((self.sim.time >= self.max_time - 1e-9) | blown) & ~terminated
-        out = self._obs_td(p[:, 2])
+        out = self._obs_td(tcp)
         out.update({
             "reward": reward[:, None].to(torch.float32),
             "terminated": terminated[:, None],
@@ -318,7 +320,7 @@ class PegInHoleEnv(EnvBase):
         })
         return out
 
-    def _zero_z_stiffness(self, mask: torch.Tensor) -> None:
+    def zero_z_stiffness(self, mask: torch.Tensor) -> None:
         """K_z = 0 for the worlds in ``mask`` (the feed-forward insertion), until their next reset."""
         k = self.sim.stiffness.clone()
         k[:, 2] = 0.0

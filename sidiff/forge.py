@@ -360,12 +360,9 @@ class ForgePolicy:
 
     @torch.no_grad()
     def __call__(self, td: TensorDictBase) -> TensorDictBase:
-        sim = self.env.sim
         new = (td[L.TIME].reshape(-1) < 1e-9).to(self._ticks.device)
         self.observer.reset(td["tip_pose"], new)
-        k = sim.stiffness.clone()
-        k[:, 2] = 0.0
-        sim.set_gains(stiffness=k, mask=new.to(sim.device))
+        self.env.zero_z_stiffness(new.to(self.env.sim.device))
         self._ticks = torch.where(new, 0, self._ticks)
         self._stopped &= ~new
         act = self._ticks % self.ticks_per_action == 0
@@ -399,26 +396,13 @@ def save_forge(path: str | Path, actor: ForgeNet, critic: ValueNet, cfg: ForgeCo
                train: dict[str, Any] | None = None, state: dict[str, Any] | None = None) -> Path:
     """Write the checkpoint folder ``path``: ``model.safetensors`` (``actor.*``, ``critic.*``), ``config.json``
     (``kind: forge``, format version, the interface, training record, sha256) and ``trainer.pt`` (``state``)."""
-    from safetensors.torch import save_file  # noqa: PLC0415
+    from sidiff.checkpoint import code_revision, write_checkpoint  # noqa: PLC0415
 
-    from sidiff.checkpoint import code_revision  # noqa: PLC0415
-    from sidiff.data import file_sha256  # noqa: PLC0415
-
-    path = Path(path)
-    path.mkdir(parents=True, exist_ok=True)
-    tensors = {f"actor.{k}": v.detach().cpu().contiguous() for k, v in actor.state_dict().items()}
-    tensors.update({f"critic.{k}": v.detach().cpu().contiguous() for k, v in critic.state_dict().items()})
-    save_file(tensors, str(path / "model.safetensors.tmp"))
-    (path / "model.safetensors.tmp").replace(path / "model.safetensors")
-    if state is not None:
-        torch.save(state, path / "trainer.pt.tmp")
-        (path / "trainer.pt.tmp").replace(path / "trainer.pt")
+    tensors = {f"actor.{k}": v for k, v in actor.state_dict().items()}
+    tensors.update({f"critic.{k}": v for k, v in critic.state_dict().items()})
     meta = {"format_version": FORMAT_VERSION, "kind": "forge", "forge": cfg.to_dict(), "train": train or {},
-            "provenance": {"code_revision": code_revision()},
-            "sha256": {"model.safetensors": file_sha256(path / "model.safetensors")}}
-    (path / "config.json.tmp").write_text(json.dumps(meta, indent=2))
-    (path / "config.json.tmp").replace(path / "config.json")
-    return path
+            "provenance": {"code_revision": code_revision()}}
+    return write_checkpoint(path, tensors, meta, state)
 
 
 def load_forge(path: str | Path, device: str | torch.device = "cpu") -> tuple[ForgeNet, ValueNet, ForgeConfig, dict]:
@@ -426,28 +410,17 @@ def load_forge(path: str | Path, device: str | torch.device = "cpu") -> tuple[Fo
     ``(actor, critic, cfg, meta)``."""
     from safetensors.torch import load_file  # noqa: PLC0415
 
-    from sidiff.checkpoint import CheckpointError  # noqa: PLC0415
-    from sidiff.data import file_sha256  # noqa: PLC0415
+    from sidiff.checkpoint import CheckpointError, read_meta, verify_weights  # noqa: PLC0415
 
     path = Path(path)
-    cfg_file, weights = path / "config.json", path / "model.safetensors"
-    if not cfg_file.is_file() or not weights.is_file():
-        raise CheckpointError(f"{path} is not a checkpoint (needs config.json and model.safetensors)")
-    try:
-        meta = json.loads(cfg_file.read_text())
-    except json.JSONDecodeError as exc:
-        raise CheckpointError(f"{cfg_file}: not valid JSON ({exc})") from exc
+    meta = read_meta(path, FORMAT_VERSION, kind="FORGE checkpoint")
     if meta.get("kind") != "forge":
         raise CheckpointError(f"{path}: not a FORGE checkpoint (kind {meta.get('kind')!r})")
-    if meta.get("format_version") != FORMAT_VERSION:
-        raise CheckpointError(f"{path}: FORGE checkpoint format version {meta.get('format_version')!r}, this sidiff "
-                              f"reads {FORMAT_VERSION}")
-    if file_sha256(weights) != meta.get("sha256", {}).get("model.safetensors"):
-        raise CheckpointError(f"{weights}: checksum mismatch (the file changed after it was saved: corrupted?)")
+    weights = verify_weights(path, meta, required=True)
     try:
         cfg = ForgeConfig.from_dict(meta["forge"])
     except (KeyError, TypeError, ValueError) as exc:
-        raise CheckpointError(f"{cfg_file}: bad 'forge' config ({exc})") from exc
+        raise CheckpointError(f"{path / 'config.json'}: bad 'forge' config ({exc})") from exc
     tensors = load_file(str(weights))
     actor, critic = ForgeNet(cfg), ValueNet(cfg)
     try:

@@ -539,11 +539,12 @@ class PegInHoleSim:
         p, r, _ = self.kin.forward(self.backend.q_arm)
         return p, r
 
-    def tip_pose(self) -> torch.Tensor:
+    def tip_pose(self, tcp: tuple[torch.Tensor, torch.Tensor] | None = None) -> torch.Tensor:
         """The peg tip's pose (n, 6): its centre relative to the hole's top-surface centre, in B [m], then
         E's orientation in B as a rotation vector [rad] (zero at a trial's start). Privileged state (a real
-        robot does not know where the hole is): rewards and FORGE-style estimates read it (sidiff.forge)."""
-        p, r = self.tcp_pose()
+        robot does not know where the hole is): rewards and FORGE-style estimates read it (sidiff.forge).
+        ``tcp``: :meth:`tcp_pose`'s result when the caller has it (saves the forward kinematics)."""
+        p, r = tcp if tcp is not None else self.tcp_pose()
         tip = p - self.tip_offset * r[:, :, 2] - self.hole_pos.to(p)
         return torch.cat([tip, rotation_vector(r)], dim=1)
 

@@ -39,6 +39,9 @@ class DiffusionConfig:
             the TacDiffusion single-mode baseline.
         num_modes: size of the mode dictionary D (2).
         layers, heads: transformer depth and heads.
+        normalization: ``"global"`` (one mean / std of the observation and the action over all
+            samples, the default) or ``"per_mode"`` (one per mode: the search's large lateral forces and
+            the insertion's small wiggle each fill the unit range; needs ``use_mode``).
     """
 
     arch: str = "fc"
@@ -51,6 +54,7 @@ class DiffusionConfig:
     num_modes: int = NUM_MODES
     layers: int = 2
     heads: int = 4
+    normalization: str = "global"
 
     def __post_init__(self) -> None:
         if self.arch not in ("fc", "transformer"):
@@ -61,6 +65,10 @@ class DiffusionConfig:
             raise ValueError(f"need 0 < beta_start < beta_end < 1, got {self.beta_start}, {self.beta_end}")
         if self.embed_dim % self.heads:
             raise ValueError(f"embed_dim {self.embed_dim} must be divisible by heads {self.heads}")
+        if self.normalization not in ("global", "per_mode"):
+            raise ValueError(f"normalization must be 'global' or 'per_mode', got {self.normalization!r}")
+        if self.normalization == "per_mode" and not self.use_mode:
+            raise ValueError("normalization='per_mode' needs use_mode=True (the mode picks the statistics)")
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -178,23 +186,45 @@ class ForceDiffusionPolicy(nn.Module):
         self.cfg = cfg or DiffusionConfig()
         self.net = NoiseEstimator(self.cfg)
         self.schedule = DDPMSchedule(self.cfg.steps, self.cfg.beta_start, self.cfg.beta_end)
+        # (dim,) with global statistics, (num_modes, dim) per mode
+        lead = (self.cfg.num_modes,) if self.cfg.normalization == "per_mode" else ()
         for name, dim in (("obs", OBS_DIM), ("act", ACT_DIM)):
-            self.register_buffer(f"{name}_mean", torch.zeros(dim))
-            self.register_buffer(f"{name}_std", torch.ones(dim))
+            self.register_buffer(f"{name}_mean", torch.zeros(*lead, dim))
+            self.register_buffer(f"{name}_std", torch.ones(*lead, dim))
 
-    def set_normalization(self, obs: torch.Tensor, act: torch.Tensor) -> None:
-        """Fit mean/std of observations (N, 36) and actions (N, 6) from data."""
-        self.obs_mean.copy_(obs.float().mean(0))
-        self.obs_std.copy_(obs.float().std(0).clamp_min(1e-6))
-        self.act_mean.copy_(act.float().mean(0))
-        self.act_std.copy_(act.float().std(0).clamp_min(1e-6))
+    def set_normalization(self, obs: torch.Tensor, act: torch.Tensor, mode: torch.Tensor | None = None) -> None:
+        """Fit mean/std of observations (N, 36) and actions (N, 6) from data; with per-mode statistics
+        also from the samples' modes (N,) int64 (a mode without samples gets the global statistics)."""
+        obs, act = obs.float(), act.float()
+        stats = {"obs": obs, "act": act}
+        if self.cfg.normalization == "global":
+            for name, x in stats.items():
+                getattr(self, f"{name}_mean").copy_(x.mean(0))
+                getattr(self, f"{name}_std").copy_(x.std(0).clamp_min(1e-6))
+            return
+        if mode is None:
+            raise ValueError("normalization='per_mode' needs the samples' modes: set_normalization(obs, act, mode)")
+        mode = mode.reshape(-1).to(obs.device)
+        for m in range(self.cfg.num_modes):
+            sel = mode == m
+            for name, x in stats.items():
+                xm = x[sel] if int(sel.sum()) > 1 else x
+                getattr(self, f"{name}_mean")[m].copy_(xm.mean(0))
+                getattr(self, f"{name}_std")[m].copy_(xm.std(0).clamp_min(1e-6))
+
+    def _stats(self, name: str, mode: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
+        """Mean and std of ``name`` (``"obs"`` or ``"act"``): (dim,) global, or (B, dim) by each row's mode."""
+        mean, std = getattr(self, f"{name}_mean"), getattr(self, f"{name}_std")
+        if self.cfg.normalization == "per_mode":
+            idx = mode.clamp(0, self.cfg.num_modes - 1)
+            return mean[idx], std[idx]
+        return mean, std
 
     def _inputs(self, obs: torch.Tensor, mode: torch.Tensor | None, validate: bool = True):
         if obs.dim() != 2 or obs.shape[-1] != OBS_DIM:
             raise ValueError(f"observation must have shape (B, {OBS_DIM}), got {tuple(obs.shape)}")
-        obs_n = (obs.float() - self.obs_mean) / self.obs_std
         if not self.cfg.use_mode:
-            return obs_n, None
+            return (obs.float() - self.obs_mean) / self.obs_std, None
         if mode is None:
             raise ValueError("this policy is mode-conditioned: pass mode (B,) int64")
         mode = mode.reshape(-1).long()
@@ -204,13 +234,15 @@ class ForceDiffusionPolicy(nn.Module):
         if validate and bool(bad.any()):
             bad_vals = mode[bad].unique().tolist()
             raise ValueError(f"mode must lie in [0, {self.cfg.num_modes}), got bad values {bad_vals}")
-        return obs_n, mode
+        mean, std = self._stats("obs", mode)
+        return (obs.float() - mean) / std, mode
 
     def loss(self, obs: torch.Tensor, mode: torch.Tensor | None, action: torch.Tensor,
              generator: torch.Generator | None = None) -> torch.Tensor:
         """Eq. 6: E || eps_hat(e_m, o, a_t, t) - eps ||^2 over a batch."""
         obs_n, mode = self._inputs(obs, mode)
-        a0 = (action.float() - self.act_mean) / self.act_std
+        act_mean, act_std = self._stats("act", mode)
+        a0 = (action.float() - act_mean) / act_std
         b = a0.shape[0]
         t = torch.randint(0, self.cfg.steps, (b,), device=a0.device, generator=generator)
         eps = torch.randn(a0.shape, device=a0.device, generator=generator)
@@ -287,7 +319,8 @@ class ForceDiffusionPolicy(nn.Module):
                     a = a0
         else:
             raise ValueError(f"sampler must be 'ddpm' or 'ddim', got {sampler!r}")
-        return a * self.act_std + self.act_mean
+        act_mean, act_std = self._stats("act", mode)
+        return a * act_std + act_mean
 
     def _fused_fc(self):
         """Inference tables of the FC net: ``fused_step_tables`` with the action weight as (6, hidden),

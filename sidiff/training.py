@@ -154,7 +154,7 @@ def train(data, out_dir: str | Path, policy_cfg: DiffusionConfig | None = None, 
         with torch.random.fork_rng(devices=[]):  # the initial weights from the seed, the caller's RNG untouched
             torch.manual_seed(cfg.seed)
             policy = ForceDiffusionPolicy(policy_cfg or DiffusionConfig()).to(dev)
-        policy.set_normalization(obs.to(dev), act.to(dev))
+        policy.set_normalization(obs.to(dev), act.to(dev), mode.to(dev))
         state = None
     module: torch.nn.Module = _Loss(policy)
     if world > 1:

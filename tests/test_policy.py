@@ -103,6 +103,35 @@ def test_bad_policy_inputs():
         DiffusionConfig(arch="unet")
 
 
+def test_per_mode_normalization(tmp_path):
+    """Each mode's samples are scaled by their own statistics; a checkpoint keeps them; the DDPM output is
+    mapped back by the row's mode (an all-zero net gives each mode's action mean)."""
+    td = _imbalanced(200, 600)
+    td["action"][td["mode"] == 1] *= 0.05   # the insertion's small wiggle next to the search's large forces
+    cfg = DiffusionConfig(hidden_dim=32, normalization="per_mode")
+    pol = ForceDiffusionPolicy(cfg)
+    pol.set_normalization(td["observation"], td["action"], td["mode"])
+    assert pol.act_std.shape == (2, 6) and pol.obs_mean.shape == (2, 36)
+    for m in (0, 1):
+        sel = td["mode"] == m
+        assert torch.allclose(pol.act_std[m], td["action"][sel].std(0), rtol=1e-4)
+    assert float(pol.act_std[1].mean()) < 0.1 * float(pol.act_std[0].mean())
+    save_checkpoint(tmp_path / "ck", pol)
+    back, _ = load_checkpoint(tmp_path / "ck")
+    assert torch.equal(back.act_std, pol.act_std) and back.cfg.normalization == "per_mode"
+    for p in pol.net.parameters():
+        torch.nn.init.zeros_(p)  # eps_hat = 0: a_0 is the noise scaled and shifted by the mode's statistics
+    g = torch.Generator().manual_seed(0)
+    out = pol.sample(td["observation"][:400], td["mode"][:400] * 0 + torch.arange(400) % 2, generator=g)
+    assert float(out[1::2].std(0).mean()) < 0.2 * float(out[0::2].std(0).mean())
+    with pytest.raises(ValueError, match="per_mode"):
+        DiffusionConfig(normalization="per_mode", use_mode=False)
+    with pytest.raises(ValueError, match="normalization"):
+        DiffusionConfig(normalization="minmax")
+    with pytest.raises(ValueError, match="modes"):
+        pol.set_normalization(td["observation"], td["action"])
+
+
 def _conditional_error(policy, use_mode, swap=False):
     td = synthetic_two_mode(2000, seed=123, noise=0.0)
     obs, mode, target = td["observation"], td["mode"], td["action"]

@@ -39,9 +39,11 @@ class DiffusionConfig:
             the TacDiffusion single-mode baseline.
         num_modes: size of the mode dictionary D (2).
         layers, heads: transformer depth and heads.
-        normalization: ``"global"`` (one mean / std of the observation and the action over all
-            samples, the default) or ``"per_mode"`` (one per mode: the search's large lateral forces and
-            the insertion's small wiggle each fill the unit range; needs ``use_mode``).
+        normalization: ``"global"`` (one mean / std of the observation and of the action over all
+            samples, the default) or ``"per_mode"`` (the action's mean / std fitted per mode, so that the
+            search's large lateral forces and the insertion's small wiggle each fill the unit range; the
+            observation keeps global statistics, since the history frame after a mode switch still holds
+            the other mode's values; needs ``use_mode``).
     """
 
     arch: str = "fc"
@@ -186,45 +188,45 @@ class ForceDiffusionPolicy(nn.Module):
         self.cfg = cfg or DiffusionConfig()
         self.net = NoiseEstimator(self.cfg)
         self.schedule = DDPMSchedule(self.cfg.steps, self.cfg.beta_start, self.cfg.beta_end)
-        # (dim,) with global statistics, (num_modes, dim) per mode
+        # observation (36,); action (6,) with global statistics, (num_modes, 6) per mode
         lead = (self.cfg.num_modes,) if self.cfg.normalization == "per_mode" else ()
-        for name, dim in (("obs", OBS_DIM), ("act", ACT_DIM)):
-            self.register_buffer(f"{name}_mean", torch.zeros(*lead, dim))
-            self.register_buffer(f"{name}_std", torch.ones(*lead, dim))
+        for name, shape in (("obs", (OBS_DIM,)), ("act", (*lead, ACT_DIM))):
+            self.register_buffer(f"{name}_mean", torch.zeros(shape))
+            self.register_buffer(f"{name}_std", torch.ones(shape))
 
     def set_normalization(self, obs: torch.Tensor, act: torch.Tensor, mode: torch.Tensor | None = None) -> None:
-        """Fit mean/std of observations (N, 36) and actions (N, 6) from data; with per-mode statistics
-        also from the samples' modes (N,) int64 (a mode without samples gets the global statistics)."""
+        """Fit mean/std of observations (N, 36) and actions (N, 6) from data; with per-mode action
+        statistics also from the samples' modes (N,) int64 (a mode without samples gets the global ones).
+        A column that is constant within a mode (std clamped to 1e-6) is then reproduced exactly."""
         obs, act = obs.float(), act.float()
-        stats = {"obs": obs, "act": act}
+        self.obs_mean.copy_(obs.mean(0))
+        self.obs_std.copy_(obs.std(0).clamp_min(1e-6))
         if self.cfg.normalization == "global":
-            for name, x in stats.items():
-                getattr(self, f"{name}_mean").copy_(x.mean(0))
-                getattr(self, f"{name}_std").copy_(x.std(0).clamp_min(1e-6))
+            self.act_mean.copy_(act.mean(0))
+            self.act_std.copy_(act.std(0).clamp_min(1e-6))
             return
         if mode is None:
             raise ValueError("normalization='per_mode' needs the samples' modes: set_normalization(obs, act, mode)")
-        mode = mode.reshape(-1).to(obs.device)
+        mode = mode.reshape(-1).to(act.device)
         for m in range(self.cfg.num_modes):
             sel = mode == m
-            for name, x in stats.items():
-                xm = x[sel] if int(sel.sum()) > 1 else x
-                getattr(self, f"{name}_mean")[m].copy_(xm.mean(0))
-                getattr(self, f"{name}_std")[m].copy_(xm.std(0).clamp_min(1e-6))
+            xm = act[sel] if int(sel.sum()) > 1 else act
+            self.act_mean[m].copy_(xm.mean(0))
+            self.act_std[m].copy_(xm.std(0).clamp_min(1e-6))
 
-    def _stats(self, name: str, mode: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
-        """Mean and std of ``name`` (``"obs"`` or ``"act"``): (dim,) global, or (B, dim) by each row's mode."""
-        mean, std = getattr(self, f"{name}_mean"), getattr(self, f"{name}_std")
+    def _act_stats(self, mode: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
+        """The action's mean and std: (6,) global, or (B, 6) by each row's mode."""
         if self.cfg.normalization == "per_mode":
             idx = mode.clamp(0, self.cfg.num_modes - 1)
-            return mean[idx], std[idx]
-        return mean, std
+            return self.act_mean[idx], self.act_std[idx]
+        return self.act_mean, self.act_std
 
     def _inputs(self, obs: torch.Tensor, mode: torch.Tensor | None, validate: bool = True):
         if obs.dim() != 2 or obs.shape[-1] != OBS_DIM:
             raise ValueError(f"observation must have shape (B, {OBS_DIM}), got {tuple(obs.shape)}")
+        obs_n = (obs.float() - self.obs_mean) / self.obs_std
         if not self.cfg.use_mode:
-            return (obs.float() - self.obs_mean) / self.obs_std, None
+            return obs_n, None
         if mode is None:
             raise ValueError("this policy is mode-conditioned: pass mode (B,) int64")
         mode = mode.reshape(-1).long()
@@ -234,14 +236,13 @@ class ForceDiffusionPolicy(nn.Module):
         if validate and bool(bad.any()):
             bad_vals = mode[bad].unique().tolist()
             raise ValueError(f"mode must lie in [0, {self.cfg.num_modes}), got bad values {bad_vals}")
-        mean, std = self._stats("obs", mode)
-        return (obs.float() - mean) / std, mode
+        return obs_n, mode
 
     def loss(self, obs: torch.Tensor, mode: torch.Tensor | None, action: torch.Tensor,
              generator: torch.Generator | None = None) -> torch.Tensor:
         """Eq. 6: E || eps_hat(e_m, o, a_t, t) - eps ||^2 over a batch."""
         obs_n, mode = self._inputs(obs, mode)
-        act_mean, act_std = self._stats("act", mode)
+        act_mean, act_std = self._act_stats(mode)
         a0 = (action.float() - act_mean) / act_std
         b = a0.shape[0]
         t = torch.randint(0, self.cfg.steps, (b,), device=a0.device, generator=generator)
@@ -319,7 +320,7 @@ class ForceDiffusionPolicy(nn.Module):
                     a = a0
         else:
             raise ValueError(f"sampler must be 'ddpm' or 'ddim', got {sampler!r}")
-        act_mean, act_std = self._stats("act", mode)
+        act_mean, act_std = self._act_stats(mode)
         return a * act_std + act_mean
 
     def _fused_fc(self):

@@ -104,14 +104,14 @@ def test_bad_policy_inputs():
 
 
 def test_per_mode_normalization(tmp_path):
-    """Each mode's samples are scaled by their own statistics; a checkpoint keeps them; the DDPM output is
-    mapped back by the row's mode (an all-zero net gives each mode's action mean)."""
+    """Each mode's actions are scaled by their own statistics (the observation by global ones); a checkpoint
+    keeps them; the DDPM output is mapped back by the row's mode; a column constant in a mode stays so."""
     td = _imbalanced(200, 600)
     td["action"][td["mode"] == 1] *= 0.05   # the insertion's small wiggle next to the search's large forces
     cfg = DiffusionConfig(hidden_dim=32, normalization="per_mode")
     pol = ForceDiffusionPolicy(cfg)
     pol.set_normalization(td["observation"], td["action"], td["mode"])
-    assert pol.act_std.shape == (2, 6) and pol.obs_mean.shape == (2, 36)
+    assert pol.act_std.shape == (2, 6) and pol.obs_mean.shape == (36,)
     for m in (0, 1):
         sel = td["mode"] == m
         assert torch.allclose(pol.act_std[m], td["action"][sel].std(0), rtol=1e-4)
@@ -124,6 +124,10 @@ def test_per_mode_normalization(tmp_path):
     g = torch.Generator().manual_seed(0)
     out = pol.sample(td["observation"][:400], td["mode"][:400] * 0 + torch.arange(400) % 2, generator=g)
     assert float(out[1::2].std(0).mean()) < 0.2 * float(out[0::2].std(0).mean())
+    td["action"][td["mode"] == 1, 2] = 8.0   # a constant push along z in mode 1
+    pol.set_normalization(td["observation"], td["action"], td["mode"])
+    out = pol.sample(td["observation"][:8], torch.ones(8, dtype=torch.long), generator=g)
+    assert torch.allclose(out[:, 2], torch.full((8,), 8.0), atol=1e-4)
     with pytest.raises(ValueError, match="per_mode"):
         DiffusionConfig(normalization="per_mode", use_mode=False)
     with pytest.raises(ValueError, match="normalization"):

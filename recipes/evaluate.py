@@ -65,11 +65,21 @@ def main(argv: list[str] | None = None) -> dict:
     add_config_args(ap, ProtocolConfig, exclude=("distances",), group="protocol", base=load_protocol_config())
     add_config_args(ap, TaskConfig, group="task", base=load_task_config(),
                     exclude=("search_hold", "max_offset", "insertion_offset"))
+    ap.add_argument("--sampler", choices=("ddpm", "ddim"), default="ddpm",
+                    help="DDPM checkpoints' sampler (default ddpm: the paper's 50-step chain)")
+    ap.add_argument("--sampler-steps", type=positive_int, default=None, help="steps of the ddim sampler (default 10)")
+    ap.add_argument("--eta", type=float, default=0.0,
+                    help="ddim noise in [0, 1]: 0 deterministic, 1 the DDPM posterior's (default 0)")
     ap.add_argument("--out", default="outputs/eval", help="output folder (default outputs/eval)")
     ap.add_argument("--record", type=int, default=0, metavar="K",
                     help="save a Rerun recording of the first K trials per method and shape")
     ap.add_argument("--no-progress", action="store_true", help="no progress bars")
     args = ap.parse_args(argv)
+    if not 0.0 <= args.eta <= 1.0:
+        ap.error(f"--eta must lie in [0, 1], got {args.eta}")
+    if args.sampler == "ddpm" and (args.sampler_steps is not None or args.eta != 0.0):
+        ap.error("--sampler-steps and --eta apply to --sampler ddim")
+    sampling = {"sampler": args.sampler, "steps": args.sampler_steps, "eta": args.eta}
     extra = {} if args.distances_mm is None else {"distances": tuple(d * 1e-3 for d in args.distances_mm)}
     protocol = config_from_args(ProtocolConfig, args, base=load_protocol_config(), **extra)
     task = config_from_args(TaskConfig, args, base=load_task_config())
@@ -91,10 +101,11 @@ def main(argv: list[str] | None = None) -> dict:
             with torch.no_grad():
                 res = run_trials(method, offsets, shape=shape, clearance=args.clearance, num_envs=args.num_envs,
                                  task=task, device=args.device, record=rrd, record_worlds=args.record,
-                                 seed=args.seed, progress=not args.no_progress, schedule=args.schedule)
+                                 seed=args.seed, progress=not args.no_progress, schedule=args.schedule,
+                                 sampling=sampling)
             clearance_mm = 1e3 * (args.clearance if args.clearance is not None else min(load_shape(shape).clearance))
             results[key] = {"method": label, "source": method, "shape": shape, "clearance_mm": clearance_mm,
-                            "seed": args.seed, "success_rate": res.success_rate,
+                            "seed": args.seed, "sampling": sampling, "success_rate": res.success_rate,
                             "mean_time": res.mean_time, "mean_success_time": res.mean_success_time,
                             "trials": len(res.success), "success": res.success.tolist(), "time": res.time.tolist(),
                             "offsets_m": res.offsets.tolist(), "outcomes": res.outcomes,

@@ -97,7 +97,7 @@ class DDPMSchedule(nn.Module):
         # Host copies for the sampling loop (no device sync per step, CUDA-graph capturable).
         self.host = {k: v.tolist() for k, v in {"inv_sqrt_alpha": alphas.rsqrt(), "coef_eps": betas / (1 - abar).sqrt(),
                                                 "sigma": betas.sqrt(), "sqrt_abar": abar.sqrt(),
-                                                "sqrt_1m_abar": (1 - abar).sqrt()}.items()}
+                                                "sqrt_1m_abar": (1 - abar).sqrt(), "alpha_bar": abar}.items()}
 
     def add_noise(self, a0: torch.Tensor, t: torch.Tensor, eps: torch.Tensor) -> torch.Tensor:
         """q(a_t | a_0): sqrt(abar_t) a_0 + sqrt(1 - abar_t) eps, t (B,) int in [0, steps)."""
@@ -253,12 +253,15 @@ class ForceDiffusionPolicy(nn.Module):
     @torch.no_grad()
     def sample(self, obs: torch.Tensor, mode: torch.Tensor | None = None, *, sampler: str = "ddpm",
                steps: int | None = None, generator: torch.Generator | None = None,
-               validate: bool = True) -> torch.Tensor:
+               validate: bool = True, eta: float = 0.0) -> torch.Tensor:
         """Denoise a_N ~ N(0, I) to a_0 (Eq. 8) and return F_ff (B, 6).
 
         Args:
-            sampler: ``"ddpm"`` (the full 50-step chain of the paper) or ``"ddim"`` (deterministic,
-                ``steps`` evenly spaced steps, for faster inference).
+            sampler: ``"ddpm"`` (the full 50-step chain of the paper) or ``"ddim"`` (``steps`` evenly
+                spaced steps, for faster inference).
+            eta: the DDIM chain's noise: 0 deterministic (the probability-flow chain), 1 the DDPM
+                posterior's noise on the respaced steps (with ``steps`` = 50: the DDPM chain with the
+                posterior variance beta~ instead of ``"ddpm"``'s beta).
             validate: check shapes and mode values (a host sync; off inside CUDA-graph capture).
         """
         obs_n, mode = self._inputs(obs, mode, validate)
@@ -308,14 +311,21 @@ class ForceDiffusionPolicy(nn.Module):
                     a.add_(z[k], alpha=sigma[k])
         elif sampler == "ddim":
             n = steps or 10
+            if not 0.0 <= eta <= 1.0:
+                raise ValueError(f"eta must lie in [0, 1], got {eta!r}")
             ks = torch.linspace(self.cfg.steps - 1, 0, n).round().long().tolist()
+            abar = sch.host["alpha_bar"]
             for i, k in enumerate(ks):
                 eps = eps_at(a, k)
                 sa, s1 = sch.host["sqrt_abar"], sch.host["sqrt_1m_abar"]
                 a0 = (a - s1[k] * eps) / sa[k]
                 if i + 1 < len(ks):
                     kp = ks[i + 1]
-                    a = sa[kp] * a0 + s1[kp] * eps
+                    # sigma of the respaced DDPM posterior q(a_kp | a_k, a_0), scaled by eta
+                    sig = eta * math.sqrt((1 - abar[kp]) / (1 - abar[k]) * (1 - abar[k] / abar[kp]))
+                    a = sa[kp] * a0 + math.sqrt(max(0.0, 1 - abar[kp] - sig * sig)) * eps
+                    if sig > 0:
+                        a = a + sig * torch.randn(a.shape, device=a.device, generator=generator)
                 else:
                     a = a0
         else:
@@ -344,10 +354,30 @@ class ForceDiffusionPolicy(nn.Module):
         return self.sample(observation, mode).to(observation.dtype)
 
 
-def make_actor(policy: ForceDiffusionPolicy):
+class _Sampling(nn.Module):
+    """``policy.sample`` with fixed sampler settings as a ``forward`` (observation, mode) -> F_ff."""
+
+    def __init__(self, policy: ForceDiffusionPolicy, sampler: str, steps: int | None, eta: float) -> None:
+        super().__init__()
+        self.policy, self.kwargs = policy, {"sampler": sampler, "steps": steps, "eta": eta}
+
+    def forward(self, observation: torch.Tensor, mode: torch.Tensor | None = None) -> torch.Tensor:
+        return self.policy.sample(observation, mode, **self.kwargs).to(observation.dtype)
+
+
+def make_actor(policy: ForceDiffusionPolicy, *, sampler: str = "ddpm", steps: int | None = None,
+               eta: float = 0.0):
     """Wrap the policy as a ``TensorDictModule``: in_keys (``observation``, ``mode``) -> ``action``,
-    usable as the policy of a ``torchrl.collectors.Collector``."""
+    usable as the policy of a ``torchrl.collectors.Collector``. ``sampler``, ``steps`` and ``eta`` are
+    those of :meth:`ForceDiffusionPolicy.sample` (default: the paper's 50-step DDPM chain)."""
     from tensordict.nn import TensorDictModule  # noqa: PLC0415
 
+    if sampler not in ("ddpm", "ddim"):
+        raise ValueError(f"sampler must be 'ddpm' or 'ddim', got {sampler!r}")
+    if steps is not None and (isinstance(steps, bool) or not isinstance(steps, int) or steps < 1):
+        raise ValueError(f"steps must be a positive int, got {steps!r}")
+    if not 0.0 <= eta <= 1.0:
+        raise ValueError(f"eta must lie in [0, 1], got {eta!r}")
     in_keys = ["observation", "mode"] if policy.cfg.use_mode else ["observation"]
-    return TensorDictModule(policy, in_keys=in_keys, out_keys=["action"])
+    module = policy if (sampler, steps, eta) == ("ddpm", None, 0.0) else _Sampling(policy, sampler, steps, eta)
+    return TensorDictModule(module, in_keys=in_keys, out_keys=["action"])

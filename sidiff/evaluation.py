@@ -84,7 +84,8 @@ class TrialResults:
 def run_trials(policy: str | Path | Callable[[int], Callable], offsets: torch.Tensor, *, shape: str = "cuboid",
                clearance: float | None = None, num_envs: int = 32, schedule: str | None = None,
                progress: bool = True, record: str | Path | None = None, record_worlds: int = 0, seed: int = 0,
-               on_step: Callable | None = None, first_trial: int = 0, **env_kwargs) -> TrialResults:
+               on_step: Callable | None = None, first_trial: int = 0, sampling: dict | None = None,
+               **env_kwargs) -> TrialResults:
     """Run one trial per row of ``offsets`` (T, 2) [m], ``num_envs`` at a time, until each ends (success,
     the task's cut-off or a blow-up).
 
@@ -100,6 +101,8 @@ def run_trials(policy: str | Path | Callable[[int], Callable], offsets: torch.Te
             policy's sampling noise (torch's RNG is
             forked per batch and seeded with ``seed`` + the batch's first trial: the caller's RNG is left as it
             was, and the same call gives the same trials).
+        sampling: a DDPM checkpoint's sampler settings (``{"sampler": "ddim", "steps": 10, "eta": 1.0}``;
+            :func:`sidiff.diffusion.make_actor`); default the 50-step DDPM chain.
         first_trial: the trial index of ``offsets``' first row (its pose errors and seeds are those of that
             trial of a larger run: a run split into parts gives the same trials).
         on_step: called as ``on_step(td, first)`` after every env step, with the step's TensorDict (the policy's
@@ -116,11 +119,12 @@ def run_trials(policy: str | Path | Callable[[int], Callable], offsets: torch.Te
     with torch.random.fork_rng(devices=[device.index or 0] if device.type == "cuda" else []):
         return _run_trials(policy, offsets, named, shape=shape, clearance=clearance, num_envs=num_envs,
                            schedule=schedule, progress=progress, record=record, record_worlds=record_worlds,
-                           seed=seed, on_step=on_step, first_trial=first_trial, **env_kwargs)
+                           seed=seed, on_step=on_step, first_trial=first_trial, sampling=sampling,
+                           **env_kwargs)
 
 
 def _run_trials(policy, offsets: torch.Tensor, named: bool, *, shape, clearance, num_envs, schedule, progress,
-                record, record_worlds, seed, on_step, first_trial, **env_kwargs) -> TrialResults:
+                record, record_worlds, seed, on_step, first_trial, sampling=None, **env_kwargs) -> TrialResults:
     from sidiff.policies import make_policy  # noqa: PLC0415
 
     total = offsets.shape[0]
@@ -143,7 +147,7 @@ def _run_trials(policy, offsets: torch.Tensor, named: bool, *, shape, clearance,
 
                 env = TransformedEnv(env, RerunRecorder(record, worlds=list(range(min(record_worlds, n)))))
         base = env.base_env if isinstance(env, TransformedEnv) else env
-        pol = make_policy(policy, base, seed=seed + first_trial + start) if named else policy(n)
+        pol = make_policy(policy, base, seed=seed + first_trial + start, sampling=sampling) if named else policy(n)
         err = torch.cat([sample_pose_errors(1, base.sim.cfg.pose_error,
                                             trial_generator(seed, first_trial + start + i))
                          for i in range(n)])

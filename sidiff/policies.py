@@ -111,9 +111,11 @@ def _checkpoint_schedule(path: Path) -> str:
     return "two_stage" if counts and int(counts[0]) > 0 else "single_stage"
 
 
-def make_policy(name: str | Path, env, *, seed: int = 0):
+def make_policy(name: str | Path, env, *, seed: int = 0, sampling: dict | None = None):
     """A fresh policy of method ``name`` for ``env`` (a ``PegInHoleEnv``: its ``num_envs``, ``tick_dt``,
-    ``task`` and ``device``); ``seed`` seeds a randomized teacher's draws."""
+    ``task`` and ``device``); ``seed`` seeds a randomized teacher's draws. ``sampling``: the DDPM
+    checkpoints' sampler settings (``sampler``, ``steps``, ``eta`` of :func:`sidiff.diffusion.make_actor`;
+    ignored by the other methods)."""
     name = _canonical(name)
     if str(name) in _REGISTRY:
         return _REGISTRY[str(name)].factory(env, seed)
@@ -127,7 +129,7 @@ def make_policy(name: str | Path, env, *, seed: int = 0):
             return ForgePolicy(net, cfg, env, seed=seed)
 
         policy, _ = load_checkpoint(name, device=env.device)
-        return make_actor(policy.eval())
+        return make_actor(policy.eval(), **(sampling or {}))
     if is_onnx(name):
         from sidiff.onnx_policy import OnnxPolicy  # noqa: PLC0415
 

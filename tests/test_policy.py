@@ -213,6 +213,26 @@ def test_fused_ddpm_chain_equals_the_textbook_chain(batch):
     assert torch.allclose(fast, ref, atol=1e-4), (fast - ref).abs().max()
 
 
+def test_ddim_eta():
+    """eta = 1 on all 50 steps draws from the DDPM chain's distribution (the shipped checkpoint, one
+    observation, 4,000 draws: per-axis mean and std within 8 % of the action's std); eta is checked."""
+    from sidiff.checkpoint import load_checkpoint
+
+    pol, _ = load_checkpoint("checkpoints/sidiff-cuboid")
+    obs = torch.zeros(4000, 36)
+    obs[:, 2] = obs[:, 20] = 7.0   # pressing on the surface with 7 N
+    mode = torch.zeros(4000, dtype=torch.long)
+    g = torch.Generator().manual_seed(0)
+    ddpm = pol.sample(obs, mode, generator=g)
+    eta1 = pol.sample(obs, mode, sampler="ddim", steps=50, eta=1.0, generator=g)
+    scale = pol.act_std
+    assert float(ddpm[:, :2].std(0).min()) > 0.5   # a spread to compare
+    assert torch.all((ddpm.mean(0) - eta1.mean(0)).abs() < 0.08 * scale)
+    assert torch.all((ddpm.std(0) - eta1.std(0)).abs() < 0.08 * scale)
+    with pytest.raises(ValueError, match="eta"):
+        pol.sample(obs[:2], mode[:2], sampler="ddim", eta=1.5)
+
+
 def test_the_shipped_checkpoint_loads_and_acts():
     """checkpoints/sidiff-cuboid: strict load (format version, checksum), a mode-conditioned FC DDPM-50 that
     gives finite F_ff for both modes; its model card names its data and figures."""

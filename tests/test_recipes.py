@@ -92,3 +92,27 @@ def test_main_job_evaluates_the_shipped_checkpoint(tmp_path):
     assert paper_row in (tmp_path / "table1.md").read_text()
     assert (tmp_path / "heatmap_ours_cuboid.png").stat().st_size > 1000
     assert (tmp_path / "episodes_ours_cuboid.rrd").stat().st_size > 10_000
+
+
+def test_evaluate_recipe_sampler_flags(tmp_path, monkeypatch):
+    """--sampler / --sampler-steps / --eta reach the DDPM checkpoint's actor; a bad combination exits 2."""
+    import sidiff.diffusion as diffusion
+
+    seen = []
+    real = diffusion.ForceDiffusionPolicy.sample
+
+    def spy(self, obs, mode=None, **kw):
+        seen.append((kw.get("sampler"), kw.get("steps"), kw.get("eta")))
+        return real(self, obs, mode, **kw)
+
+    monkeypatch.setattr(diffusion.ForceDiffusionPolicy, "sample", spy)
+    ckpt = RECIPES.parent / "checkpoints" / "sidiff-cuboid"
+    res = _load("evaluate").main(["--method", f"ddim={ckpt}", "--trials", "1", "--regions", "1", "--distances-mm", "2",
+                                  "--max-time", "0.05", "--num-envs", "1", "--out", str(tmp_path), "--no-progress",
+                                  "--sampler", "ddim", "--sampler-steps", "4", "--eta", "1"])
+    assert seen and set(seen) == {("ddim", 4, 1.0)}
+    assert res["ddim/cuboid"]["sampling"] == {"sampler": "ddim", "steps": 4, "eta": 1.0}
+    for bad in (["--eta", "2", "--sampler", "ddim"], ["--eta", "0.5"]):
+        with pytest.raises(SystemExit) as e:
+            _load("evaluate").main(["--method", str(ckpt), "--out", str(tmp_path), *bad])
+        assert e.value.code == 2

@@ -28,18 +28,18 @@ def _time(fn, sync, min_s: float = 1.0) -> float:
     return n / (time.perf_counter() - t0)
 
 
-def _bf16_row(policy, obs, mode, sampler, steps, label, sync) -> None:
+def _bf16_row(policy, obs, mode, sampler, steps, label, sync, eta: float = 0.0) -> None:
     """CUDA graph of the chain under bf16 autocast; prints its rate and the mean |F_ff| deviation
     from the fp32 chain with the same noise draws [N, N m]."""
     def chain(gen=None):
         with torch.autocast("cuda", dtype=torch.bfloat16):
-            return policy.sample(obs, mode, sampler=sampler, steps=steps, validate=False, generator=gen)
+            return policy.sample(obs, mode, sampler=sampler, steps=steps, validate=False, generator=gen, eta=eta)
 
     with torch.no_grad():
         def seeded():
             return torch.Generator(obs.device).manual_seed(1)
 
-        ref = policy.sample(obs, mode, sampler=sampler, steps=steps, generator=seeded())
+        ref = policy.sample(obs, mode, sampler=sampler, steps=steps, generator=seeded(), eta=eta)
         low = chain(seeded()).float()
         dev = float((low - ref).abs().mean())
         stream = torch.cuda.Stream()
@@ -63,6 +63,8 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--arch", default="fc", choices=["fc", "transformer"])
     ap.add_argument("--threads", type=int, default=None)
     ap.add_argument("--ddim-steps", type=int, default=10)
+    ap.add_argument("--eta", type=float, default=1.0,
+                    help="also time DDIM with this noise (the respaced DDPM posterior's at 1; 0: skip the row)")
     ap.add_argument("--tf32", action="store_true", help="allow TF32 matmuls on CUDA")
     ap.add_argument("--bf16", action="store_true",
                     help="also time the chain under bf16 autocast (CUDA), with its deviation from fp32 stated")
@@ -82,13 +84,16 @@ def main(argv: list[str] | None = None) -> None:
     for b in args.batch:
         obs = torch.randn(b, 36, device=dev)
         mode = torch.randint(0, 2, (b,), device=dev)
-        for sampler, steps in (("ddpm", None), ("ddim", args.ddim_steps)):
+        rows = [("ddpm", None, 0.0), ("ddim", args.ddim_steps, 0.0)]
+        if args.eta > 0:
+            rows.append(("ddim", args.ddim_steps, args.eta))
+        for sampler, steps, eta in rows:
             with torch.inference_mode():
-                def run(o=obs, m=mode, smp=sampler, k=steps):
-                    return policy.sample(o, m, sampler=smp, steps=k)
+                def run(o=obs, m=mode, smp=sampler, k=steps, e=eta):
+                    return policy.sample(o, m, sampler=smp, steps=k, eta=e)
 
                 rate = _time(run, sync)
-            label = "DDPM-50" if sampler == "ddpm" else f"DDIM-{steps}"
+            label = "DDPM-50" if sampler == "ddpm" else f"DDIM-{steps}" + (f", eta {eta:g}" if eta else "")
             print(f"| {b} | {label} | eager | {rate:,.1f} | {rate * b:,.0f} |")
             if dev.type == "cuda":
                 graph = torch.cuda.CUDAGraph()
@@ -97,15 +102,15 @@ def main(argv: list[str] | None = None) -> None:
                 stream.wait_stream(torch.cuda.current_stream())
                 with torch.cuda.stream(stream), torch.no_grad():
                     for _ in range(3):
-                        policy.sample(s_obs, s_mode, sampler=sampler, steps=steps, validate=False)
+                        policy.sample(s_obs, s_mode, sampler=sampler, steps=steps, validate=False, eta=eta)
                 torch.cuda.current_stream().wait_stream(stream)
                 with torch.no_grad(), torch.cuda.graph(graph):
-                    out = policy.sample(s_obs, s_mode, sampler=sampler, steps=steps, validate=False)
+                    out = policy.sample(s_obs, s_mode, sampler=sampler, steps=steps, validate=False, eta=eta)
                 rate = _time(graph.replay, sync)
                 assert out.shape == (b, 6)
                 print(f"| {b} | {label} | CUDA graph | {rate:,.1f} | {rate * b:,.0f} |")
                 if args.bf16:
-                    _bf16_row(policy, s_obs, s_mode, sampler, steps, label, sync)
+                    _bf16_row(policy, s_obs, s_mode, sampler, steps, label, sync, eta)
 
 
 if __name__ == "__main__":

@@ -146,10 +146,15 @@ def train(data, out_dir: str | Path, policy_cfg: DiffusionConfig | None = None, 
     obs, act, mode = data["observation"].float(), data["action"].float(), data["mode"].reshape(n).long()
     last = out / "last"
     start_epoch = 0
+    from sidiff.checkpoint import code_revision  # noqa: PLC0415
+
+    rev0 = code_revision()  # the revision the run started on; each save also records its own
     if resume and (last / "trainer.pt").is_file():
         policy, meta = load_checkpoint(last, dev)
         state = torch.load(last / "trainer.pt", weights_only=False)
         start_epoch = int(state["epoch"])
+        prov0 = meta.get("provenance", {})
+        rev0 = prov0.get("code_revision_at_start", prov0.get("code_revision", "unknown"))
     else:
         with torch.random.fork_rng(devices=[]):  # the initial weights from the seed, the caller's RNG untouched
             torch.manual_seed(cfg.seed)
@@ -250,7 +255,8 @@ def train(data, out_dir: str | Path, policy_cfg: DiffusionConfig | None = None, 
                 dist.all_gather_object(gens, gen.get_state())
                 dist.all_gather_object(noise, noise_gen.get_state().cpu())
             if lead:
-                save_checkpoint(last, policy, train=train_meta, provenance=provenance,
+                save_checkpoint(last, policy, train=train_meta,
+                                provenance={**(provenance or {}), "code_revision_at_start": rev0},
                                 state={"epoch": epoch + 1, "optimizer": opt.state_dict(), "lr_segments": segments,
                                        "total_steps": total, "generator": gens[0], "generators": gens,
                                        "noise_generators": noise})

@@ -172,11 +172,17 @@ def test_training_resumes(tmp_path):
     train(data, tmp_path, DiffusionConfig(hidden_dim=32), TrainConfig(**{**cfg.__dict__, "epochs": 2}),
           progress=False)
     lines = (tmp_path / "train_log.jsonl").read_text().splitlines()
+    cfg_file = tmp_path / "last" / "config.json"
+    meta = json.loads(cfg_file.read_text())
+    assert meta["provenance"]["code_revision_at_start"] == meta["provenance"]["code_revision"]
+    meta["provenance"]["code_revision_at_start"] = "abc123"   # as if started on another revision
+    cfg_file.write_text(json.dumps(meta))
     with pytest.raises(ValueError, match="extend"):   # another --epochs must be explicit
         train(data, tmp_path, DiffusionConfig(hidden_dim=32), cfg, progress=False)
     train(data, tmp_path, DiffusionConfig(hidden_dim=32), cfg, progress=False, extend=True)
     lines = (tmp_path / "train_log.jsonl").read_text().splitlines()
     assert [json.loads(x)["epoch"] for x in lines] == [2, 4]
+    assert json.loads(cfg_file.read_text())["provenance"]["code_revision_at_start"] == "abc123"  # kept across resumes
 
 
 def test_fused_fc_sampling_equals_the_plain_network():

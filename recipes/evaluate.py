@@ -23,6 +23,7 @@ import torch
 
 from sidiff.cli import add_common_args, add_config_args, config_from_args, positive_int, run_recipe
 from sidiff.config import ProtocolConfig, TaskConfig, load_protocol_config, load_task_config
+from sidiff.diffusion import check_sampling
 from sidiff.env import SCHEDULES
 from sidiff.evaluation import run_trials
 from sidiff.figures import plot_heatmap
@@ -75,8 +76,10 @@ def main(argv: list[str] | None = None) -> dict:
                     help="save a Rerun recording of the first K trials per method and shape")
     ap.add_argument("--no-progress", action="store_true", help="no progress bars")
     args = ap.parse_args(argv)
-    if not 0.0 <= args.eta <= 1.0:
-        ap.error(f"--eta must lie in [0, 1], got {args.eta}")
+    try:
+        check_sampling(args.sampler, args.sampler_steps, args.eta)
+    except ValueError as exc:
+        ap.error(f"--sampler/--sampler-steps/--eta: {exc}")
     if args.sampler == "ddpm" and (args.sampler_steps is not None or args.eta != 0.0):
         ap.error("--sampler-steps and --eta apply to --sampler ddim")
     sampling = {"sampler": args.sampler, "steps": args.sampler_steps, "eta": args.eta}

@@ -76,6 +76,16 @@ class DiffusionConfig:
         return asdict(self)
 
 
+def check_sampling(sampler: str, steps: int | None, eta: float) -> None:
+    """Raise ``ValueError`` naming a bad sampler setting (those of :meth:`ForceDiffusionPolicy.sample`)."""
+    if sampler not in ("ddpm", "ddim"):
+        raise ValueError(f"sampler must be 'ddpm' or 'ddim', got {sampler!r}")
+    if steps is not None and (isinstance(steps, bool) or not isinstance(steps, int) or steps < 1):
+        raise ValueError(f"steps must be a positive int, got {steps!r}")
+    if not 0.0 <= eta <= 1.0:
+        raise ValueError(f"eta must lie in [0, 1], got {eta!r}")
+
+
 class DDPMSchedule(nn.Module):
     """Linear-beta DDPM schedule (buffers, so it moves with the model)."""
 
@@ -264,6 +274,7 @@ class ForceDiffusionPolicy(nn.Module):
                 posterior variance beta~ instead of ``"ddpm"``'s beta).
             validate: check shapes and mode values (a host sync; off inside CUDA-graph capture).
         """
+        check_sampling(sampler, steps, eta)
         obs_n, mode = self._inputs(obs, mode, validate)
         prepared = self.net.prepare(self.net.condition(obs_n, mode))
         b = obs_n.shape[0]
@@ -309,15 +320,11 @@ class ForceDiffusionPolicy(nn.Module):
                 a = torch.add(a, eps, alpha=-coef[k]).mul_(inv_sqrt_alpha[k])
                 if k > 0:
                     a.add_(z[k], alpha=sigma[k])
-        elif sampler == "ddim":
-            n = steps or 10
-            if not 0.0 <= eta <= 1.0:
-                raise ValueError(f"eta must lie in [0, 1], got {eta!r}")
-            ks = torch.linspace(self.cfg.steps - 1, 0, n).round().long().tolist()
-            abar = sch.host["alpha_bar"]
+        else:  # ddim
+            ks = torch.linspace(self.cfg.steps - 1, 0, steps or 10).round().long().tolist()
+            abar, sa, s1 = sch.host["alpha_bar"], sch.host["sqrt_abar"], sch.host["sqrt_1m_abar"]
             for i, k in enumerate(ks):
                 eps = eps_at(a, k)
-                sa, s1 = sch.host["sqrt_abar"], sch.host["sqrt_1m_abar"]
                 a0 = (a - s1[k] * eps) / sa[k]
                 if i + 1 < len(ks):
                     kp = ks[i + 1]
@@ -328,8 +335,6 @@ class ForceDiffusionPolicy(nn.Module):
                         a = a + sig * torch.randn(a.shape, device=a.device, generator=generator)
                 else:
                     a = a0
-        else:
-            raise ValueError(f"sampler must be 'ddpm' or 'ddim', got {sampler!r}")
         act_mean, act_std = self._act_stats(mode)
         return a * act_std + act_mean
 
@@ -372,12 +377,7 @@ def make_actor(policy: ForceDiffusionPolicy, *, sampler: str = "ddpm", steps: in
     those of :meth:`ForceDiffusionPolicy.sample` (default: the paper's 50-step DDPM chain)."""
     from tensordict.nn import TensorDictModule  # noqa: PLC0415
 
-    if sampler not in ("ddpm", "ddim"):
-        raise ValueError(f"sampler must be 'ddpm' or 'ddim', got {sampler!r}")
-    if steps is not None and (isinstance(steps, bool) or not isinstance(steps, int) or steps < 1):
-        raise ValueError(f"steps must be a positive int, got {steps!r}")
-    if not 0.0 <= eta <= 1.0:
-        raise ValueError(f"eta must lie in [0, 1], got {eta!r}")
+    check_sampling(sampler, steps, eta)  # at construction, not at the first tick
     in_keys = ["observation", "mode"] if policy.cfg.use_mode else ["observation"]
     module = policy if (sampler, steps, eta) == ("ddpm", None, 0.0) else _Sampling(policy, sampler, steps, eta)
     return TensorDictModule(module, in_keys=in_keys, out_keys=["action"])

@@ -32,7 +32,7 @@ import torch
 import torch.distributed as dist
 from tqdm import tqdm
 
-from sidiff.checkpoint import load_checkpoint, save_checkpoint
+from sidiff.checkpoint import code_revision, load_checkpoint, save_checkpoint
 from sidiff.diffusion import DiffusionConfig, ForceDiffusionPolicy
 
 __all__ = ["TrainConfig", "train", "distributed_context", "lr_at"]
@@ -146,8 +146,6 @@ def train(data, out_dir: str | Path, policy_cfg: DiffusionConfig | None = None, 
     obs, act, mode = data["observation"].float(), data["action"].float(), data["mode"].reshape(n).long()
     last = out / "last"
     start_epoch = 0
-    from sidiff.checkpoint import code_revision  # noqa: PLC0415
-
     rev0 = code_revision()  # the revision the run started on; each save also records its own
     if resume and (last / "trainer.pt").is_file():
         policy, meta = load_checkpoint(last, dev)

@@ -6,7 +6,11 @@ Search demonstrations: ``schedule="search_only"`` with Algorithm 1 (Teacher-R by
 contact within ``task.max_offset`` of the hole; kept when the search succeeds (``task.switch_depth``
 reached and held ``task.search_hold``) within ``max_duration`` (2.5 s). Insertion demonstrations:
 ``schedule="single_stage"`` with the wiggle teacher from near-aligned starts (within
-``task.insertion_offset``); kept when they succeed. The task is one :class:`~sidiff.config.TaskConfig`.
+``task.insertion_offset``); kept when they succeed. Switch demonstrations (``switch_trials``, 0 by default, not
+in the paper): two-stage trials of Teacher-R with the wiggle teacher after the switch, placed as the search
+trials; when a trial succeeds its mode-1 ticks are kept as insertion demonstrations, so that the insertion data
+also starts where a search hands over (the history frames of the first insertion ticks hold the search's).
+The task is one :class:`~sidiff.config.TaskConfig`.
 
 Trials are counted and kept by trial id, not by finishing order: world i of worker w runs trials
 ``w * num_envs + i + j * workers * num_envs``, each placed (and, for Teacher-R, drawn) from its own seed, and
@@ -37,15 +41,19 @@ from sidiff import layout as L
 from sidiff.config import TaskConfig, load_scene_config, load_task_config
 from sidiff.data import DatasetError, load_buffer, make_buffer, save_buffer
 from sidiff.env import PegInHoleEnv
-from sidiff.teachers import InsertionTeacher, SearchTeacher
+from sidiff.teachers import InsertionTeacher, SearchTeacher, StagedPolicy
 
-__all__ = ["CollectConfig", "collect", "filter_episode", "make_collector", "make_env", "make_teacher", "recover"]
+KINDS = ("search", "insertion", "switch")  # collected in this order
+
+__all__ = ["KINDS", "CollectConfig", "collect", "filter_episode", "make_collector", "make_env", "make_teacher",
+           "recover"]
 
 
 @dataclass(frozen=True)
 class CollectConfig:
     """What to collect. Counts are trials (attempts), as in the paper: 300 search trials, 1,500
-    insertion demonstrations. ``max_duration``: search demonstrations finished later are dropped [s].
+    insertion demonstrations. ``switch_trials``: two-stage Teacher-R trials whose insertion ticks are kept
+    (module docstring). ``max_duration``: search demonstrations finished later are dropped [s].
     ``device``: the envs' (``cuda`` runs MuJoCo Warp; the teachers follow the env's tensors, no host sync per
     tick); the buffer is written on the CPU.
     ``task``: offsets, hold and cut-off (``envs/task.toml``)."""
@@ -53,6 +61,7 @@ class CollectConfig:
     shape: str = "cuboid"
     search_trials: int = 300
     insertion_trials: int = 1500
+    switch_trials: int = 0
     num_envs: int = 16
     max_duration: float = 2.5
     randomized: bool = True
@@ -64,9 +73,10 @@ class CollectConfig:
     task: TaskConfig = field(default_factory=load_task_config)
 
     def __post_init__(self) -> None:
-        if self.search_trials < 0 or self.insertion_trials < 0 or self.num_envs < 1:
-            raise ValueError(f"trial counts must be >= 0 and num_envs >= 1, got {self.search_trials}, "
-                             f"{self.insertion_trials}, {self.num_envs}")
+        if min(self.search_trials, self.insertion_trials, self.switch_trials) < 0 or self.num_envs < 1:
+            raise ValueError(f"trial counts must be >= 0 and num_envs >= 1, got search {self.search_trials}, "
+                             f"insertion {self.insertion_trials}, switch {self.switch_trials}, "
+                             f"num_envs {self.num_envs}")
         if not isinstance(self.workers, int) or self.workers < 1:
             raise ValueError(f"workers must be a positive int, got {self.workers!r}")
         if self.workers > 1 and self.record and self.record_worlds > 0:
@@ -77,10 +87,10 @@ class CollectConfig:
 
 def filter_episode(kind: str, success: bool, duration: float, max_duration: float) -> bool:
     """The paper's filter: search episodes are kept when successful within ``max_duration`` [s];
-    insertion episodes when successful."""
+    insertion and switch episodes when successful."""
     if kind == "search":
         return success and duration <= max_duration + 1e-9
-    if kind == "insertion":
+    if kind in ("insertion", "switch"):
         return success
     raise ValueError(f"unknown episode kind {kind!r}")
 
@@ -106,7 +116,7 @@ def _episodes(collector):
 
 
 def make_env(kind: str, cfg: CollectConfig, seed: int, worker: int = 0, first_trial: int = 0) -> PegInHoleEnv:
-    """The env of one collection ``kind`` ("search" or "insertion") in worker ``worker``: its worlds run the
+    """The env of one collection ``kind`` ("search", "insertion" or "switch") in worker ``worker``: its worlds run the
     trials ``worker * num_envs + i + j * workers * num_envs`` from ``first_trial`` on, each placed from its own
     seed (``PegInHoleEnv(trial_seed=...)``). A module-level function, so that ``functools.partial(make_env,
     ...)`` pickles into collector worker processes."""
@@ -118,6 +128,9 @@ def make_env(kind: str, cfg: CollectConfig, seed: int, worker: int = 0, first_tr
     if kind == "insertion":
         task = dataclasses.replace(cfg.task, max_offset=max(cfg.task.insertion_offset, 1e-9))
         return PegInHoleEnv(cfg.shape, num_envs=cfg.num_envs, seed=seed, schedule="single_stage", task=task,
+                            device=cfg.device, **ids)
+    if kind == "switch":
+        return PegInHoleEnv(cfg.shape, num_envs=cfg.num_envs, seed=seed, schedule="two_stage", task=cfg.task,
                             device=cfg.device, **ids)
     raise ValueError(f"unknown collection kind {kind!r}")
 
@@ -134,6 +147,9 @@ def make_teacher(kind: str, cfg: CollectConfig, seed: int):
         return SearchTeacher(cfg.num_envs, randomized=cfg.randomized, task=cfg.task, seed=seed, tick_dt=_tick())
     if kind == "insertion":
         return InsertionTeacher(cfg.num_envs, tick_dt=_tick())
+    if kind == "switch":
+        search = SearchTeacher(cfg.num_envs, randomized=cfg.randomized, task=cfg.task, seed=seed, tick_dt=_tick())
+        return StagedPolicy(search, InsertionTeacher(cfg.num_envs, tick_dt=_tick()))
     raise ValueError(f"unknown collection kind {kind!r}")
 
 
@@ -170,8 +186,8 @@ def collect(out_dir: str | Path, cfg: CollectConfig | None = None, *, progress: 
     cfg = cfg or CollectConfig()
     out = Path(out_dir)
     max_ticks = int(round(cfg.task.max_time / _tick())) + 1
-    capacity = max(1, (cfg.search_trials + cfg.insertion_trials) * max_ticks)
-    state = {"config": asdict(cfg), "episodes": [], "trials": {"search": 0, "insertion": 0}}
+    capacity = max(1, (cfg.search_trials + cfg.insertion_trials + cfg.switch_trials) * max_ticks)
+    state = {"config": asdict(cfg), "episodes": [], "trials": {kind: 0 for kind in KINDS}}
     scratch = out.with_name(out.name + ".scratch")  # live memmaps; the saved buffer is ``out``
     if scratch.exists():
         shutil.rmtree(scratch)
@@ -182,7 +198,7 @@ def collect(out_dir: str | Path, cfg: CollectConfig | None = None, *, progress: 
         if meta.get("config", {}).get("shape") != cfg.shape:
             raise DatasetError(f"{out} holds {meta.get('config', {}).get('shape')!r} demonstrations, not {cfg.shape!r}")
         state["episodes"] = meta.get("episodes", [])
-        state["trials"] = meta.get("trials", state["trials"])
+        state["trials"].update(meta.get("trials", {}))  # a buffer from before switch trials has no counter
         if int(meta.get("len", 0)) > 0:
             old = load_buffer(out)
             rb = make_buffer(max(capacity, len(old)), scratch)
@@ -208,13 +224,13 @@ def collect(out_dir: str | Path, cfg: CollectConfig | None = None, *, progress: 
         else:
             os.replace(tmp, out)
 
-    for kind, target in (("search", cfg.search_trials), ("insertion", cfg.insertion_trials)):
+    for kind, target in zip(KINDS, (cfg.search_trials, cfg.insertion_trials, cfg.switch_trials), strict=True):
         done = int(state["trials"][kind])  # trials 0..done-1 of this kind are in the buffer, in order
         if done >= target:
             continue
         # one seed per kind: trial k is placed and (Teacher-R) drawn from (seed, k), so a resumed run redoes
         # exactly the trials it had not saved
-        seed = cfg.seed * 1000 + (0 if kind == "search" else 500)
+        seed = cfg.seed * 1000 + {"search": 0, "switch": 250, "insertion": 500}[kind]
         collector, env = make_collector(kind, cfg, seed, first_trial=done)
         bar = tqdm(total=target, initial=done, desc=f"{kind} trials", unit="ep", disable=not progress)
         since_save = 0
@@ -232,6 +248,10 @@ def collect(out_dir: str | Path, cfg: CollectConfig | None = None, *, progress: 
                     duration = float(nxt["time"][-1])
                     keep = filter_episode(kind, success, duration, cfg.max_duration)
                     steps = ep.batch_size[0]
+                    if kind == "switch":  # only the insertion stage is a demonstration
+                        ep = ep[ep["mode"].reshape(steps) == L.INSERTION]
+                        steps = ep.batch_size[0]
+                        keep = keep and steps > 0
                     if keep:
                         rb.extend(TensorDict({
                             "observation": ep["observation"].float(),
@@ -285,7 +305,7 @@ def recover(out: Path) -> None:
 
 def summarize(episodes: list[dict], rb) -> dict:
     out = {}
-    for kind in ("search", "insertion"):
+    for kind in KINDS:
         eps = [e for e in episodes if e["kind"] == kind]
         kept = [e for e in eps if e["kept"]]
         dur = [e["duration"] for e in kept]

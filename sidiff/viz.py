@@ -1,7 +1,9 @@
 """Rerun recordings of peg-in-hole episodes, logged directly with rerun-sdk to ``.rrd`` files.
 
 Entities (per recorded world i): ``world/env_i/robot/<link>`` (URDF visual meshes, transforms every
-tick), ``world/env_i/peg``, ``world/env_i/hole/<piece>`` (static), and time series under
+tick), ``world/env_i/peg`` (the peg body: with a compliant grasp E turned by the grasp's tilt),
+``world/env_i/hole`` (transform every tick: the trial's hole tilt and yaw about ``hole_pos``) with its
+``world/env_i/hole/<piece>`` meshes (static, in the hole's frame), and time series under
 ``plots/env_i/{f_ff,f_ext,f_in}/{x,y,z,rx,ry,rz}``, ``plots/env_i/velocity/{x,y,z,wx,wy,wz}``,
 ``plots/env_i/mode``, ``plots/env_i/z_disp``; outcomes are ``events/env_i`` text logs. Timelines:
 ``sim_time`` [s] (time within the trial) and ``tick`` (policy ticks since the recording started, monotonic
@@ -33,6 +35,14 @@ __all__ = ["EpisodeRecorder", "RerunRecorder"]
 
 _AXES6 = L.ACTION_AXES
 _VEL6 = ("x", "y", "z", "wx", "wy", "wz")
+
+
+def _quat_matrix(q) -> np.ndarray:
+    """Rotation matrix (3, 3) of a unit quaternion ``q`` (w, x, y, z)."""
+    w, x, y, z = (float(v) for v in q)
+    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+                     [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+                     [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
 
 
 def _urdf_visuals() -> dict[str, tuple[Path, np.ndarray]]:
@@ -91,7 +101,11 @@ class EpisodeRecorder:
     # -- static content ---------------------------------------------------------------------------
     def _body_map(self) -> dict[str, int]:
         """link name -> row of the backend's :meth:`body_poses`."""
-        return {name.removeprefix("panda_"): k for k, name in enumerate(self.sim.backend.body_names())}
+        names = self.sim.backend.body_names()
+        tcp = "panda_panda_hand_tcp"
+        self._peg = names.index("peg_body") if "peg_body" in names and tcp in names else None
+        self._tcp = names.index(tcp) if self._peg is not None else None
+        return {name.removeprefix("panda_"): k for k, name in enumerate(names) if name != "peg_body"}
 
     def _log_static(self) -> None:
         import trimesh  # noqa: PLC0415
@@ -101,7 +115,6 @@ class EpisodeRecorder:
         rr_log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
         visuals = _urdf_visuals()
         spec = self.sim.spec
-        hole = self.sim.hole_pos.numpy()  # float64 host tensor on every backend
         for w in self.worlds:
             base = f"world/env_{w}"
             for link, (mesh_path, origin) in visuals.items():
@@ -111,8 +124,8 @@ class EpisodeRecorder:
                 verts = (np.asarray(mesh.vertices) @ origin[:3, :3].T) + origin[:3, 3]
                 rr_log(f"{base}/robot/{link}/mesh", rr.Mesh3D(vertex_positions=verts, triangle_indices=mesh.faces,
                                                               albedo_factor=[0.85, 0.85, 0.88]), static=True)
-            for k, piece in enumerate(hole_wall_pieces(spec)):
-                rr_log(f"{base}/hole/piece_{k}", rr.Mesh3D(vertex_positions=piece + hole,
+            for k, piece in enumerate(hole_wall_pieces(spec)):  # in the hole's frame, placed per tick
+                rr_log(f"{base}/hole/piece_{k}", rr.Mesh3D(vertex_positions=piece,
                                                            triangle_indices=convex_hull_triangles(piece),
                                                            albedo_factor=[0.55, 0.6, 0.7]), static=True)
             poly = peg_polygon(spec)
@@ -140,16 +153,24 @@ class EpisodeRecorder:
         rec.set_time("sim_time", duration=float(t))
         sig = self.sim.signals
         pos, quat = self.sim.backend.body_poses()
+        hole = self.sim.hole_pos.numpy()  # float64 host tensor on every backend
+        hole_q = self.sim.hole_rotation().numpy()
         for w in self.worlds:
             base = f"world/env_{w}"
             for link, b in self._bodies.items():
                 q = quat[w, b]  # wxyz
                 xyzw = [q[1], q[2], q[3], q[0]]
                 rec.log(f"{base}/robot/{link}", rr.Transform3D(translation=pos[w, b], quaternion=xyzw))
-            p_tcp = sig.tcp_pos[w].detach().to("cpu", torch.float64).numpy()
-            r_e = sig.rot[w].detach().to("cpu", torch.float64).numpy()
-            tip = p_tcp - self.sim.tip_offset * r_e[:, 2]
-            rec.log(f"{base}/peg", rr.Transform3D(translation=tip, mat3x3=r_e))
+            p_peg = sig.tcp_pos[w].detach().to("cpu", torch.float64).numpy()
+            r_peg = sig.rot[w].detach().to("cpu", torch.float64).numpy()  # E in B
+            if self._peg is not None:  # the compliant grasp: E carried by the peg body instead of the TCP's
+                r_tcp, r_body = _quat_matrix(quat[w, self._tcp]), _quat_matrix(quat[w, self._peg])
+                r_peg = r_body @ (r_tcp.T @ r_peg)
+                p_peg = np.asarray(pos[w, self._peg], dtype=np.float64)  # at the TCP: the grasp turns about it
+            tip = p_peg - self.sim.tip_offset * r_peg[:, 2]
+            rec.log(f"{base}/peg", rr.Transform3D(translation=tip, mat3x3=r_peg))
+            qh = hole_q[w]  # the trial's hole tilt and yaw, about hole_pos
+            rec.log(f"{base}/hole", rr.Transform3D(translation=hole, quaternion=[qh[1], qh[2], qh[3], qh[0]]))
             for name, vals, labels in (("f_ff", sig.f_ff, _AXES6), ("f_ext", sig.f_ext, _AXES6),
                                        ("f_in", sig.f_in, _AXES6), ("velocity", sig.twist, _VEL6)):
                 row = vals[w].detach().cpu().tolist()

@@ -16,6 +16,7 @@ def test_filter_rules():
     assert not filter_episode("search", False, 1.0, 2.5)
     assert filter_episode("insertion", True, 5.0, 2.5)
     assert not filter_episode("insertion", False, 1.0, 2.5)
+    assert filter_episode("switch", True, 5.0, 2.5) and not filter_episode("switch", False, 1.0, 2.5)
     with pytest.raises(ValueError, match="'wiggle'"):
         filter_episode("wiggle", True, 1.0, 2.5)
 
@@ -45,6 +46,29 @@ def test_tiny_collection_reloads_with_schema_and_counts(tmp_path):
     assert summary["samples"] == steps
     assert int((data["mode"] == 0).sum()) == steps["search"] and int((data["mode"] == 1).sum()) == steps["insertion"]
     assert sorted(set(data["episode"].tolist())) == [e["id"] for e in kept]
+
+
+@pytest.mark.slow
+def test_switch_trials_keep_only_the_insertion_stage(tmp_path):
+    """Switch trials (two-stage Teacher-R + wiggle) add mode-1 ticks that start after a search, to a buffer
+    whose sidecar predates the switch counter."""
+    d = tmp_path / "d"
+    collect(d, _cfg(search_trials=0, insertion_trials=1), progress=False)
+    meta = json.loads((d / "sidiff_buffer.json").read_text())
+    del meta["trials"]["switch"]  # as written before switch trials existed
+    (d / "sidiff_buffer.json").write_text(json.dumps(meta))
+    summary = collect(d, _cfg(search_trials=0, insertion_trials=1, switch_trials=2), progress=False)
+    assert summary["switch"]["trials"] == 2 and summary["switch"]["kept"] >= 1
+    meta = json.loads((d / "sidiff_buffer.json").read_text())
+    assert meta["trials"] == {"search": 0, "insertion": 1, "switch": 2}
+    data = load_buffer(d).storage[:]
+    assert bool((data["mode"] == 1).all())
+    for e in meta["episodes"]:
+        rows = data["time"][data["episode"] == e["id"]]
+        assert len(rows) == (e["steps"] if e["kept"] else 0)
+        if e["kind"] == "switch" and e["kept"]:
+            assert float(rows[0]) > 0.1  # the insertion stage starts where a search handed over
+            assert summary["samples"]["insertion"] >= e["steps"]
 
 
 @pytest.mark.slow

@@ -75,3 +75,34 @@ def test_recorder_transform_on_the_warp_backend(tmp_path):
     for w in (0, 1):
         assert rows[f"/world/env_{w}/robot/panda_link7"] == 3 and rows[f"/world/env_{w}/peg"] == 3
         assert rows[f"/plots/env_{w}/f_ext/z"] == 3
+
+
+def test_recording_places_the_hole_and_peg_of_the_trials_pose_errors(tmp_path, monkeypatch):
+    """The hole's logged transform is the trial's hole tilt and yaw; the peg's is the peg body, turned from E
+    by the grasp tilt (a compliant grasp, the default scene)."""
+    import types
+
+    import numpy as np
+
+    env = PegInHoleEnv("cuboid", num_envs=2, schedule="single_stage")
+    err = torch.tensor([[0.01, 0.0, 0.0, 0.0, 0.005], [0.0, 0.0, 0.004, -0.003, 0.0]], dtype=torch.float64)
+    td = env.reset(TensorDict({"offset": torch.zeros(2, 2), "reset_pose_error": err}, [2]))
+    env.step(td.set("action", torch.zeros(2, 6)))
+    rec = EpisodeRecorder(tmp_path / "pe.rrd", env.sim, worlds=[0, 1])
+    logged = {}
+    monkeypatch.setattr(rec, "rr", types.SimpleNamespace(Transform3D=lambda **kw: kw, Scalars=lambda v: v))
+    monkeypatch.setattr(rec.rec, "log", lambda path, obj, **kw: logged.__setitem__(path, obj))
+    rec.log_tick(float(env.sim.time[0]))
+    r_e = env.sim.signals.rot.detach().to(torch.float64).numpy()
+    for w in (0, 1):
+        hole = logged[f"world/env_{w}/hole"]
+        q = np.asarray(hole["quaternion"])  # x, y, z, w
+        half = np.arccos(np.clip(q[3], -1, 1))
+        assert 2 * half == pytest.approx(float(err[w, 2:].norm()), rel=1e-6, abs=1e-9)
+        assert np.allclose(hole["translation"], env.sim.hole_pos.numpy())
+        z_peg = np.asarray(logged[f"world/env_{w}/peg"]["mat3x3"])[:, 2]
+        tilt = float(np.arccos(np.clip(z_peg @ r_e[w][:, 2], -1, 1)))
+        tip = env.sim.signals.tcp_pos[w].double().numpy() - env.sim.tip_offset * z_peg
+        assert np.allclose(logged[f"world/env_{w}/peg"]["translation"], tip, atol=1e-6)
+        assert tilt == pytest.approx(float(err[w, :2].norm()), abs=2e-3)
+    assert float(np.arccos(np.clip(np.asarray(logged["world/env_0/peg"]["mat3x3"])[:, 2] @ r_e[0][:, 2], -1, 1))) > 5e-3

@@ -343,6 +343,11 @@ class PegInHoleSim:
                                  f"{torch.nonzero(big.any(dim=1)).flatten().tolist()}")
         return err
 
+    def hole_rotation(self) -> torch.Tensor:
+        """The hole's turn in every world (n, 4) (w, x, y, z), float64 on the host: the current trial's hole
+        tilt and yaw (``pose_error[:, 2:]``), a rotation about ``hole_pos`` in B (identity without pose errors)."""
+        return self._hole_quat(self.pose_error[:, 2:].detach().cpu())
+
     @staticmethod
     def _hole_quat(tilt_yaw: torch.Tensor) -> torch.Tensor:
         """Quaternions (n, 4) (w, x, y, z) of the hole's turn: tilt (axis-angle about a horizontal axis,

@@ -23,7 +23,7 @@ import torch
 
 from sidiff.cli import add_common_args, add_config_args, config_from_args, positive_int, run_recipe
 from sidiff.config import ProtocolConfig, TaskConfig, load_protocol_config, load_task_config
-from sidiff.diffusion import check_sampling
+from sidiff.diffusion import SAMPLERS, check_sampling
 from sidiff.env import SCHEDULES
 from sidiff.evaluation import run_trials
 from sidiff.figures import plot_heatmap
@@ -66,9 +66,11 @@ def main(argv: list[str] | None = None) -> dict:
     add_config_args(ap, ProtocolConfig, exclude=("distances",), group="protocol", base=load_protocol_config())
     add_config_args(ap, TaskConfig, group="task", base=load_task_config(),
                     exclude=("search_hold", "max_offset", "insertion_offset"))
-    ap.add_argument("--sampler", choices=("ddpm", "ddim"), default="ddpm",
-                    help="DDPM checkpoints' sampler (default ddpm: the paper's 50-step chain)")
-    ap.add_argument("--sampler-steps", type=positive_int, default=None, help="steps of the ddim sampler (default 10)")
+    ap.add_argument("--sampler", choices=SAMPLERS, default=None,
+                    help="checkpoints' sampler (default: each checkpoint's own, ddpm: the paper's 50-step chain, "
+                         "or consistency for a distilled one)")
+    ap.add_argument("--sampler-steps", type=positive_int, default=None,
+                    help="steps of the ddim (default 10) or consistency (default 2) sampler")
     ap.add_argument("--eta", type=float, default=0.0,
                     help="ddim noise in [0, 1]: 0 deterministic, 1 the DDPM posterior's (default 0)")
     ap.add_argument("--out", default="outputs/eval", help="output folder (default outputs/eval)")
@@ -80,8 +82,8 @@ def main(argv: list[str] | None = None) -> dict:
         check_sampling(args.sampler, args.sampler_steps, args.eta)
     except ValueError as exc:
         ap.error(f"--sampler/--sampler-steps/--eta: {exc}")
-    if args.sampler == "ddpm" and (args.sampler_steps is not None or args.eta != 0.0):
-        ap.error("--sampler-steps and --eta apply to --sampler ddim")
+    if args.sampler in (None, "ddpm") and (args.sampler_steps is not None or args.eta != 0.0):
+        ap.error("--sampler-steps and --eta apply to --sampler ddim (and --sampler-steps to consistency)")
     sampling = {"sampler": args.sampler, "steps": args.sampler_steps, "eta": args.eta}
     extra = {} if args.distances_mm is None else {"distances": tuple(d * 1e-3 for d in args.distances_mm)}
     protocol = config_from_args(ProtocolConfig, args, base=load_protocol_config(), **extra)

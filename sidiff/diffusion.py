@@ -23,7 +23,8 @@ from torch import nn
 
 from sidiff.layout import ACT_DIM, FRAME_DIM, NUM_MODES, OBS_DIM
 
-__all__ = ["DiffusionConfig", "DDPMSchedule", "NoiseEstimator", "ForceDiffusionPolicy", "make_actor"]
+__all__ = ["SAMPLERS", "DiffusionConfig", "DDPMSchedule", "NoiseEstimator", "ForceDiffusionPolicy", "check_sampling",
+           "make_actor"]
 
 
 
@@ -39,6 +40,9 @@ class DiffusionConfig:
             the TacDiffusion single-mode baseline.
         num_modes: size of the mode dictionary D (2).
         layers, heads: transformer depth and heads.
+        objective: ``"ddpm"`` (the paper's noise estimator, sampled by the DDPM or DDIM chain) or
+            ``"consistency"`` (a student distilled from a DDPM policy by :mod:`sidiff.distill`: the same
+            network read as a consistency function, sampled in 1-4 steps by the ``"consistency"`` sampler).
         normalization: ``"global"`` (one mean / std of the observation and of the action over all
             samples, the default) or ``"per_mode"`` (the action's mean / std fitted per mode, so that the
             search's large lateral forces and the insertion's small wiggle each fill the unit range; the
@@ -57,6 +61,7 @@ class DiffusionConfig:
     layers: int = 2
     heads: int = 4
     normalization: str = "global"
+    objective: str = "ddpm"
 
     def __post_init__(self) -> None:
         if self.arch not in ("fc", "transformer"):
@@ -69,6 +74,8 @@ class DiffusionConfig:
             raise ValueError(f"embed_dim {self.embed_dim} must be divisible by heads {self.heads}")
         if self.normalization not in ("global", "per_mode"):
             raise ValueError(f"normalization must be 'global' or 'per_mode', got {self.normalization!r}")
+        if self.objective not in ("ddpm", "consistency"):
+            raise ValueError(f"objective must be 'ddpm' or 'consistency', got {self.objective!r}")
         if self.normalization == "per_mode" and not self.use_mode:
             raise ValueError("normalization='per_mode' needs use_mode=True (the mode picks the statistics)")
 
@@ -76,10 +83,21 @@ class DiffusionConfig:
         return asdict(self)
 
 
-def check_sampling(sampler: str, steps: int | None, eta: float) -> None:
-    """Raise ``ValueError`` naming a bad sampler setting (those of :meth:`ForceDiffusionPolicy.sample`)."""
-    if sampler not in ("ddpm", "ddim"):
-        raise ValueError(f"sampler must be 'ddpm' or 'ddim', got {sampler!r}")
+SAMPLERS = ("ddpm", "ddim", "consistency")
+
+
+def check_sampling(sampler: str | None, steps: int | None, eta: float, objective: str | None = None) -> None:
+    """Raise ``ValueError`` naming a bad sampler setting (those of :meth:`ForceDiffusionPolicy.sample`);
+    with ``objective`` (the policy's) also a sampler that does not fit the policy."""
+    if sampler is not None and sampler not in SAMPLERS:
+        raise ValueError(f"sampler must be one of {SAMPLERS} (or None: the policy's own), got {sampler!r}")
+    if objective == "consistency" and sampler not in (None, "consistency"):
+        raise ValueError(f"a distilled consistency policy samples with sampler 'consistency', not {sampler!r}")
+    if objective == "ddpm" and sampler == "consistency":
+        raise ValueError("sampler 'consistency' needs a distilled policy (objective 'consistency', sidiff.distill); "
+                         "this one is a DDPM")
+    if sampler == "consistency" and eta != 0.0:
+        raise ValueError(f"eta applies to the ddim sampler, got eta={eta!r} with 'consistency'")
     if steps is not None and (isinstance(steps, bool) or not isinstance(steps, int) or steps < 1):
         raise ValueError(f"steps must be a positive int, got {steps!r}")
     if not 0.0 <= eta <= 1.0:
@@ -261,25 +279,53 @@ class ForceDiffusionPolicy(nn.Module):
         return torch.mean((eps_hat - eps) ** 2)
 
     @torch.no_grad()
-    def sample(self, obs: torch.Tensor, mode: torch.Tensor | None = None, *, sampler: str = "ddpm",
+    def consistency(self, prepared: torch.Tensor, a_k: torch.Tensor, k: int) -> torch.Tensor:
+        """The network read as a consistency function: a_0 = (a_k - sqrt(1 - abar_k) eps(a_k, k)) /
+        sqrt(abar_k), (B, 6) normalised, from the net's prepared condition and a_k (B, 6) at step k."""
+        b = a_k.shape[0]
+        eps = self.net.step(prepared, a_k, torch.full((b,), k, device=a_k.device, dtype=torch.long))
+        sch = self.schedule.host
+        return (a_k - sch["sqrt_1m_abar"][k] * eps) / sch["sqrt_abar"][k]
+
+    @staticmethod
+    def consistency_steps(steps: int, n: int) -> list[int]:
+        """The noise levels (DDPM step indices, decreasing from ``n - 1``) of a ``steps``-step consistency
+        sampler: ``steps`` = 1 [49], 2 [49, 24], 4 [49, 37, 24, 12] for ``n`` = 50."""
+        return [round((n - 1) * (1 - i / steps)) for i in range(steps)]
+
+    @torch.no_grad()
+    def sample(self, obs: torch.Tensor, mode: torch.Tensor | None = None, *, sampler: str | None = None,
                steps: int | None = None, generator: torch.Generator | None = None,
                validate: bool = True, eta: float = 0.0) -> torch.Tensor:
         """Denoise a_N ~ N(0, I) to a_0 (Eq. 8) and return F_ff (B, 6).
 
         Args:
-            sampler: ``"ddpm"`` (the full 50-step chain of the paper) or ``"ddim"`` (``steps`` evenly
-                spaced steps, for faster inference).
+            sampler: ``"ddpm"`` (the full 50-step chain of the paper), ``"ddim"`` (``steps`` evenly
+                spaced steps, default 10, for faster inference) or ``"consistency"`` (a distilled policy's
+                ``steps``-step sampler, default 2: a_0 = f(a_N); then per level k, a_k = q(a_k | a_0) with
+                fresh noise and a_0 = f(a_k)). ``None``: the policy's own (``"consistency"`` for a distilled
+                policy, else ``"ddpm"``).
             eta: the DDIM chain's noise: 0 deterministic (the probability-flow chain), 1 the DDPM
                 posterior's noise on the respaced steps (with ``steps`` = 50: the DDPM chain with the
                 posterior variance beta~ instead of ``"ddpm"``'s beta).
             validate: check shapes and mode values (a host sync; off inside CUDA-graph capture).
         """
-        check_sampling(sampler, steps, eta)
+        check_sampling(sampler, steps, eta, self.cfg.objective)
+        if sampler is None:
+            sampler = "consistency" if self.cfg.objective == "consistency" else "ddpm"
         obs_n, mode = self._inputs(obs, mode, validate)
         prepared = self.net.prepare(self.net.condition(obs_n, mode))
         b = obs_n.shape[0]
         sch = self.schedule
         a = torch.randn(b, ACT_DIM, device=obs_n.device, generator=generator)
+        if sampler == "consistency":
+            levels = self.consistency_steps(steps or 2, self.cfg.steps)
+            a0 = self.consistency(prepared, a, levels[0])
+            for k in levels[1:]:
+                z = torch.randn(a.shape, device=a.device, generator=generator)
+                a0 = self.consistency(prepared, sch.host["sqrt_abar"][k] * a0 + sch.host["sqrt_1m_abar"][k] * z, k)
+            act_mean, act_std = self._act_stats(mode)
+            return a0 * act_std + act_mean
         if self.cfg.arch == "fc":
             table, w_act, b_act, layers = self._fused_fc()
             prepared = prepared + b_act
@@ -362,7 +408,7 @@ class ForceDiffusionPolicy(nn.Module):
 class _Sampling(nn.Module):
     """``policy.sample`` with fixed sampler settings as a ``forward`` (observation, mode) -> F_ff."""
 
-    def __init__(self, policy: ForceDiffusionPolicy, sampler: str, steps: int | None, eta: float) -> None:
+    def __init__(self, policy: ForceDiffusionPolicy, sampler: str | None, steps: int | None, eta: float) -> None:
         super().__init__()
         self.policy, self.kwargs = policy, {"sampler": sampler, "steps": steps, "eta": eta}
 
@@ -370,14 +416,16 @@ class _Sampling(nn.Module):
         return self.policy.sample(observation, mode, **self.kwargs).to(observation.dtype)
 
 
-def make_actor(policy: ForceDiffusionPolicy, *, sampler: str = "ddpm", steps: int | None = None,
+def make_actor(policy: ForceDiffusionPolicy, *, sampler: str | None = None, steps: int | None = None,
                eta: float = 0.0):
     """Wrap the policy as a ``TensorDictModule``: in_keys (``observation``, ``mode``) -> ``action``,
     usable as the policy of a ``torchrl.collectors.Collector``. ``sampler``, ``steps`` and ``eta`` are
-    those of :meth:`ForceDiffusionPolicy.sample` (default: the paper's 50-step DDPM chain)."""
+    those of :meth:`ForceDiffusionPolicy.sample` (default: the policy's own, for a DDPM the paper's 50-step
+    chain)."""
     from tensordict.nn import TensorDictModule  # noqa: PLC0415
 
-    check_sampling(sampler, steps, eta)  # at construction, not at the first tick
+    check_sampling(sampler, steps, eta, policy.cfg.objective)  # at construction, not at the first tick
     in_keys = ["observation", "mode"] if policy.cfg.use_mode else ["observation"]
-    module = policy if (sampler, steps, eta) == ("ddpm", None, 0.0) else _Sampling(policy, sampler, steps, eta)
+    own = sampler is None or (sampler == "ddpm" and policy.cfg.objective == "ddpm")
+    module = policy if own and (steps, eta) == (None, 0.0) else _Sampling(policy, sampler, steps, eta)
     return TensorDictModule(module, in_keys=in_keys, out_keys=["action"])

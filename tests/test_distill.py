@@ -1,0 +1,89 @@
+import json
+
+import pytest
+import torch
+
+from sidiff.checkpoint import load_checkpoint
+from sidiff.data import make_buffer, synthetic_two_mode
+from sidiff.diffusion import DiffusionConfig, ForceDiffusionPolicy, check_sampling, make_actor
+from sidiff.distill import DistillConfig, distill
+from sidiff.training import TrainConfig, train
+
+
+def _buffer(n: int, seed: int = 0):
+    data = synthetic_two_mode(n, seed=seed)
+    rb = make_buffer(n)
+    rb.extend(data)
+    return rb
+
+
+def test_consistency_sampler_settings():
+    assert ForceDiffusionPolicy.consistency_steps(1, 50) == [49]
+    assert ForceDiffusionPolicy.consistency_steps(2, 50) == [49, 24]
+    assert ForceDiffusionPolicy.consistency_steps(4, 50) == [49, 37, 24, 12]
+    with pytest.raises(ValueError, match="needs a distilled policy"):
+        check_sampling("consistency", 2, 0.0, "ddpm")
+    with pytest.raises(ValueError, match="not 'ddim'"):
+        check_sampling("ddim", 2, 0.0, "consistency")
+    with pytest.raises(ValueError, match="eta"):
+        check_sampling("consistency", 2, 0.5)
+    with pytest.raises(ValueError, match="'flow'"):
+        check_sampling("flow", 2, 0.0)
+    with pytest.raises(ValueError, match="objective"):
+        DiffusionConfig(objective="flow")
+    ddpm = ForceDiffusionPolicy(DiffusionConfig(hidden_dim=32))
+    with pytest.raises(ValueError, match="needs a distilled policy"):
+        make_actor(ddpm, sampler="consistency")
+    with pytest.raises(ValueError, match="DDPM policy"):
+        distill(ForceDiffusionPolicy(DiffusionConfig(hidden_dim=32, objective="consistency")), _buffer(64), "/tmp/x",
+                DistillConfig(epochs=1, batch_size=32), progress=False)
+    with pytest.raises(ValueError, match="skip"):
+        DistillConfig(skip=0)
+
+
+def test_distillation_resumes_exactly_and_keeps_its_settings(tmp_path):
+    rb = _buffer(1024)
+    teacher = train(synthetic_two_mode(1024), tmp_path / "t", DiffusionConfig(hidden_dim=32),
+                    TrainConfig(epochs=1, batch_size=256, seed=0), progress=False)
+    cfg = DistillConfig(epochs=3, batch_size=256, save_every=1)
+    whole = distill(tmp_path / "t" / "last", rb, tmp_path / "a", cfg, progress=False)
+    distill(teacher, rb, tmp_path / "b", DistillConfig(**{**cfg.__dict__, "epochs": 1}), progress=False)
+    with pytest.raises(ValueError, match="'lr'"):
+        distill(teacher, rb, tmp_path / "b", DistillConfig(**{**cfg.__dict__, "lr": 1e-3}), progress=False)
+    resumed = distill(teacher, rb, tmp_path / "b", cfg, progress=False)
+    for (k, v), w in zip(whole.state_dict().items(), resumed.state_dict().values(), strict=True):
+        assert torch.equal(v, w), k
+    log = [json.loads(x)["epoch"] for x in (tmp_path / "b" / "distill_log.jsonl").read_text().splitlines()]
+    assert log == [1, 2, 3]
+    student, meta = load_checkpoint(tmp_path / "a" / "last")
+    assert student.cfg.objective == "consistency" and meta["provenance"]["teacher"].endswith("last")
+    assert any(not torch.equal(a, b) for a, b in zip(student.state_dict().values(), teacher.state_dict().values(),
+                                                     strict=True))
+    obs, mode = synthetic_two_mode(8, seed=3)["observation"], torch.zeros(8, dtype=torch.long)
+    actor = make_actor(student)  # its own sampler by default
+    from tensordict import TensorDict
+
+    out = actor(TensorDict({"observation": obs, "mode": mode[:, None]}, [8]))
+    assert out["action"].shape == (8, 6) and bool(torch.isfinite(out["action"]).all())
+
+
+@pytest.mark.slow
+def test_distilled_sampler_keeps_the_conditional_in_two_steps(tmp_path):
+    """A 2-step consistency sampler distilled from a DDPM on the two-mode set reproduces each mode's
+    conditional as the 50-step chain does, and the mode prompt still selects it."""
+    data = synthetic_two_mode(8000, seed=0)
+    teacher = train(data, tmp_path / "t", DiffusionConfig(hidden_dim=256),
+                    TrainConfig(epochs=60, batch_size=512, lr=2e-3, save_every=1000, seed=0), progress=False)
+    rb = make_buffer(8000)
+    rb.extend(data)
+    student = distill(teacher, rb, tmp_path / "cm", DistillConfig(epochs=20, batch_size=512, lr=2e-4),
+                      progress=False)
+    test = synthetic_two_mode(2000, seed=123, noise=0.0)
+    obs, mode, target = test["observation"], test["mode"], test["action"]
+    g = torch.Generator().manual_seed(0)
+    err_ddpm = float((teacher.sample(obs, mode, generator=g) - target).abs()[:, :4].mean())
+    err = {k: float((student.sample(obs, mode, steps=k, generator=g) - target).abs()[:, :4].mean()) for k in (1, 2, 4)}
+    swapped = float((student.sample(obs, 1 - mode, steps=2, generator=g) - target).abs()[:, :4].mean())
+    print(f"mean |error|: ddpm-50 {err_ddpm:.3f}, consistency {err}, swapped prompt {swapped:.3f}")
+    assert err[2] < 0.35 and err[2] < 1.5 * err_ddpm + 0.05
+    assert swapped > 4 * err[2]

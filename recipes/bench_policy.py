@@ -1,5 +1,6 @@
 """Benchmark (not a test): full-chain DDPM actions/s of the policy, eager and CUDA-graph captured,
-plus the reduced-step DDIM sampler (its accuracy cost is recorded in docs/benchmarks.md).
+plus the reduced-step DDIM sampler and a distilled policy's consistency sampler (their protocol figures are
+in docs/benchmarks.md).
 
     python recipes/bench_policy.py --device cpu --batch 1 256
     python recipes/bench_policy.py --device cuda --batch 1 4096
@@ -65,6 +66,8 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--ddim-steps", type=int, default=10)
     ap.add_argument("--eta", type=float, default=1.0,
                     help="also time DDIM with this noise (the respaced DDPM posterior's at 1; 0: skip the row)")
+    ap.add_argument("--consistency-steps", type=int, nargs="*", default=[1, 2],
+                    help="also time a distilled policy's consistency sampler at these steps (none: skip)")
     ap.add_argument("--tf32", action="store_true", help="allow TF32 matmuls on CUDA")
     ap.add_argument("--bf16", action="store_true",
                     help="also time the chain under bf16 autocast (CUDA), with its deviation from fp32 stated")
@@ -75,6 +78,8 @@ def main(argv: list[str] | None = None) -> None:
         torch.set_num_threads(args.threads)
     dev = torch.device(args.device)
     policy = ForceDiffusionPolicy(DiffusionConfig(arch=args.arch)).to(dev).eval()
+    # the same network read as a distilled student: the rate does not depend on the weights
+    student = ForceDiffusionPolicy(DiffusionConfig(arch=args.arch, objective="consistency")).to(dev).eval()
     params = sum(p.numel() for p in policy.parameters())
     sync = torch.cuda.synchronize if dev.type == "cuda" else (lambda: None)
     print(f"machine: {machine_name(args.device)}; torch {torch.__version__}; {args.arch} net, {params:,} parameters, "
@@ -87,13 +92,16 @@ def main(argv: list[str] | None = None) -> None:
         rows = [("ddpm", None, 0.0), ("ddim", args.ddim_steps, 0.0)]
         if args.eta > 0:
             rows.append(("ddim", args.ddim_steps, args.eta))
+        rows += [("consistency", k, 0.0) for k in args.consistency_steps]
         for sampler, steps, eta in rows:
+            pol = student if sampler == "consistency" else policy
             with torch.inference_mode():
-                def run(o=obs, m=mode, smp=sampler, k=steps, e=eta):
-                    return policy.sample(o, m, sampler=smp, steps=k, eta=e)
+                def run(o=obs, m=mode, smp=sampler, k=steps, e=eta, p=pol):
+                    return p.sample(o, m, sampler=smp, steps=k, eta=e)
 
                 rate = _time(run, sync)
-            label = "DDPM-50" if sampler == "ddpm" else f"DDIM-{steps}" + (f", eta {eta:g}" if eta else "")
+            label = {"ddpm": "DDPM-50", "ddim": f"DDIM-{steps}" + (f", eta {eta:g}" if eta else ""),
+                     "consistency": f"consistency-{steps} (distilled)"}[sampler]
             print(f"| {b} | {label} | eager | {rate:,.1f} | {rate * b:,.0f} |")
             if dev.type == "cuda":
                 graph = torch.cuda.CUDAGraph()
@@ -102,15 +110,15 @@ def main(argv: list[str] | None = None) -> None:
                 stream.wait_stream(torch.cuda.current_stream())
                 with torch.cuda.stream(stream), torch.no_grad():
                     for _ in range(3):
-                        policy.sample(s_obs, s_mode, sampler=sampler, steps=steps, validate=False, eta=eta)
+                        pol.sample(s_obs, s_mode, sampler=sampler, steps=steps, validate=False, eta=eta)
                 torch.cuda.current_stream().wait_stream(stream)
                 with torch.no_grad(), torch.cuda.graph(graph):
-                    out = policy.sample(s_obs, s_mode, sampler=sampler, steps=steps, validate=False, eta=eta)
+                    out = pol.sample(s_obs, s_mode, sampler=sampler, steps=steps, validate=False, eta=eta)
                 rate = _time(graph.replay, sync)
                 assert out.shape == (b, 6)
                 print(f"| {b} | {label} | CUDA graph | {rate:,.1f} | {rate * b:,.0f} |")
                 if args.bf16:
-                    _bf16_row(policy, s_obs, s_mode, sampler, steps, label, sync, eta)
+                    _bf16_row(pol, s_obs, s_mode, sampler, steps, label, sync, eta)
 
 
 if __name__ == "__main__":

@@ -318,14 +318,6 @@ class ForceDiffusionPolicy(nn.Module):
         b = obs_n.shape[0]
         sch = self.schedule
         a = torch.randn(b, ACT_DIM, device=obs_n.device, generator=generator)
-        if sampler == "consistency":
-            levels = self.consistency_steps(steps or 2, self.cfg.steps)
-            a0 = self.consistency(prepared, a, levels[0])
-            for k in levels[1:]:
-                z = torch.randn(a.shape, device=a.device, generator=generator)
-                a0 = self.consistency(prepared, sch.host["sqrt_abar"][k] * a0 + sch.host["sqrt_1m_abar"][k] * z, k)
-            act_mean, act_std = self._act_stats(mode)
-            return a0 * act_std + act_mean
         if self.cfg.arch == "fc":
             table, w_act, b_act, layers = self._fused_fc()
             prepared = prepared + b_act
@@ -344,7 +336,14 @@ class ForceDiffusionPolicy(nn.Module):
         else:
             def eps_at(a_k: torch.Tensor, k: int) -> torch.Tensor:
                 return self.net.step(prepared, a_k, torch.full((b,), k, device=a_k.device, dtype=torch.long))
-        if sampler == "ddpm" and self.cfg.arch == "fc":
+        if sampler == "consistency":  # f(a_k, k) = (a_k - sqrt(1 - abar_k) eps) / sqrt(abar_k), see consistency()
+            sa, s1 = sch.host["sqrt_abar"], sch.host["sqrt_1m_abar"]
+            levels = self.consistency_steps(steps or 2, self.cfg.steps)
+            for i, k in enumerate(levels):
+                if i > 0:
+                    a = sa[k] * a + s1[k] * torch.randn(a.shape, device=a.device, generator=generator)
+                a = (a - s1[k] * eps_at(a, k)) / sa[k]
+        elif sampler == "ddpm" and self.cfg.arch == "fc":
             # Eight ops per step. Per chain: P[k] = prepared + T[k] for all k (small batches only) and
             # the noise term Z[k] = sigma_k z_k - c_k b3, with c_k = coef_k / sqrt(alpha_k). Per step,
             # a <- (a - coef_k eps) / sqrt(alpha_k) + sigma_k z_k with eps = h W3 + b3 is one add and

@@ -60,6 +60,18 @@ def test_distillation_resumes_exactly_and_keeps_its_settings(tmp_path):
     assert any(not torch.equal(a, b) for a, b in zip(student.state_dict().values(), teacher.state_dict().values(),
                                                      strict=True))
     obs, mode = synthetic_two_mode(8, seed=3)["observation"], torch.zeros(8, dtype=torch.long)
+    for k in (1, 2, 4):  # the sampler's fused FC steps are the textbook chain of consistency()
+        fast = student.sample(obs, mode, steps=k, generator=torch.Generator().manual_seed(k))
+        g = torch.Generator().manual_seed(k)
+        obs_n, m = student._inputs(obs, mode)
+        prepared, host = student.net.prepare(student.net.condition(obs_n, m)), student.schedule.host
+        levels = student.consistency_steps(k, student.cfg.steps)
+        a0 = student.consistency(prepared, torch.randn(8, 6, generator=g), levels[0])
+        for lv in levels[1:]:
+            a_k = host["sqrt_abar"][lv] * a0 + host["sqrt_1m_abar"][lv] * torch.randn(8, 6, generator=g)
+            a0 = student.consistency(prepared, a_k, lv)
+        mean, std = student._act_stats(m)
+        assert torch.allclose(fast, a0 * std + mean, atol=1e-4), k
     actor = make_actor(student)  # its own sampler by default
     from tensordict import TensorDict
 

@@ -98,6 +98,10 @@ def check_sampling(sampler: str | None, steps: int | None, eta: float, objective
                          "this one is a DDPM")
     if sampler == "consistency" and eta != 0.0:
         raise ValueError(f"eta applies to the ddim sampler, got eta={eta!r} with 'consistency'")
+    own = sampler or ("consistency" if objective == "consistency" else "ddpm" if objective else None)
+    if own == "ddpm" and (steps is not None or eta != 0.0):
+        raise ValueError(f"the ddpm sampler runs the full chain: steps={steps!r} and eta={eta!r} apply to 'ddim' "
+                         "(steps also to 'consistency')")
     if steps is not None and (isinstance(steps, bool) or not isinstance(steps, int) or steps < 1):
         raise ValueError(f"steps must be a positive int, got {steps!r}")
     if not 0.0 <= eta <= 1.0:

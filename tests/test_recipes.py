@@ -112,7 +112,36 @@ def test_evaluate_recipe_sampler_flags(tmp_path, monkeypatch):
                                   "--sampler", "ddim", "--sampler-steps", "4", "--eta", "1"])
     assert seen and set(seen) == {("ddim", 4, 1.0)}
     assert res["ddim/cuboid"]["sampling"] == {"sampler": "ddim", "steps": 4, "eta": 1.0}
-    for bad in (["--eta", "2", "--sampler", "ddim"], ["--eta", "0.5"]):
+    for bad in (["--eta", "2", "--sampler", "ddim"], ["--eta", "0.5"], ["--sampler", "ddpm", "--sampler-steps", "2"],
+                ["--sampler", "consistency", "--eta", "1"]):
         with pytest.raises(SystemExit) as e:
             _load("evaluate").main(["--method", str(ckpt), "--out", str(tmp_path), *bad])
         assert e.value.code == 2
+
+
+def test_evaluate_recipe_runs_a_distilled_checkpoint_with_its_own_sampler(tmp_path, monkeypatch):
+    """A consistency checkpoint evaluates with no --sampler (its own) and --sampler-steps; the sampler that
+    does not fit it is refused with the setting named."""
+    import sidiff.diffusion as diffusion
+    from sidiff.data import make_buffer, synthetic_two_mode
+    from sidiff.distill import DistillConfig, distill
+
+    rb = make_buffer(256)
+    rb.extend(synthetic_two_mode(256))
+    ckpt = RECIPES.parent / "checkpoints" / "sidiff-cuboid"
+    distill(ckpt, rb, tmp_path / "cm", DistillConfig(epochs=1, batch_size=64), progress=False)
+    seen = []
+    real = diffusion.ForceDiffusionPolicy.sample
+
+    def spy(self, obs, mode=None, **kw):
+        seen.append((self.cfg.objective, kw.get("sampler"), kw.get("steps")))
+        return real(self, obs, mode, **kw)
+
+    monkeypatch.setattr(diffusion.ForceDiffusionPolicy, "sample", spy)
+    common = ["--trials", "1", "--regions", "1", "--distances-mm", "2", "--max-time", "0.05", "--num-envs", "1",
+              "--out", str(tmp_path / "ev"), "--no-progress"]
+    res = _load("evaluate").main(["--method", f"cm={tmp_path / 'cm' / 'last'}", *common, "--sampler-steps", "4"])
+    assert seen and set(seen) == {("consistency", None, 4)}
+    assert res["cm/cuboid"]["sampling"]["steps"] == 4
+    with pytest.raises(ValueError, match="consistency"):
+        _load("evaluate").main(["--method", f"cm={tmp_path / 'cm' / 'last'}", *common, "--sampler", "ddim"])

@@ -258,3 +258,27 @@ def test_the_shipped_checkpoint_loads_and_acts():
     assert act.shape == (2, 6) and bool(torch.isfinite(act).all())
     card = (ckpt / "README.md").read_text()
     assert "Teacher-R" in card and "96 trials" in card
+
+
+def test_the_shipped_distilled_checkpoint_is_its_teachers_network_with_its_own_sampler():
+    """checkpoints/sidiff-cuboid-consistency: strict load, objective consistency, the teacher's architecture
+    and normalisation, runs two-stage with its own 2-step sampler, refuses the DDPM chain."""
+    from pathlib import Path
+
+    from tensordict import TensorDict
+
+    from sidiff.policies import policy_schedule
+
+    root = Path(__file__).resolve().parent.parent / "checkpoints"
+    pol, meta = load_checkpoint(root / "sidiff-cuboid-consistency")
+    teacher, _ = load_checkpoint(root / "sidiff-cuboid")
+    assert pol.cfg.objective == "consistency" and meta["provenance"]["teacher"] == "checkpoints/sidiff-cuboid"
+    assert {**pol.cfg.to_dict(), "objective": "ddpm"} == teacher.cfg.to_dict()
+    assert torch.equal(pol.act_mean, teacher.act_mean) and torch.equal(pol.obs_std, teacher.obs_std)
+    assert policy_schedule(root / "sidiff-cuboid-consistency") == "two_stage"
+    td = TensorDict({"observation": torch.randn(2, 36), "mode": torch.tensor([[0], [1]])}, [2])
+    act = make_actor(pol.eval())(td)["action"]
+    assert act.shape == (2, 6) and bool(torch.isfinite(act).all())
+    with pytest.raises(ValueError, match="consistency"):
+        pol.sample(td["observation"], td["mode"], sampler="ddpm")
+    assert "288" in (root / "sidiff-cuboid-consistency" / "README.md").read_text()

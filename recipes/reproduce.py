@@ -8,12 +8,14 @@ resumable: run the same command again after a kill (or split a long run into job
 ``--stages``) and finished work is kept: collections and training resume, an evaluation whose
 ``results.json`` exists is skipped. Writes, under OUT:
     demos_r/, demos_d/                the Teacher-R (and, for Table II, Teacher-D) demonstration buffers
-    runs/<label>/last                 the checkpoints (ours, tacdiffusion, forge, and the Table II variants)
+    runs/<label>/last                 the checkpoints (ours, tacdiffusion, forge, ours-distilled, the Table II variants)
     eval/<label>_<shape>_<mm>/        each evaluation (results.json, table.md, heatmap_*.png)
     table1.md|csv, table2.md|csv      Table I and II in the paper's layout, the paper's figures beside
     trace_<label>.png                 the F_ff trace of a successful trial, the stage switch marked
 The FORGE baseline (``forge``: recipes/train_rl.py, docs/forge.md) is a method of the ``paper`` preset and
-joins any preset with ``--forge``. The ``quick`` preset's counts are small (stated in its table's header):
+joins any preset with ``--forge``. ``--distill`` adds ``ours-distilled`` (not in the paper): ``ours`` distilled
+into the 2-step consistency sampler (recipes/distill.py, docs/policy.md) in the train stage and evaluated as a
+method of Table I. The ``quick`` preset's counts are small (stated in its table's header):
 it shows the pipeline, not the paper's figures.
 """
 
@@ -46,6 +48,7 @@ class Preset:
     methods: tuple[str, ...]  # Table I methods
     ablations: tuple[str, ...] = ()  # Table II variants (cuboid)
     rl: tuple[int, int, int] = (8, 8, 20)  # the FORGE baseline's PPO: worlds, actions per batch, iterations
+    distill_epochs: int = 60  # ``--distill``: consistency distillation of "ours" (recipes/distill.py)
 
 
 _ALL_ROWS = (("cuboid", 0.1), ("hexagonal_prism", 0.1), ("hexagonal_prism", 0.2), ("pentagonal_prism", 0.1),
@@ -54,7 +57,8 @@ _ALL_ROWS = (("cuboid", 0.1), ("hexagonal_prism", 0.1), ("hexagonal_prism", 0.2)
 
 PRESETS = {
     "quick": Preset(search_trials=24, insertion_trials=48, collect_envs=8, epochs=60, batch_size=1024,
-                    eval_envs=16, trials=1, rows=(("cuboid", 0.1),), methods=("ours", "teacher-r")),
+                    eval_envs=16, trials=1, rows=(("cuboid", 0.1),), methods=("ours", "teacher-r"),
+                    distill_epochs=10),
     "paper": Preset(search_trials=300, insertion_trials=1500, collect_envs=256, epochs=2000, batch_size=4096,
                     eval_envs=96, trials=3, rows=_ALL_ROWS,
                     methods=("ours", "tacdiffusion", "teacher-d", "teacher-r", "forge"),
@@ -70,6 +74,7 @@ _TRAINING = {
     "ours-teacher-d-data": ("demos_d", []),
 }
 _STAGES = ("collect", "train", "evaluate", "report")
+DISTILLED = "ours-distilled"  # "ours" distilled by recipes/distill.py (``--distill``; trained in the train stage)
 
 
 def _run(args: list[str], log) -> None:
@@ -105,12 +110,22 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--workers", type=positive_int, default=1, help="collection processes (default 1)")
     ap.add_argument("--forge", action="store_true", help="add the FORGE baseline (PPO) to the preset's methods")
     ap.add_argument("--rl-iterations", type=positive_int, default=None, help="override the preset's PPO iterations")
+    ap.add_argument("--distill", action="store_true",
+                    help="add 'ours-distilled': 'ours' distilled into the 2-step consistency sampler "
+                         "(not in the paper)")
+    ap.add_argument("--distill-epochs", type=positive_int, default=None,
+                    help="override the preset's distillation epochs")
     args = ap.parse_args(argv)
     p = PRESETS[args.preset]
     over = {k: getattr(args, k) for k in ("epochs", "search_trials", "insertion_trials", "trials")
             if getattr(args, k) is not None}
     if args.forge and "forge" not in p.methods:
         over["methods"] = (*p.methods, "forge")
+    if args.distill and DISTILLED not in p.methods:
+        base = over.get("methods", p.methods)
+        over["methods"] = (*base, *(() if "ours" in base else ("ours",)), DISTILLED)
+    if args.distill_epochs is not None:
+        over["distill_epochs"] = args.distill_epochs
     if args.rl_iterations is not None:
         over["rl"] = (*p.rl[:2], args.rl_iterations)
     p = dataclasses.replace(p, **over)
@@ -136,6 +151,11 @@ def main(argv: list[str] | None = None) -> dict:
                 _run([str(HERE / "train.py"), "--data", str(out / buf), "--out", str(out / "runs" / m),
                       "--epochs", str(epochs), "--batch-size", str(p.batch_size), "--seed", str(args.seed),
                       "--device", args.device, *extra], log)
+            if DISTILLED in p.methods:
+                _run([str(HERE / "distill.py"), "--teacher", str(out / "runs" / "ours" / "last"), "--data",
+                      str(out / "demos_r"), "--out", str(out / "runs" / DISTILLED), "--epochs", str(p.distill_epochs),
+                      "--batch-size", str(p.batch_size), "--seed", str(args.seed), "--device", args.device,
+                      "--no-progress"], log)
             if "forge" in p.methods:
                 envs, horizon, iters = p.rl
                 _run([str(HERE / "train_rl.py"), "--out", str(out / "runs" / "forge"), "--num-envs", str(envs),
@@ -151,7 +171,7 @@ def main(argv: list[str] | None = None) -> dict:
                 folder = out / "eval" / f"{m}_{shape}_{mm:g}"
                 if (folder / "results.json").is_file():
                     continue
-                src = str(out / "runs" / m / "last") if m in _TRAINING or m == "forge" else m
+                src = str(out / "runs" / m / "last") if m in _TRAINING or m in ("forge", DISTILLED) else m
                 _run([str(HERE / "evaluate.py"), "--method", f"{m}={src}", "--shape", shape,
                       "--clearance", f"{mm * 1e-3:g}", "--trials", str(p.trials), "--num-envs", str(p.eval_envs),
                       "--regions", str(args.regions), "--seed", str(args.seed), "--device", args.device,

@@ -64,9 +64,12 @@ def test_evaluate_recipe(tmp_path):
 def test_reproduce_recipe_chains_and_resumes(tmp_path):
     argv = ["--preset", "quick", "--out", str(tmp_path), "--search-trials", "4", "--insertion-trials", "2",
             "--epochs", "1", "--trials", "1", "--regions", "1", "--distances-mm", "2", "--max-time", "2.0",
-            "--forge", "--rl-iterations", "2"]
+            "--forge", "--rl-iterations", "2", "--distill", "--distill-epochs", "1"]
     written = _load("reproduce").main(argv)
     table = (tmp_path / "table1.md").read_text()
+    assert "| cuboid | 0.1 | ours-distilled | sim |" in table  # distilled from "ours" and evaluated
+    distilled = json.loads((tmp_path / "runs" / "ours-distilled" / "last" / "config.json").read_text())
+    assert distilled["policy"]["objective"] == "consistency" and distilled["train"]["distill"]["epochs"] == 1
     assert "| cuboid | 0.1 | forge | sim |" in table  # the FORGE baseline trained (PPO) and evaluated
     assert "| cuboid | 0.1 | forge | paper | 23/24 | 23/24 | 23/24 | 19/24 | 91.7 |" in table
     assert json.loads((tmp_path / "runs" / "forge" / "last" / "config.json").read_text())["train"]["iteration"] == 2

@@ -82,9 +82,8 @@ def main(argv: list[str] | None = None) -> dict:
         check_sampling(args.sampler, args.sampler_steps, args.eta)
     except ValueError as exc:
         ap.error(f"--sampler/--sampler-steps/--eta: {exc}")
-    if (args.sampler == "ddpm" and args.sampler_steps is not None) or (args.sampler != "ddim" and args.eta != 0.0):
-        ap.error("--sampler-steps and --eta apply to --sampler ddim (--sampler-steps also to a distilled "
-                 "checkpoint's consistency sampler, its own)")
+    if args.sampler is None and args.eta != 0.0:  # the rest is check_sampling's
+        ap.error("--eta applies to --sampler ddim")
     sampling = {"sampler": args.sampler, "steps": args.sampler_steps, "eta": args.eta}
     extra = {} if args.distances_mm is None else {"distances": tuple(d * 1e-3 for d in args.distances_mm)}
     protocol = config_from_args(ProtocolConfig, args, base=load_protocol_config(), **extra)

@@ -86,9 +86,10 @@ class DiffusionConfig:
 SAMPLERS = ("ddpm", "ddim", "consistency")
 
 
-def check_sampling(sampler: str | None, steps: int | None, eta: float, objective: str | None = None) -> None:
+def check_sampling(sampler: str | None, steps: int | None, eta: float, objective: str | None = None) -> str | None:
     """Raise ``ValueError`` naming a bad sampler setting (those of :meth:`ForceDiffusionPolicy.sample`);
-    with ``objective`` (the policy's) also a sampler that does not fit the policy."""
+    with ``objective`` (the policy's) also a sampler that does not fit the policy. Returns the sampler that
+    runs: ``sampler``, or for ``None`` the policy's own (``None`` while ``objective`` is not given)."""
     if sampler is not None and sampler not in SAMPLERS:
         raise ValueError(f"sampler must be one of {SAMPLERS} (or None: the policy's own), got {sampler!r}")
     if objective == "consistency" and sampler not in (None, "consistency"):
@@ -106,6 +107,7 @@ def check_sampling(sampler: str | None, steps: int | None, eta: float, objective
         raise ValueError(f"steps must be a positive int, got {steps!r}")
     if not 0.0 <= eta <= 1.0:
         raise ValueError(f"eta must lie in [0, 1], got {eta!r}")
+    return own
 
 
 class DDPMSchedule(nn.Module):
@@ -282,14 +284,13 @@ class ForceDiffusionPolicy(nn.Module):
         eps_hat = self.net(obs_n, mode, self.schedule.add_noise(a0, t, eps), t)
         return torch.mean((eps_hat - eps) ** 2)
 
-    @torch.no_grad()
-    def consistency(self, prepared: torch.Tensor, a_k: torch.Tensor, k: int) -> torch.Tensor:
-        """The network read as a consistency function: a_0 = (a_k - sqrt(1 - abar_k) eps(a_k, k)) /
-        sqrt(abar_k), (B, 6) normalised, from the net's prepared condition and a_k (B, 6) at step k."""
-        b = a_k.shape[0]
-        eps = self.net.step(prepared, a_k, torch.full((b,), k, device=a_k.device, dtype=torch.long))
-        sch = self.schedule.host
-        return (a_k - sch["sqrt_1m_abar"][k] * eps) / sch["sqrt_abar"][k]
+    def a0_estimate(self, obs_n: torch.Tensor, mode: torch.Tensor | None, a_k: torch.Tensor,
+                    k: torch.Tensor) -> torch.Tensor:
+        """The network's a_0 estimate (B, 6), normalised: (a_k - sqrt(1 - abar_k) eps(a_k, k)) / sqrt(abar_k)
+        from normalised observations (B, 36), modes (B,), a_k (B, 6) at levels k (B,) int64. For a distilled
+        policy this is its consistency function f (:mod:`sidiff.distill`)."""
+        sch = self.schedule
+        return (a_k - sch.sqrt_1m_abar[k, None] * self.net(obs_n, mode, a_k, k)) / sch.sqrt_abar[k, None]
 
     @staticmethod
     def consistency_steps(steps: int, n: int) -> list[int]:
@@ -314,9 +315,7 @@ class ForceDiffusionPolicy(nn.Module):
                 posterior variance beta~ instead of ``"ddpm"``'s beta).
             validate: check shapes and mode values (a host sync; off inside CUDA-graph capture).
         """
-        check_sampling(sampler, steps, eta, self.cfg.objective)
-        if sampler is None:
-            sampler = "consistency" if self.cfg.objective == "consistency" else "ddpm"
+        sampler = check_sampling(sampler, steps, eta, self.cfg.objective)
         obs_n, mode = self._inputs(obs, mode, validate)
         prepared = self.net.prepare(self.net.condition(obs_n, mode))
         b = obs_n.shape[0]
@@ -340,7 +339,7 @@ class ForceDiffusionPolicy(nn.Module):
         else:
             def eps_at(a_k: torch.Tensor, k: int) -> torch.Tensor:
                 return self.net.step(prepared, a_k, torch.full((b,), k, device=a_k.device, dtype=torch.long))
-        if sampler == "consistency":  # f(a_k, k) = (a_k - sqrt(1 - abar_k) eps) / sqrt(abar_k), see consistency()
+        if sampler == "consistency":  # a <- f(a, k) of a0_estimate(), on the fused FC steps
             sa, s1 = sch.host["sqrt_abar"], sch.host["sqrt_1m_abar"]
             levels = self.consistency_steps(steps or 2, self.cfg.steps)
             for i, k in enumerate(levels):

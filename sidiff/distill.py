@@ -33,6 +33,7 @@ from tqdm import tqdm
 
 from sidiff.checkpoint import code_revision, load_checkpoint, save_checkpoint
 from sidiff.diffusion import ForceDiffusionPolicy
+from sidiff.training import restart_log
 
 __all__ = ["DistillConfig", "consistency_loss", "distill"]
 
@@ -72,14 +73,6 @@ class DistillConfig:
             raise ValueError(f"bbs_ratio must lie in [0, 1], got {self.bbs_ratio!r}")
 
 
-def _f(policy: ForceDiffusionPolicy, obs_n: torch.Tensor, mode: torch.Tensor | None, a_k: torch.Tensor,
-       k: torch.Tensor) -> torch.Tensor:
-    """The a_0 estimate (B, 6) of ``policy``'s network from a_k (B, 6) at levels k (B,) int64."""
-    sch = policy.schedule
-    eps = policy.net(obs_n, mode, a_k, k)
-    return (a_k - sch.sqrt_1m_abar[k, None] * eps) / sch.sqrt_abar[k, None]
-
-
 def consistency_loss(student: ForceDiffusionPolicy, target: ForceDiffusionPolicy, teacher: ForceDiffusionPolicy,
                      obs: torch.Tensor, mode: torch.Tensor | None, action: torch.Tensor, skip: int,
                      generator: torch.Generator | None = None) -> torch.Tensor:
@@ -98,8 +91,8 @@ def consistency_loss(student: ForceDiffusionPolicy, target: ForceDiffusionPolicy
         m = n - skip
         mc = m.clamp_min(0)
         a_m = sch.sqrt_abar[mc, None] * a0_t + sch.sqrt_1m_abar[mc, None] * eps_t  # DDIM, eta = 0
-        goal = torch.where((m >= 0)[:, None], _f(target, obs_n, mode, a_m, mc), a0_t)
-    return torch.mean((_f(student, obs_n, mode, a_n, n) - goal) ** 2)
+        goal = torch.where((m >= 0)[:, None], target.a0_estimate(obs_n, mode, a_m, mc), a0_t)
+    return torch.mean((student.a0_estimate(obs_n, mode, a_n, n) - goal) ** 2)
 
 
 def distill(teacher: str | Path | ForceDiffusionPolicy, data, out_dir: str | Path, cfg: DistillConfig | None = None,
@@ -156,11 +149,7 @@ def distill(teacher: str | Path | ForceDiffusionPolicy, data, out_dir: str | Pat
     sampler = BalancedModeSampler(ratio=cfg.bbs_ratio, generator=gen)
     steps_per_epoch = max(1, math.ceil(n_data / cfg.batch_size))
     log_path = out / "distill_log.jsonl"
-    if start_epoch > 0 and log_path.is_file():
-        kept = [ln for ln in log_path.read_text().splitlines() if ln.strip() and json.loads(ln)["epoch"] <= start_epoch]
-        log_path.write_text("".join(ln + "\n" for ln in kept))
-    elif start_epoch == 0 and log_path.is_file():
-        log_path.unlink()
+    restart_log(log_path, start_epoch)
     prov = {**(provenance or {}), "teacher": source, "code_revision_at_start":
             (state or {}).get("code_revision_at_start", code_revision())}
     meta = {"distill": asdict(cfg), "num_samples": n_data,

@@ -35,7 +35,7 @@ from tqdm import tqdm
 from sidiff.checkpoint import code_revision, load_checkpoint, save_checkpoint
 from sidiff.diffusion import DiffusionConfig, ForceDiffusionPolicy
 
-__all__ = ["TrainConfig", "train", "distributed_context", "lr_at"]
+__all__ = ["TrainConfig", "train", "distributed_context", "lr_at", "restart_log"]
 
 
 def lr_at(step: int, segments: list[list[float]]) -> float:
@@ -46,6 +46,18 @@ def lr_at(step: int, segments: list[list[float]]) -> float:
             frac = (step - k0) / max(1.0, k1 - k0)
             return b + 0.5 * (a - b) * (1.0 + math.cos(math.pi * frac))
     return float(segments[-1][3])
+
+
+def restart_log(path: Path, start_epoch: int) -> None:
+    """Prepare a JSON-lines epoch log for a run starting at ``start_epoch``: a resumed run drops the lines of
+    the epochs it redoes, a fresh run (epoch 0) starts a fresh log."""
+    if not path.is_file():
+        return
+    if start_epoch == 0:
+        path.unlink()
+        return
+    kept = [ln for ln in path.read_text().splitlines() if ln.strip() and json.loads(ln)["epoch"] <= start_epoch]
+    path.write_text("".join(ln + "\n" for ln in kept))
 
 
 class _Loss(torch.nn.Module):
@@ -200,11 +212,8 @@ def train(data, out_dir: str | Path, policy_cfg: DiffusionConfig | None = None, 
     by_mode = [int((mode == m).sum()) for m in (0, 1)]
     obs, act, mode = obs.to(dev), act.to(dev), mode.to(dev)
     log_path = out / "train_log.jsonl"
-    if lead and start_epoch > 0 and log_path.is_file():  # drop the lines of epochs the resumed run redoes
-        kept = [ln for ln in log_path.read_text().splitlines() if ln.strip() and json.loads(ln)["epoch"] <= start_epoch]
-        log_path.write_text("".join(ln + "\n" for ln in kept))
-    elif lead and start_epoch == 0 and log_path.is_file():
-        log_path.unlink()  # a fresh run starts a fresh log
+    if lead:
+        restart_log(log_path, start_epoch)
     log = log_path.open("a") if lead else None
     train_meta = {**asdict(cfg), "num_samples": n, "mode_counts": by_mode, "world_size": world}
     bar = tqdm(range(start_epoch, cfg.epochs), desc="training", unit="epoch", disable=not (progress and lead),

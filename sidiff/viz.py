@@ -30,6 +30,7 @@ from torchrl.envs import Transform
 from sidiff import layout as L
 from sidiff.kinematics import panda_urdf_path
 from sidiff.shapes import convex_hull_triangles, hole_wall_pieces, peg_polygon
+from sidiff.sim.backend import quat_rotate
 
 __all__ = ["EpisodeRecorder", "RerunRecorder"]
 
@@ -38,11 +39,9 @@ _VEL6 = ("x", "y", "z", "wx", "wy", "wz")
 
 
 def _quat_matrix(q) -> np.ndarray:
-    """Rotation matrix (3, 3) of a unit quaternion ``q`` (w, x, y, z)."""
-    w, x, y, z = (float(v) for v in q)
-    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-                     [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-                     [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
+    """Rotation matrix (3, 3) of a unit quaternion ``q`` (w, x, y, z): its columns are the turned axes."""
+    q = torch.as_tensor(np.asarray(q, dtype=np.float64))
+    return quat_rotate(q.expand(3, 4), torch.eye(3, dtype=torch.float64)).T.numpy()
 
 
 def _urdf_visuals() -> dict[str, tuple[Path, np.ndarray]]:

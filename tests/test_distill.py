@@ -64,12 +64,16 @@ def test_distillation_resumes_exactly_and_keeps_its_settings(tmp_path):
         fast = student.sample(obs, mode, steps=k, generator=torch.Generator().manual_seed(k))
         g = torch.Generator().manual_seed(k)
         obs_n, m = student._inputs(obs, mode)
-        prepared, host = student.net.prepare(student.net.condition(obs_n, m)), student.schedule.host
+        host = student.schedule.host
         levels = student.consistency_steps(k, student.cfg.steps)
-        a0 = student.consistency(prepared, torch.randn(8, 6, generator=g), levels[0])
-        for lv in levels[1:]:
-            a_k = host["sqrt_abar"][lv] * a0 + host["sqrt_1m_abar"][lv] * torch.randn(8, 6, generator=g)
-            a0 = student.consistency(prepared, a_k, lv)
+
+        def f(a_k, lv, o=obs_n, md=m):
+            return student.a0_estimate(o, md, a_k, torch.full((8,), lv, dtype=torch.long))
+
+        with torch.no_grad():
+            a0 = f(torch.randn(8, 6, generator=g), levels[0])
+            for lv in levels[1:]:
+                a0 = f(host["sqrt_abar"][lv] * a0 + host["sqrt_1m_abar"][lv] * torch.randn(8, 6, generator=g), lv)
         mean, std = student._act_stats(m)
         assert torch.allclose(fast, a0 * std + mean, atol=1e-4), k
     actor = make_actor(student)  # its own sampler by default

@@ -161,6 +161,9 @@ def _run_trials(policy, offsets: torch.Tensor, named: bool, *, shape, clearance,
         torch.manual_seed(seed + first_trial + start)  # inside run_trials' fork of the caller's RNG
         while not bool(done.all()):
             td = pol(td)
+            if bool(done.any()):  # a finished trial's world holds still (F_ff = 0) until the batch is done:
+                # pushed on after a reflex stop it could blow up, which would cost time and count nothing
+                td.set("action", td["action"].masked_fill(done.to(td.device)[:, None], 0.0))
             stepped = env.step(td)
             if on_step is not None:
                 on_step(stepped, first_trial + start)

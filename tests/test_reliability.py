@@ -322,3 +322,26 @@ def test_select_modes_and_the_schedule_of_a_mode_free_checkpoint(tmp_path):
     cfg["train"]["mode_counts"] = [50, 100]
     (ckpt / "config.json").write_text(json.dumps(cfg))
     assert policy_schedule(ckpt) == "two_stage"          # the no-mode-embedding ablation
+
+
+def test_a_finished_trial_holds_still_until_the_batch_is_done():
+    from sidiff.evaluation import run_trials
+
+    def pressing(n):  # world 0 presses 80 N (a reflex stop within a few ticks), world 1 nothing
+        def act(td):
+            a = torch.zeros(n, 6, dtype=torch.float64)
+            a[0, 2] = -80.0
+            return td.set("action", a)
+        return act
+
+    seen = []
+    res = run_trials(pressing, torch.zeros(2, 2, dtype=torch.float64), num_envs=2, max_time=0.3, progress=False,
+                     on_step=lambda td, first: seen.append((td["next", "done"].reshape(-1).clone(),
+                                                            td["action"].clone())))
+    assert bool(res.reflex[0]) and not bool(res.reflex[1])
+    done_at = next(i for i, (d, _) in enumerate(seen) if bool(d[0]))
+    assert done_at + 1 < len(seen)                      # world 0 stopped early, world 1 ran to the cut-off
+    for _, a in seen[:done_at + 1]:
+        assert float(a[0, 2]) == -80.0                  # the policy's action until the stop
+    for _, a in seen[done_at + 1:]:
+        assert torch.equal(a[0], torch.zeros(6, dtype=a.dtype))   # then F_ff = 0 for the finished world

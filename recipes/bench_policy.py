@@ -4,6 +4,7 @@ in docs/benchmarks.md).
 
     python recipes/bench_policy.py --device cpu --batch 1 256
     python recipes/bench_policy.py --device cuda --batch 1 4096
+    python recipes/bench_policy.py --device cpu --batch 1 --threads 2 --compile   # + the compiled chain
 """
 
 from __future__ import annotations
@@ -14,7 +15,7 @@ import time
 import torch
 
 from sidiff.cli import run_recipe
-from sidiff.diffusion import DiffusionConfig, ForceDiffusionPolicy
+from sidiff.diffusion import DiffusionConfig, ForceDiffusionPolicy, compile_ddpm
 from sidiff.machine import machine_name
 
 
@@ -71,6 +72,9 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--tf32", action="store_true", help="allow TF32 matmuls on CUDA")
     ap.add_argument("--bf16", action="store_true",
                     help="also time the chain under bf16 autocast (CUDA), with its deviation from fp32 stated")
+    ap.add_argument("--compile", action="store_true",
+                    help="also time the DDPM chain compiled by TorchInductor (sidiff.diffusion.compile_ddpm; "
+                         "the first call per batch size compiles, about 20 s on a 2-core CPU, not timed)")
     args = ap.parse_args(argv)
     if args.tf32:
         torch.backends.cuda.matmul.allow_tf32 = True
@@ -103,6 +107,12 @@ def main(argv: list[str] | None = None) -> None:
             label = {"ddpm": "DDPM-50", "ddim": f"DDIM-{steps}" + (f", eta {eta:g}" if eta else ""),
                      "consistency": f"consistency-{steps} (distilled)"}[sampler]
             print(f"| {b} | {label} | eager | {rate:,.1f} | {rate * b:,.0f} |")
+            if args.compile and sampler == "ddpm" and args.arch == "fc":
+                fast = compile_ddpm(policy)
+                with torch.inference_mode():
+                    fast(obs, mode)  # compiles
+                    rate = _time(lambda o=obs, m=mode, f=fast: f(o, m), sync)
+                print(f"| {b} | {label} | compiled (TorchInductor, C++ wrapper) | {rate:,.1f} | {rate * b:,.0f} |")
             if dev.type == "cuda":
                 graph = torch.cuda.CUDAGraph()
                 s_obs, s_mode = obs.clone(), mode.clone()

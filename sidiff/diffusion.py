@@ -431,3 +431,55 @@ def make_actor(policy: ForceDiffusionPolicy, *, sampler: str | None = None, step
     own = sampler is None or (sampler == "ddpm" and policy.cfg.objective == "ddpm")
     module = policy if own and (steps, eta) == (None, 0.0) else _Sampling(policy, sampler, steps, eta)
     return TensorDictModule(module, in_keys=in_keys, out_keys=["action"])
+
+
+def compile_ddpm(policy: ForceDiffusionPolicy, *, cpp_wrapper: bool = True):
+    """The FC policy's 50-step DDPM chain (``policy.sample(obs, mode, sampler="ddpm")``) compiled by
+    TorchInductor into one generated function, for a controller that calls the policy at batch 1.
+
+    The same arithmetic and the same draws from ``generator`` as :meth:`ForceDiffusionPolicy.sample`
+    (outputs agree to float rounding, tested); the network is folded as in the eager fused path and the
+    50 steps are unrolled in the graph. With ``cpp_wrapper`` the graph runs from C++ without a Python
+    call per kernel: on the 2-core development CPU at batch 1 this is what takes the chain past 400 Hz
+    (docs/benchmarks.md). The first call for each batch size, dtype and device compiles (about 20 s on
+    that CPU; a C++ compiler must be installed) and later calls reuse it. The weights are read when
+    the function is built: build it again after changing them.
+
+    Returns ``f(obs (B, 36), mode (B,) int64 or None, generator=None) -> F_ff (B, 6)`` (EE frame, N and
+    N m; docs/frames.md)."""
+    if policy.cfg.arch != "fc" or policy.cfg.objective != "ddpm":
+        raise ValueError(f"compile_ddpm needs an FC DDPM policy, got arch={policy.cfg.arch!r}, "
+                         f"objective={policy.cfg.objective!r}")
+    with torch.no_grad():
+        table, w_act, b_act, layers = (v for v in policy._fused_fc())
+        (w1, b1), (w2, b2), (w3, b3) = layers
+        sch = policy.schedule
+        isa, coef = sch.host["inv_sqrt_alpha"], sch.host["coef_eps"]
+        sigma_step = sch.sigma_step.clone()
+        cb3 = (sch.coef_eps * sch.inv_sqrt_alpha)[:, None, None] * b3
+    net, steps, mish = policy.net, policy.cfg.steps, torch.nn.functional.mish
+
+    def chain(obs_n: torch.Tensor, mode: torch.Tensor | None, a: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
+        prepared = net.prepare(net.condition(obs_n, mode)) + b_act
+        noise = sigma_step[:, None, None] * z - cb3
+        for k in range(steps - 1, -1, -1):
+            h = mish(torch.addmm(prepared + table[k], a, w_act))
+            h = mish(torch.addmm(b1, h, w1))
+            h = mish(torch.addmm(b2, h, w2))
+            a = torch.addmm(torch.add(noise[k], a, alpha=isa[k]), h, w3, alpha=-coef[k] * isa[k])
+        return a
+
+    compiled = torch.compile(chain, fullgraph=True, dynamic=False, options={"cpp_wrapper": cpp_wrapper})
+
+    def sample(obs: torch.Tensor, mode: torch.Tensor | None = None,
+               generator: torch.Generator | None = None) -> torch.Tensor:
+        obs_n, mode = policy._inputs(obs, mode, True)
+        b = obs_n.shape[0]
+        a = torch.randn(b, ACT_DIM, device=obs_n.device, generator=generator)
+        z = torch.randn((steps, b, ACT_DIM), device=obs_n.device, generator=generator)
+        with torch.no_grad():
+            a = compiled(obs_n, mode, a, z)
+        act_mean, act_std = policy._act_stats(mode)
+        return a * act_std + act_mean
+
+    return sample

@@ -5,7 +5,7 @@ import torch
 
 from sidiff.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from sidiff.data import DatasetError, load_buffer, make_buffer, save_buffer, synthetic_two_mode
-from sidiff.diffusion import DiffusionConfig, ForceDiffusionPolicy, make_actor
+from sidiff.diffusion import DiffusionConfig, ForceDiffusionPolicy, compile_ddpm, make_actor
 from sidiff.sampler import BalancedModeSampler
 from sidiff.training import TrainConfig, train
 
@@ -217,6 +217,21 @@ def test_fused_ddpm_chain_equals_the_textbook_chain(batch):
                 a = a + sch.sigma[k] * z[k]
     ref = a * pol.act_std + pol.act_mean
     assert torch.allclose(fast, ref, atol=1e-4), (fast - ref).abs().max()
+
+
+@pytest.mark.slow
+def test_the_compiled_ddpm_chain_equals_the_eager_one():
+    """compile_ddpm (TorchInductor, C++ wrapper) draws the same noise and gives the eager chain's F_ff."""
+    pol = ForceDiffusionPolicy(DiffusionConfig(hidden_dim=64, embed_dim=32, steps=6)).eval()
+    fast = compile_ddpm(pol)
+    for batch in (1, 3):
+        obs, mode = torch.randn(batch, 36), torch.arange(batch) % 2
+        ref = pol.sample(obs, mode, generator=torch.Generator().manual_seed(5))
+        out = fast(obs, mode, torch.Generator().manual_seed(5))
+        assert out.shape == (batch, 6)
+        assert torch.allclose(out, ref, atol=1e-5), (out - ref).abs().max()
+    with pytest.raises(ValueError, match="arch='transformer'"):
+        compile_ddpm(ForceDiffusionPolicy(DiffusionConfig(arch="transformer")))
 
 
 def test_ddim_eta():

@@ -210,6 +210,37 @@ class NoiseEstimator(nn.Module):
         return table, w_a @ self.embed_act.weight, w_a @ self.embed_act.bias
 
 
+def _fc_hidden(first: torch.Tensor, a_k: torch.Tensor, w_act: torch.Tensor, layers) -> torch.Tensor:
+    """The folded FC trunk's last hidden layer (B, hidden) from the first layer's constant part ``first``
+    (B, hidden) and a_k (B, 6); ``w_act`` and ``layers`` from ``ForceDiffusionPolicy._fused_fc``. addmm on
+    (in, out)-contiguous weights: at batch 1 on the CPU about 1.7x faster than nn.Linear's transposed view
+    (docs/benchmarks.md)."""
+    mish = torch.nn.functional.mish
+    (w1, b1), (w2, b2), _ = layers
+    h = mish(torch.addmm(first, a_k, w_act), inplace=True)
+    h = mish(torch.addmm(b1, h, w1), inplace=True)
+    return mish(torch.addmm(b2, h, w2), inplace=True)
+
+
+def _fc_ddpm_chain(sch: DDPMSchedule, prepared: torch.Tensor, a: torch.Tensor, z: torch.Tensor,
+                   table: torch.Tensor, w_act: torch.Tensor, layers, *, pre_sum: bool) -> torch.Tensor:
+    """The folded FC net's DDPM chain (Eq. 8) from a_N (B, 6) with the step noise z (steps, B, 6), all
+    normalised; ``prepared`` (B, hidden) includes the action embedding's bias. Eight ops per step. Per
+    chain: the noise term Z[k] = sigma_k z_k - c_k b3, with c_k = coef_k / sqrt(alpha_k), and with
+    ``pre_sum`` (small batches) P[k] = prepared + T[k] for all k. Per step, a <- (a - coef_k eps) /
+    sqrt(alpha_k) + sigma_k z_k with eps = h W3 + b3 is one add and one addmm:
+    a <- addmm(Z[k] + a / sqrt(alpha_k), h, W3, alpha=-c_k). Shared by ``ForceDiffusionPolicy.sample``
+    and :func:`compile_ddpm`."""
+    inv_sqrt_alpha, coef = sch.host["inv_sqrt_alpha"], sch.host["coef_eps"]
+    w3, b3 = layers[2]
+    noise = sch.sigma_step[:, None, None] * z - (sch.coef_eps * sch.inv_sqrt_alpha)[:, None, None] * b3
+    pre = prepared[None] + table[:, None] if pre_sum else None  # (steps, B, hidden)
+    for k in range(len(inv_sqrt_alpha) - 1, -1, -1):
+        h = _fc_hidden(pre[k] if pre is not None else prepared + table[k], a, w_act, layers)
+        a = torch.addmm(torch.add(noise[k], a, alpha=inv_sqrt_alpha[k]), h, w3, alpha=-coef[k] * inv_sqrt_alpha[k])
+    return a
+
+
 class ForceDiffusionPolicy(nn.Module):
     """DDPM over F_ff with observation/action normalisation.
 
@@ -324,18 +355,10 @@ class ForceDiffusionPolicy(nn.Module):
         if self.cfg.arch == "fc":
             table, w_act, b_act, layers = self._fused_fc()
             prepared = prepared + b_act
-            mish = torch.nn.functional.mish
-            (w1, b1), (w2, b2), (w3, b3) = layers
-
-            def hidden(first: torch.Tensor, a_k: torch.Tensor) -> torch.Tensor:
-                # addmm on (in, out)-contiguous weights: at batch 1 on the CPU about 1.7x faster than
-                # nn.Linear's transposed view (docs/benchmarks.md)
-                h = mish(torch.addmm(first, a_k, w_act), inplace=True)
-                h = mish(torch.addmm(b1, h, w1), inplace=True)
-                return mish(torch.addmm(b2, h, w2), inplace=True)
+            w3, b3 = layers[2]
 
             def eps_at(a_k: torch.Tensor, k: int) -> torch.Tensor:
-                return torch.addmm(b3, hidden(prepared + table[k], a_k), w3)
+                return torch.addmm(b3, _fc_hidden(prepared + table[k], a_k, w_act, layers), w3)
         else:
             def eps_at(a_k: torch.Tensor, k: int) -> torch.Tensor:
                 return self.net.step(prepared, a_k, torch.full((b,), k, device=a_k.device, dtype=torch.long))
@@ -347,18 +370,8 @@ class ForceDiffusionPolicy(nn.Module):
                     a = sa[k] * a + s1[k] * torch.randn(a.shape, device=a.device, generator=generator)
                 a = (a - s1[k] * eps_at(a, k)) / sa[k]
         elif sampler == "ddpm" and self.cfg.arch == "fc":
-            # Eight ops per step. Per chain: P[k] = prepared + T[k] for all k (small batches only) and
-            # the noise term Z[k] = sigma_k z_k - c_k b3, with c_k = coef_k / sqrt(alpha_k). Per step,
-            # a <- (a - coef_k eps) / sqrt(alpha_k) + sigma_k z_k with eps = h W3 + b3 is one add and
-            # one addmm: a <- addmm(Z[k] + a / sqrt(alpha_k), h, W3, alpha=-c_k).
-            inv_sqrt_alpha, coef = sch.host["inv_sqrt_alpha"], sch.host["coef_eps"]
             z = torch.randn((self.cfg.steps, b, ACT_DIM), device=a.device, generator=generator)
-            noise = sch.sigma_step[:, None, None] * z - (sch.coef_eps * sch.inv_sqrt_alpha)[:, None, None] * b3
-            pre = prepared[None] + table[:, None] if b <= 64 else None  # (steps, B, hidden): small batches only
-            for k in range(self.cfg.steps - 1, -1, -1):
-                h = hidden(pre[k] if pre is not None else prepared + table[k], a)
-                a = torch.addmm(torch.add(noise[k], a, alpha=inv_sqrt_alpha[k]), h, w3,
-                                alpha=-coef[k] * inv_sqrt_alpha[k])
+            a = _fc_ddpm_chain(sch, prepared, a, z, table, w_act, layers, pre_sum=b <= 64)
         elif sampler == "ddpm":
             # Python floats and one noise draw per chain keep the per-step work to the network.
             inv_sqrt_alpha, coef, sigma = sch.host["inv_sqrt_alpha"], sch.host["coef_eps"], sch.host["sigma"]
@@ -451,23 +464,12 @@ def compile_ddpm(policy: ForceDiffusionPolicy, *, cpp_wrapper: bool = True):
         raise ValueError(f"compile_ddpm needs an FC DDPM policy, got arch={policy.cfg.arch!r}, "
                          f"objective={policy.cfg.objective!r}")
     with torch.no_grad():
-        table, w_act, b_act, layers = (v for v in policy._fused_fc())
-        (w1, b1), (w2, b2), (w3, b3) = layers
-        sch = policy.schedule
-        isa, coef = sch.host["inv_sqrt_alpha"], sch.host["coef_eps"]
-        sigma_step = sch.sigma_step.clone()
-        cb3 = (sch.coef_eps * sch.inv_sqrt_alpha)[:, None, None] * b3
-    net, steps, mish = policy.net, policy.cfg.steps, torch.nn.functional.mish
+        table, w_act, b_act, layers = policy._fused_fc()
+    net, sch, steps = policy.net, policy.schedule, policy.cfg.steps
 
     def chain(obs_n: torch.Tensor, mode: torch.Tensor | None, a: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
         prepared = net.prepare(net.condition(obs_n, mode)) + b_act
-        noise = sigma_step[:, None, None] * z - cb3
-        for k in range(steps - 1, -1, -1):
-            h = mish(torch.addmm(prepared + table[k], a, w_act))
-            h = mish(torch.addmm(b1, h, w1))
-            h = mish(torch.addmm(b2, h, w2))
-            a = torch.addmm(torch.add(noise[k], a, alpha=isa[k]), h, w3, alpha=-coef[k] * isa[k])
-        return a
+        return _fc_ddpm_chain(sch, prepared, a, z, table, w_act, layers, pre_sum=False)
 
     compiled = torch.compile(chain, fullgraph=True, dynamic=False, options={"cpp_wrapper": cpp_wrapper})
 

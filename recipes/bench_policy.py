@@ -5,6 +5,7 @@ in docs/benchmarks.md).
     python recipes/bench_policy.py --device cpu --batch 1 256
     python recipes/bench_policy.py --device cuda --batch 1 4096
     python recipes/bench_policy.py --device cpu --batch 1 --threads 2 --compile   # + the compiled chain
+    python recipes/bench_policy.py --device cuda --batch 1 --compile --triton-cols 4 8 16   # + one-kernel chain
 """
 
 from __future__ import annotations
@@ -28,6 +29,44 @@ def _time(fn, sync, min_s: float = 1.0) -> float:
         n += 1
     sync()
     return n / (time.perf_counter() - t0)
+
+
+def _graph(fn):
+    """``fn`` captured in a CUDA graph after three warm-up calls on a side stream; returns its replay."""
+    stream = torch.cuda.Stream()
+    stream.wait_stream(torch.cuda.current_stream())
+    with torch.cuda.stream(stream), torch.no_grad():
+        for _ in range(3):
+            fn()
+    torch.cuda.current_stream().wait_stream(stream)
+    graph = torch.cuda.CUDAGraph()
+    with torch.no_grad(), torch.cuda.graph(graph):
+        fn()
+    return graph.replay
+
+
+def _triton_rows(policy, obs, mode, cols_list, sync) -> None:
+    """The one-kernel chain (sidiff.triton_chain) at batch 1 for each grid, eager and in a CUDA graph, with
+    its largest deviation from the eager chain under the same draws [N, N m]."""
+    from sidiff.triton_chain import fused_ddpm_triton  # noqa: PLC0415
+
+    for cols in cols_list:
+        for warps in (4, 8):
+            try:
+                fused = fused_ddpm_triton(policy, cols=cols, num_warps=warps)
+                with torch.no_grad():
+                    ref = policy.sample(obs, mode, sampler="ddpm", generator=torch.Generator(obs.device).manual_seed(1))
+                    got = fused(obs, mode, generator=torch.Generator(obs.device).manual_seed(1))
+                dev = float((got - ref).abs().max())
+                progs = policy.cfg.hidden_dim // cols
+                label = f"fused, one Triton kernel ({progs} programs, {warps} warps; max dev {dev:.1e} N)"
+                rate = _time(lambda o=obs, m=mode, f=fused: f(o, m), sync)
+                print(f"| 1 | DDPM-50 | {label} | {rate:,.1f} | {rate:,.0f} |")
+                rate = _time(_graph(lambda o=obs, m=mode, f=fused: f(o, m)), sync)
+                print(f"| 1 | DDPM-50 | {label}, CUDA graph | {rate:,.1f} | {rate:,.0f} |")
+            except Exception as exc:  # a benchmark row, not the run: report and go on
+                why = f"{type(exc).__name__}: {exc}"
+                print(f"| 1 | DDPM-50 | fused Triton, cols {cols}, {warps} warps: failed ({why}) | | |")
 
 
 def _bf16_row(policy, obs, mode, sampler, steps, label, sync, eta: float = 0.0) -> None:
@@ -74,7 +113,11 @@ def main(argv: list[str] | None = None) -> None:
                     help="also time the chain under bf16 autocast (CUDA), with its deviation from fp32 stated")
     ap.add_argument("--compile", action="store_true",
                     help="also time the DDPM chain compiled by TorchInductor (sidiff.diffusion.compile_ddpm; "
-                         "the first call per batch size compiles, about 20 s on a 2-core CPU, not timed)")
+                         "the first call per batch size compiles, about 20 s on a 2-core CPU, not timed; on CUDA "
+                         "also captured in a CUDA graph)")
+    ap.add_argument("--triton-cols", type=int, nargs="*", default=[],
+                    help="CUDA, batch 1: also time the one-kernel Triton chain (sidiff.triton_chain) with each "
+                         "program owning this many trunk outputs (grid = hidden / cols)")
     args = ap.parse_args(argv)
     if args.tf32:
         torch.backends.cuda.matmul.allow_tf32 = True
@@ -108,11 +151,17 @@ def main(argv: list[str] | None = None) -> None:
                      "consistency": f"consistency-{steps} (distilled)"}[sampler]
             print(f"| {b} | {label} | eager | {rate:,.1f} | {rate * b:,.0f} |")
             if args.compile and sampler == "ddpm" and args.arch == "fc":
-                fast = compile_ddpm(policy)
+                fast = compile_ddpm(policy, cpp_wrapper=dev.type == "cpu")
                 with torch.inference_mode():
                     fast(obs, mode)  # compiles
                     rate = _time(lambda o=obs, m=mode, f=fast: f(o, m), sync)
-                print(f"| {b} | {label} | compiled (TorchInductor, C++ wrapper) | {rate:,.1f} | {rate * b:,.0f} |")
+                kind = "C++ wrapper" if dev.type == "cpu" else "Triton kernels"
+                print(f"| {b} | {label} | compiled (TorchInductor, {kind}) | {rate:,.1f} | {rate * b:,.0f} |")
+                if dev.type == "cuda":
+                    rate = _time(_graph(lambda o=obs, m=mode, f=fast: f(o, m)), sync)
+                    print(f"| {b} | {label} | compiled + CUDA graph | {rate:,.1f} | {rate * b:,.0f} |")
+            if args.triton_cols and sampler == "ddpm" and args.arch == "fc" and b == 1 and dev.type == "cuda":
+                _triton_rows(policy, obs, mode, args.triton_cols, sync)
             if dev.type == "cuda":
                 graph = torch.cuda.CUDAGraph()
                 s_obs, s_mode = obs.clone(), mode.clone()

@@ -106,6 +106,11 @@ def read_config(path: str | Path) -> DiffusionConfig:
     return _meta(Path(path))[1]
 
 
+#: Buffers that checkpoints of this format version may lack (written before they existed): the
+#: demonstrated action range, infinite (no clip) when absent.
+_OPTIONAL_BUFFERS = ("act_lo", "act_hi")
+
+
 def load_checkpoint(path: str | Path, device: str | torch.device = "cpu") -> tuple[ForceDiffusionPolicy, dict]:
     """Load a checkpoint folder strictly; returns ``(policy, config_dict)``."""
     from safetensors.torch import load_file  # noqa: PLC0415
@@ -118,6 +123,8 @@ def load_checkpoint(path: str | Path, device: str | torch.device = "cpu") -> tup
         tensors = load_file(str(weights))
     except Exception as exc:  # noqa: BLE001
         raise CheckpointError(f"{weights}: unreadable weights ({exc})") from exc
+    for key in _OPTIONAL_BUFFERS:  # written since; older checkpoints keep the initial (no-clip) value
+        tensors.setdefault(key, policy.state_dict()[key])
     try:
         policy.load_state_dict(tensors, strict=True)
     except RuntimeError as exc:

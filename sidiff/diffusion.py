@@ -258,14 +258,26 @@ class ForceDiffusionPolicy(nn.Module):
         for name, shape in (("obs", (OBS_DIM,)), ("act", (*lead, ACT_DIM))):
             self.register_buffer(f"{name}_mean", torch.zeros(shape))
             self.register_buffer(f"{name}_std", torch.ones(shape))
+        # the demonstrated action range per mode (num_modes, 6) [N, N m]: sampled actions are clipped to it
+        # (set_normalization fits it; infinite, no clip, until then and in checkpoints written before it)
+        self.register_buffer("act_lo", torch.full((self.cfg.num_modes, ACT_DIM), -math.inf))
+        self.register_buffer("act_hi", torch.full((self.cfg.num_modes, ACT_DIM), math.inf))
 
     def set_normalization(self, obs: torch.Tensor, act: torch.Tensor, mode: torch.Tensor | None = None) -> None:
         """Fit mean/std of observations (N, 36) and actions (N, 6) from data; with per-mode action
         statistics also from the samples' modes (N,) int64 (a mode without samples gets the global ones).
-        A column that is constant within a mode (std clamped to 1e-6) is then reproduced exactly."""
+        A column that is constant within a mode (std clamped to 1e-6) is then reproduced exactly. Also fits
+        the action range that sampled actions are clipped to: per mode when ``mode`` is given (a mode
+        without samples gets the global range), else the global range for every mode."""
         obs, act = obs.float(), act.float()
         self.obs_mean.copy_(obs.mean(0))
         self.obs_std.copy_(obs.std(0).clamp_min(1e-6))
+        lo, hi = act.min(0).values, act.max(0).values
+        for m in range(self.cfg.num_modes):
+            sel = None if mode is None else mode.reshape(-1).to(act.device) == m
+            has = sel is not None and bool(sel.any())
+            self.act_lo[m].copy_(act[sel].min(0).values if has else lo)
+            self.act_hi[m].copy_(act[sel].max(0).values if has else hi)
         if self.cfg.normalization == "global":
             self.act_mean.copy_(act.mean(0))
             self.act_std.copy_(act.std(0).clamp_min(1e-6))
@@ -278,6 +290,18 @@ class ForceDiffusionPolicy(nn.Module):
             xm = act[sel] if int(sel.sum()) > 1 else act
             self.act_mean[m].copy_(xm.mean(0))
             self.act_std[m].copy_(xm.std(0).clamp_min(1e-6))
+
+    def to_action(self, a: torch.Tensor, mode: torch.Tensor | None, clip: bool = True) -> torch.Tensor:
+        """F_ff (B, 6) [N, N m] from a normalised sample ``a`` (B, 6): un-standardised and, with ``clip``,
+        clipped to the demonstrated range of each row's mode (``act_lo``, ``act_hi``; no-op where they are
+        infinite). A sampler's rare outlier then cannot command a force no demonstration did."""
+        act_mean, act_std = self._act_stats(mode)
+        out = a * act_std + act_mean
+        if not clip:
+            return out
+        idx = torch.zeros(a.shape[0], dtype=torch.long, device=a.device) if mode is None else \
+            mode.reshape(-1).clamp(0, self.cfg.num_modes - 1)
+        return torch.minimum(torch.maximum(out, self.act_lo[idx]), self.act_hi[idx])
 
     def _act_stats(self, mode: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
         """The action's mean and std: (6,) global, or (B, 6) by each row's mode."""
@@ -332,8 +356,9 @@ class ForceDiffusionPolicy(nn.Module):
     @torch.no_grad()
     def sample(self, obs: torch.Tensor, mode: torch.Tensor | None = None, *, sampler: str | None = None,
                steps: int | None = None, generator: torch.Generator | None = None,
-               validate: bool = True, eta: float = 0.0) -> torch.Tensor:
-        """Denoise a_N ~ N(0, I) to a_0 (Eq. 8) and return F_ff (B, 6).
+               validate: bool = True, eta: float = 0.0, clip: bool = True) -> torch.Tensor:
+        """Denoise a_N ~ N(0, I) to a_0 (Eq. 8) and return F_ff (B, 6), clipped to the demonstrated range
+        of each row's mode unless ``clip`` is off (:meth:`to_action`).
 
         Args:
             sampler: ``"ddpm"`` (the full 50-step chain of the paper), ``"ddim"`` (``steps`` evenly
@@ -396,8 +421,7 @@ class ForceDiffusionPolicy(nn.Module):
                         a = a + sig * torch.randn(a.shape, device=a.device, generator=generator)
                 else:
                     a = a0
-        act_mean, act_std = self._act_stats(mode)
-        return a * act_std + act_mean
+        return self.to_action(a, mode, clip)
 
     def _fused_fc(self):
         """Inference tables of the FC net: ``fused_step_tables`` with the action weight as (6, hidden),
@@ -481,7 +505,6 @@ def compile_ddpm(policy: ForceDiffusionPolicy, *, cpp_wrapper: bool = True):
         z = torch.randn((steps, b, ACT_DIM), device=obs_n.device, generator=generator)
         with torch.no_grad():
             a = compiled(obs_n, mode, a, z)
-        act_mean, act_std = policy._act_stats(mode)
-        return a * act_std + act_mean
+        return policy.to_action(a, mode)
 
     return sample

@@ -174,7 +174,6 @@ def fused_ddpm_triton(policy: ForceDiffusionPolicy, *, cols: int = 8, num_warps:
             prep = (net.prepare(net.condition(obs_n, m)) + b_act).reshape(hidden).float().contiguous()
             ddpm_chain[(nprog,)](prep, table, w_act, w1, b1, w2, b2, w3, b3, isa, c, sig, a, z, out, h1, h2, bar,
                               STEPS=steps, H=hidden, COLS=cols, A=ACT_DIM, AP=_ACT_PAD, num_warps=num_warps)
-        act_mean, act_std = policy._act_stats(m)
-        return out * act_std + act_mean
+        return policy.to_action(out, m)
 
     return sample

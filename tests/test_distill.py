@@ -61,7 +61,7 @@ def test_distillation_resumes_exactly_and_keeps_its_settings(tmp_path):
                                                      strict=True))
     obs, mode = synthetic_two_mode(8, seed=3)["observation"], torch.zeros(8, dtype=torch.long)
     for k in (1, 2, 4):  # the sampler's fused FC steps are the textbook chain of consistency()
-        fast = student.sample(obs, mode, steps=k, generator=torch.Generator().manual_seed(k))
+        fast = student.sample(obs, mode, steps=k, generator=torch.Generator().manual_seed(k), clip=False)
         g = torch.Generator().manual_seed(k)
         obs_n, m = student._inputs(obs, mode)
         host = student.schedule.host

@@ -4,7 +4,7 @@ import pytest
 import torch
 
 from sidiff.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
-from sidiff.data import DatasetError, load_buffer, make_buffer, save_buffer, synthetic_two_mode
+from sidiff.data import DatasetError, file_sha256, load_buffer, make_buffer, save_buffer, synthetic_two_mode
 from sidiff.diffusion import DiffusionConfig, ForceDiffusionPolicy, compile_ddpm, make_actor
 from sidiff.sampler import BalancedModeSampler
 from sidiff.training import TrainConfig, train
@@ -297,3 +297,37 @@ def test_the_shipped_distilled_checkpoint_is_its_teachers_network_with_its_own_s
     with pytest.raises(ValueError, match="consistency"):
         pol.sample(td["observation"], td["mode"], sampler="ddpm")
     assert "288" in (root / "sidiff-cuboid-consistency" / "README.md").read_text()
+
+
+def test_sampled_actions_are_clipped_to_the_demonstrated_range_per_mode(tmp_path):
+    from safetensors.torch import load_file, save_file
+
+    td = synthetic_two_mode(400, seed=0)
+    pol = ForceDiffusionPolicy(DiffusionConfig()).eval()
+    assert torch.isinf(pol.act_lo).all() and torch.isinf(pol.act_hi).all()  # no range fitted: no clip
+    pol.set_normalization(td["observation"], td["action"], td["mode"])
+    for m in (0, 1):
+        sel = td["action"][td["mode"] == m]
+        assert torch.equal(pol.act_lo[m], sel.min(0).values) and torch.equal(pol.act_hi[m], sel.max(0).values)
+    obs, mode = td["observation"][:64], td["mode"][:64]
+    with torch.no_grad():  # an untrained net's chain wanders: some raw outputs leave the range
+        pol.net.cond_proj.weight.mul_(50)
+        raw = pol.sample(obs, mode, generator=torch.Generator().manual_seed(0), clip=False)
+        out = pol.sample(obs, mode, generator=torch.Generator().manual_seed(0))
+    lo, hi = pol.act_lo[mode], pol.act_hi[mode]
+    outside = (raw < lo) | (raw > hi)
+    assert outside.any() and (~outside).any()
+    assert ((out >= lo) & (out <= hi)).all()
+    assert torch.equal(out[~outside], raw[~outside])
+    # a checkpoint written before the range existed loads without it and samples unclipped
+    save_checkpoint(tmp_path / "ck", pol)
+    w = tmp_path / "ck" / "model.safetensors"
+    tensors = {k: v for k, v in load_file(str(w)).items() if k not in ("act_lo", "act_hi")}
+    save_file(tensors, str(w))
+    meta = json.loads((tmp_path / "ck" / "config.json").read_text())
+    meta["sha256"]["model.safetensors"] = file_sha256(w)  # as that older save wrote it
+    (tmp_path / "ck" / "config.json").write_text(json.dumps(meta))
+    old, _ = load_checkpoint(tmp_path / "ck")
+    assert torch.isinf(old.act_lo).all()
+    with torch.no_grad():
+        assert torch.equal(old.sample(obs, mode, generator=torch.Generator().manual_seed(0)), raw)

@@ -45,6 +45,24 @@ def _graph(fn):
     return graph.replay
 
 
+def _compiled_rows(policy, obs, mode, label, sync) -> None:
+    """The chain compiled by TorchInductor (C++ wrapper on the CPU; on CUDA its Triton kernels, also
+    replayed from a CUDA graph)."""
+    b, cuda = obs.shape[0], obs.device.type == "cuda"
+    try:
+        fast = compile_ddpm(policy, cpp_wrapper=not cuda)
+        with torch.inference_mode():
+            fast(obs, mode)  # compiles
+            rate = _time(lambda o=obs, m=mode, f=fast: f(o, m), sync)
+        kind = "Triton kernels" if cuda else "C++ wrapper"
+        print(f"| {b} | {label} | compiled (TorchInductor, {kind}) | {rate:,.1f} | {rate * b:,.0f} |")
+        if cuda:
+            rate = _time(_graph(lambda o=obs, m=mode, f=fast: f(o, m)), sync)
+            print(f"| {b} | {label} | compiled + CUDA graph | {rate:,.1f} | {rate * b:,.0f} |")
+    except Exception as exc:  # a benchmark row, not the run: report and go on
+        print(f"| {b} | {label} | compiled: failed ({type(exc).__name__}: {str(exc)[:200]}) | | |")
+
+
 def _triton_rows(policy, obs, mode, cols_list, sync) -> None:
     """The one-kernel chain (sidiff.triton_chain) at batch 1 for each grid, eager and in a CUDA graph, with
     its largest deviation from the eager chain under the same draws [N, N m]."""
@@ -151,15 +169,7 @@ def main(argv: list[str] | None = None) -> None:
                      "consistency": f"consistency-{steps} (distilled)"}[sampler]
             print(f"| {b} | {label} | eager | {rate:,.1f} | {rate * b:,.0f} |")
             if args.compile and sampler == "ddpm" and args.arch == "fc":
-                fast = compile_ddpm(policy, cpp_wrapper=dev.type == "cpu")
-                with torch.inference_mode():
-                    fast(obs, mode)  # compiles
-                    rate = _time(lambda o=obs, m=mode, f=fast: f(o, m), sync)
-                kind = "C++ wrapper" if dev.type == "cpu" else "Triton kernels"
-                print(f"| {b} | {label} | compiled (TorchInductor, {kind}) | {rate:,.1f} | {rate * b:,.0f} |")
-                if dev.type == "cuda":
-                    rate = _time(_graph(lambda o=obs, m=mode, f=fast: f(o, m)), sync)
-                    print(f"| {b} | {label} | compiled + CUDA graph | {rate:,.1f} | {rate * b:,.0f} |")
+                _compiled_rows(policy, obs, mode, label, sync)
             if args.triton_cols and sampler == "ddpm" and args.arch == "fc" and b == 1 and dev.type == "cuda":
                 _triton_rows(policy, obs, mode, args.triton_cols, sync)
             if dev.type == "cuda":

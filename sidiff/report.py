@@ -14,14 +14,61 @@ import csv
 import io
 import math
 from collections.abc import Iterable, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 
 from sidiff.evaluation import wilson_interval
 from sidiff.paper import PAPER_TABLE_II, TABLE_I_ROWS, paper_row
 
-__all__ = ["per_distance", "table_i", "table_ii", "write_tables"]
+__all__ = ["PairedComparison", "paired_comparison", "per_distance", "table_i", "table_ii", "write_tables"]
 
 _DISTANCE_DECIMALS = 4  # offsets are grouped by distance rounded to 0.1 mm
+
+
+@dataclass(frozen=True)
+class PairedComparison:
+    """Method A against method B on the same trials. ``n`` is the number of trial pairs;
+    ``both``, ``only_a``, ``only_b``, ``neither`` count them by outcome. ``diff`` is the success rate of A
+    minus that of B, and ``ci95`` its 95 % interval (the score-based interval for paired proportions of
+    Newcombe, Stat. Med. 17:2635, 1998, method 10), both as fractions. ``p_value`` is the exact two-sided McNemar test
+    (a binomial test of ``only_a`` against ``only_b``)."""
+
+    n: int
+    both: int
+    only_a: int
+    only_b: int
+    neither: int
+    diff: float
+    ci95: tuple[float, float]
+    p_value: float
+
+
+def paired_comparison(success_a: Sequence[bool], success_b: Sequence[bool]) -> PairedComparison:
+    """Compare two methods trial by trial: ``success_a`` and ``success_b`` (T,) bools of the same trials
+    (the same placements, pose errors and seeds; ``recipes/compare.py`` checks this from the results).
+    Pairing removes the trials' shared difficulty from the comparison. It can establish a difference that
+    two separate Wilson intervals cannot."""
+    if len(success_a) != len(success_b) or len(success_a) == 0:
+        raise ValueError(f"paired_comparison needs two equally long, non-empty outcome lists, got "
+                         f"{len(success_a)} and {len(success_b)}")
+    pairs = [(bool(x), bool(y)) for x, y in zip(success_a, success_b, strict=True)]
+    n = len(pairs)
+    a = sum(x and y for x, y in pairs)
+    b = sum(x and not y for x, y in pairs)
+    c = sum(y and not x for x, y in pairs)
+    d = n - a - b - c
+    p1, p2 = (a + b) / n, (a + c) / n
+    l1, u1 = wilson_interval(a + b, n)
+    l2, u2 = wilson_interval(a + c, n)
+    den = math.sqrt((a + b) * (c + d) * (a + c) * (b + d))
+    num = a * d - b * c
+    # Newcombe's continuity-corrected phi (method 10): shrunk towards 0 by n / 2, and 0 when undefined
+    phi = 0.0 if den == 0 else (max(num - n / 2, 0.0) if num > 0 else num) / den
+    lo = (p1 - p2) - math.sqrt(max((p1 - l1) ** 2 - 2 * phi * (p1 - l1) * (u2 - p2) + (u2 - p2) ** 2, 0.0))
+    hi = (p1 - p2) + math.sqrt(max((u1 - p1) ** 2 - 2 * phi * (u1 - p1) * (p2 - l2) + (p2 - l2) ** 2, 0.0))
+    m, k = b + c, min(b, c)
+    tail = sum(math.comb(m, i) for i in range(k + 1)) / 2.0**m if m else 1.0
+    return PairedComparison(n, a, b, c, d, p1 - p2, (lo, hi), min(1.0, 2.0 * tail))
 
 
 def per_distance(entry: dict) -> list[tuple[float, int, int]]:

@@ -148,3 +148,29 @@ def test_evaluate_recipe_runs_a_distilled_checkpoint_with_its_own_sampler(tmp_pa
     assert res["cm/cuboid"]["sampling"]["steps"] == 4
     with pytest.raises(ValueError, match="consistency"):
         _load("evaluate").main(["--method", f"cm={tmp_path / 'cm' / 'last'}", *common, "--sampler", "ddim"])
+
+
+def test_compare_pairs_two_evaluations_trial_by_trial(tmp_path):
+    def write(name, method, success, seed=0, offsets=None):
+        entry = {"method": method, "shape": "cuboid", "clearance_mm": 0.1, "seed": seed, "success": success,
+                 "offsets_m": offsets or [[0.002 * (i % 4 + 1), 0.0] for i in range(len(success))],
+                 "pose_error_rad": [[0.0] * 5 for _ in success]}
+        d = tmp_path / name
+        d.mkdir()
+        (d / "results.json").write_text(json.dumps({f"{method}/cuboid": entry}))
+        return str(d)
+
+    a0 = write("a0", "ours", [True] * 8 + [False] * 2)
+    b0 = write("b0", "teacher-r", [True] * 6 + [False] * 4)
+    a1 = write("a1", "ours", [True] * 10, seed=1)
+    b1 = write("b1", "teacher-r", [True] * 5 + [False] * 5, seed=1)
+    out = _load("compare").main(["--a", a0, a1, "--b", b0, b1])
+    assert (out["n"], out["only_a"], out["only_b"]) == (20, 7, 0)
+    assert out["diff"] == pytest.approx(0.35) and out["ci95"][0] > 0
+    with pytest.raises(ValueError, match="seed"):
+        _load("compare").main(["--a", a0, "--b", b1])
+    moved = write("b2", "teacher-r", [True] * 10, offsets=[[0.0, 0.003]] * 10)
+    with pytest.raises(ValueError, match="offsets_m"):
+        _load("compare").main(["--a", a0, "--b", moved])
+    with pytest.raises(ValueError, match="paired in order"):
+        _load("compare").main(["--a", a0, a1, "--b", b0])

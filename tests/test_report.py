@@ -8,7 +8,7 @@ import math
 import pytest
 
 from sidiff.paper import PAPER_TABLE_I, PAPER_TABLE_II, TABLE_I_ROWS, paper_row
-from sidiff.report import per_distance, table_i, table_ii, write_tables
+from sidiff.report import paired_comparison, per_distance, table_i, table_ii, write_tables
 
 
 def _entry(method: str, shape: str = "cuboid", clearance_mm: float = 0.1, fails_at: tuple[float, ...] = ()):
@@ -95,3 +95,38 @@ def test_table_i_rows_name_real_shapes_at_their_clearances():
     for shape, mm in TABLE_I_ROWS:
         assert load_shape(shape).name == shape and 0.05 <= mm <= 1.0
     assert dict(TABLE_I_ROWS)["usb_a"] == round(1e3 * min(load_shape("usb_a").clearance), 6)
+
+
+def _outcomes(both, only_a, only_b, neither):
+    a = [True] * both + [True] * only_a + [False] * only_b + [False] * neither
+    b = [True] * both + [False] * only_a + [True] * only_b + [False] * neither
+    return a, b
+
+
+def test_paired_comparison_counts_differences_and_exact_mcnemar():
+    r = paired_comparison(*_outcomes(50, 10, 0, 40))
+    assert (r.n, r.both, r.only_a, r.only_b, r.neither) == (100, 50, 10, 0, 40)
+    assert r.diff == pytest.approx(0.10)
+    assert r.p_value == pytest.approx(2 * 0.5**10)  # exact two-sided binomial on 10 against 0
+    assert 0.0 < r.ci95[0] < 0.10 < r.ci95[1] < 0.2
+    same = paired_comparison(*_outcomes(70, 0, 0, 30))
+    assert same.diff == 0.0 and same.p_value == 1.0 and same.ci95[0] < 0.0 < same.ci95[1]
+    flip = paired_comparison(*_outcomes(50, 0, 10, 40))  # swapping A and B mirrors the interval
+    assert flip.diff == pytest.approx(-r.diff)
+    assert flip.ci95[0] == pytest.approx(-r.ci95[1]) and flip.ci95[1] == pytest.approx(-r.ci95[0])
+
+
+def test_pairing_narrows_the_interval_when_outcomes_agree():
+    # the same margins (60 % against 50 %), outcomes strongly correlated or not at all
+    corr = paired_comparison(*_outcomes(50, 10, 0, 40))
+    indep = paired_comparison(*_outcomes(30, 30, 20, 20))
+    assert corr.diff == pytest.approx(indep.diff)
+    assert corr.ci95[1] - corr.ci95[0] < indep.ci95[1] - indep.ci95[0]
+    assert corr.ci95[0] > 0.0 > indep.ci95[0]  # only the paired agreement separates them
+
+
+def test_paired_comparison_needs_equal_nonempty_lists():
+    with pytest.raises(ValueError, match="3 and 2"):
+        paired_comparison([True, False, True], [True, False])
+    with pytest.raises(ValueError, match="0 and 0"):
+        paired_comparison([], [])

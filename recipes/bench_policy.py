@@ -57,7 +57,7 @@ def _compiled_rows(policy, obs, mode, label, sync) -> None:
         kind = "Triton kernels" if cuda else "C++ wrapper"
         print(f"| {b} | {label} | compiled (TorchInductor, {kind}) | {rate:,.1f} | {rate * b:,.0f} |")
         if cuda:
-            rate = _time(_graph(lambda o=obs, m=mode, f=fast: f(o, m)), sync)
+            rate = _time(_graph(lambda o=obs, m=mode, f=fast: f(o, m, validate=False)), sync)
             print(f"| {b} | {label} | compiled + CUDA graph | {rate:,.1f} | {rate * b:,.0f} |")
     except Exception as exc:  # a benchmark row, not the run: report and go on
         print(f"| {b} | {label} | compiled: failed ({type(exc).__name__}: {str(exc)[:200]}) | | |")
@@ -80,7 +80,7 @@ def _triton_rows(policy, obs, mode, cols_list, sync) -> None:
                 label = f"fused, one Triton kernel ({progs} programs, {warps} warps; max dev {dev:.1e} N)"
                 rate = _time(lambda o=obs, m=mode, f=fused: f(o, m), sync)
                 print(f"| 1 | DDPM-50 | {label} | {rate:,.1f} | {rate:,.0f} |")
-                rate = _time(_graph(lambda o=obs, m=mode, f=fused: f(o, m)), sync)
+                rate = _time(_graph(lambda o=obs, m=mode, f=fused: f(o, m, validate=False)), sync)
                 print(f"| 1 | DDPM-50 | {label}, CUDA graph | {rate:,.1f} | {rate:,.0f} |")
             except Exception as exc:  # a benchmark row, not the run: report and go on
                 why = f"{type(exc).__name__}: {exc}"

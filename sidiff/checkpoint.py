@@ -124,7 +124,7 @@ def load_checkpoint(path: str | Path, device: str | torch.device = "cpu") -> tup
     except Exception as exc:  # noqa: BLE001
         raise CheckpointError(f"{weights}: unreadable weights ({exc})") from exc
     for key in _OPTIONAL_BUFFERS:  # written since; older checkpoints keep the initial (no-clip) value
-        tensors.setdefault(key, policy.state_dict()[key])
+        tensors.setdefault(key, getattr(policy, key))
     try:
         policy.load_state_dict(tensors, strict=True)
     except RuntimeError as exc:

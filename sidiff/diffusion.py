@@ -272,12 +272,11 @@ class ForceDiffusionPolicy(nn.Module):
         obs, act = obs.float(), act.float()
         self.obs_mean.copy_(obs.mean(0))
         self.obs_std.copy_(obs.std(0).clamp_min(1e-6))
-        lo, hi = act.min(0).values, act.max(0).values
+        modes = None if mode is None else mode.reshape(-1).to(act.device)
         for m in range(self.cfg.num_modes):
-            sel = None if mode is None else mode.reshape(-1).to(act.device) == m
-            has = sel is not None and bool(sel.any())
-            self.act_lo[m].copy_(act[sel].min(0).values if has else lo)
-            self.act_hi[m].copy_(act[sel].max(0).values if has else hi)
+            xm = act[modes == m] if modes is not None and bool((modes == m).any()) else act
+            self.act_lo[m].copy_(xm.min(0).values)
+            self.act_hi[m].copy_(xm.max(0).values)
         if self.cfg.normalization == "global":
             self.act_mean.copy_(act.mean(0))
             self.act_std.copy_(act.std(0).clamp_min(1e-6))
@@ -482,8 +481,9 @@ def compile_ddpm(policy: ForceDiffusionPolicy, *, cpp_wrapper: bool = True):
     that CPU; a C++ compiler must be installed) and later calls reuse it. The weights are read when
     the function is built: build it again after changing them.
 
-    Returns ``f(obs (B, 36), mode (B,) int64 or None, generator=None) -> F_ff (B, 6)`` (EE frame, N and
-    N m; docs/frames.md)."""
+    Returns ``f(obs (B, 36), mode (B,) int64 or None, generator=None, validate=True) -> F_ff (B, 6)`` (EE
+    frame, N and N m; docs/frames.md); ``validate=False`` skips the mode check, a host sync, as
+    :meth:`ForceDiffusionPolicy.sample` does."""
     if policy.cfg.arch != "fc" or policy.cfg.objective != "ddpm":
         raise ValueError(f"compile_ddpm needs an FC DDPM policy, got arch={policy.cfg.arch!r}, "
                          f"objective={policy.cfg.objective!r}")
@@ -498,8 +498,8 @@ def compile_ddpm(policy: ForceDiffusionPolicy, *, cpp_wrapper: bool = True):
     compiled = torch.compile(chain, fullgraph=True, dynamic=False, options={"cpp_wrapper": cpp_wrapper})
 
     def sample(obs: torch.Tensor, mode: torch.Tensor | None = None,
-               generator: torch.Generator | None = None) -> torch.Tensor:
-        obs_n, mode = policy._inputs(obs, mode, True)
+               generator: torch.Generator | None = None, validate: bool = True) -> torch.Tensor:
+        obs_n, mode = policy._inputs(obs, mode, validate)
         b = obs_n.shape[0]
         a = torch.randn(b, ACT_DIM, device=obs_n.device, generator=generator)
         z = torch.randn((steps, b, ACT_DIM), device=obs_n.device, generator=generator)

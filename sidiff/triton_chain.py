@@ -128,10 +128,11 @@ def check_grid(hidden: int, cols: int, device: torch.device) -> int:
 def fused_ddpm_triton(policy: ForceDiffusionPolicy, *, cols: int = 8, num_warps: int = 4):
     """The FC DDPM policy's 50-step chain at batch 1 as one Triton kernel (module docstring).
 
-    Returns ``f(obs (1, 36), mode (1,) int64 or None, generator=None, *, noise=None) -> F_ff (1, 6)`` (EE
-    frame, N and N m; docs/frames.md). ``noise`` = (a_N (1, 6), z (steps, 1, 6)) replaces the draws, for
-    example static buffers of a CUDA graph. The weights are read when the function is built, so build it
-    again after changing them. The function has no host sync, so it can be captured in a CUDA graph.
+    Returns ``f(obs (1, 36), mode (1,) int64 or None, generator=None, *, noise=None, validate=True) -> F_ff
+    (1, 6)`` (EE frame, N and N m; docs/frames.md). ``noise`` = (a_N (1, 6), z (steps, 1, 6)) replaces the
+    draws, for example static buffers of a CUDA graph. The weights are read when the function is built, so
+    build it again after changing them. With ``validate=False`` (no check of the mode values, which is a
+    host sync) the function can be captured in a CUDA graph.
     ``cols`` is the number of trunk outputs each program owns (grid = hidden / cols programs)."""
     cfg = policy.cfg
     if cfg.arch != "fc" or cfg.objective != "ddpm":
@@ -157,11 +158,11 @@ def fused_ddpm_triton(policy: ForceDiffusionPolicy, *, cols: int = 8, num_warps:
     out = torch.empty(1, ACT_DIM, device=dev)
 
     def sample(obs: torch.Tensor, mode: torch.Tensor | None = None, generator: torch.Generator | None = None,
-               *, noise: tuple[torch.Tensor, torch.Tensor] | None = None) -> torch.Tensor:
+               *, noise: tuple[torch.Tensor, torch.Tensor] | None = None, validate: bool = True) -> torch.Tensor:
         if obs.dim() != 2 or obs.shape[0] != 1:
             raise ValueError(f"the fused Triton chain runs batch 1: observation must be (1, 36), got "
                              f"{tuple(obs.shape)}")
-        obs_n, m = policy._inputs(obs, mode, True)
+        obs_n, m = policy._inputs(obs, mode, validate)
         if noise is None:
             a = torch.randn(1, ACT_DIM, device=dev, generator=generator)
             z = torch.randn((steps, 1, ACT_DIM), device=dev, generator=generator)

@@ -105,7 +105,7 @@ def test_the_one_kernel_chain_replays_from_a_cuda_graph():
     f(obs, mode, noise=(a, z))  # compiles
     graph = torch.cuda.CUDAGraph()
     with torch.cuda.graph(graph):
-        out = f(obs, mode, noise=(a, z))
+        out = f(obs, mode, noise=(a, z), validate=False)
     for seed in (11, 12, 13):
         gen = torch.Generator(dev).manual_seed(seed)  # the draws of sample(), in its order: a_N, then z
         a.copy_(torch.randn(1, 6, device=dev, generator=gen))

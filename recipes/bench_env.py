@@ -1,8 +1,11 @@
 """Benchmark (not a test): PegInHoleEnv throughput in controlled 1 ms env-steps/s (policy ticks x
-decimation x worlds), zero-action policy; CPU (MuJoCo C backend) or CUDA (MuJoCo Warp).
+decimation x worlds), zero-action policy; CPU (MuJoCo C backend) or CUDA (MuJoCo Warp). With ``--policy``
+the named method (a checkpoint folder or a registered teacher) acts on every tick instead: the policy-in-the-
+loop rate, resets included, with the memory the card holds per world.
 
     python recipes/bench_env.py --num-envs 1 8 32 --ticks 100
     python recipes/bench_env.py --device cuda --num-envs 1 1024 4096 --ticks 50
+    python recipes/bench_env.py --device cuda --num-envs 4096 --ticks 50 --policy checkpoints/sidiff-cuboid
 """
 
 from __future__ import annotations
@@ -16,6 +19,7 @@ from tensordict import TensorDict
 from sidiff.cli import run_recipe
 from sidiff.env import PegInHoleEnv
 from sidiff.machine import machine_name
+from sidiff.policies import make_policy, policy_schedule
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -24,27 +28,45 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--ticks", type=int, default=100, help="timed policy ticks per size")
     ap.add_argument("--shape", default="cuboid")
     ap.add_argument("--device", default="cpu", help="cpu (MuJoCo C) or cuda[:k] (MuJoCo Warp)")
+    ap.add_argument("--policy", default=None,
+                    help="a method acting on every tick (checkpoint folder, teacher-r, ...); default: zero actions")
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
     cuda = args.device.startswith("cuda")
     sync = torch.cuda.synchronize if cuda else (lambda: None)
     print(f"machine: {machine_name(args.device)}, torch {torch.__version__}, device {args.device}")
-    print("| worlds | policy ticks/s | env-steps/s (1 ms) | CUDA graph |")
-    print("|---:|---:|---:|---|")
+    print(f"policy: {args.policy or 'zero actions'}")
+    print("| worlds | policy ticks/s | env-steps/s (1 ms) | CUDA graph | peak CUDA memory per world [kB] |")
+    print("|---:|---:|---:|---|---:|")
+    schedule = "two_stage" if args.policy is None else policy_schedule(args.policy)
     for n in args.num_envs:
-        env = PegInHoleEnv(args.shape, num_envs=n, seed=0, device=args.device)
-        env.reset()
-        act = TensorDict({"action": torch.zeros(n, 6, device=args.device)}, [n], device=args.device)
-        for _ in range(5):
-            env.step(act)
-        sync()
-        t = time.perf_counter()
-        for _ in range(args.ticks):
-            env.step(act)
-        sync()
+        if cuda:
+            torch.cuda.reset_peak_memory_stats()
+        env = PegInHoleEnv(args.shape, num_envs=n, seed=0, device=args.device, schedule=schedule)
+        td = env.reset()
+        if args.policy is None:
+            act = TensorDict({"action": torch.zeros(n, 6, device=args.device)}, [n], device=args.device)
+
+            def tick(_td, a=act, e=env):
+                e.step(a)
+                return _td
+        else:
+            policy = make_policy(args.policy, env)
+
+            def tick(_td, p=policy, e=env):
+                return e.step_and_maybe_reset(p(_td))[1]
+        with torch.inference_mode():
+            for _ in range(5):
+                td = tick(td)
+            sync()
+            t = time.perf_counter()
+            for _ in range(args.ticks):
+                td = tick(td)
+            sync()
         rate = args.ticks / (time.perf_counter() - t)
         graph = getattr(env.sim, "graph_used", "off")
-        print(f"| {n} | {rate:,.1f} | {rate * env.decimation * n:,.0f} | {graph} |", flush=True)
+        mem = f"{torch.cuda.max_memory_allocated() / n / 1024:,.0f}" if cuda else "-"
+        print(f"| {n} | {rate:,.1f} | {rate * env.decimation * n:,.0f} | {graph} | {mem} |", flush=True)
         del env
         if cuda:
             torch.cuda.empty_cache()

@@ -174,3 +174,16 @@ def test_compare_pairs_two_evaluations_trial_by_trial(tmp_path):
         _load("compare").main(["--a", a0, "--b", moved])
     with pytest.raises(ValueError, match="paired in order"):
         _load("compare").main(["--a", a0, a1, "--b", b0])
+
+
+def test_bench_env_runs_a_policy_in_the_loop(capsys):
+    """``bench_env.py --policy`` acts with a checkpoint on every tick through the registry (resets included)
+    and prints a positive rate for it."""
+    tiny = Path(__file__).resolve().parent / "data" / "tiny_fc"
+    _load("bench_env").main(["--num-envs", "2", "--ticks", "3", "--policy", str(tiny)])
+    out = capsys.readouterr().out
+    assert f"policy: {tiny}" in out
+    row = next(line for line in out.splitlines() if line.startswith("| 2 |"))
+    cells = [c.strip() for c in row.strip("|").split("|")]
+    assert float(cells[1].replace(",", "")) > 0 and int(cells[2].replace(",", "")) > 0
+    assert cells[4] == "-"  # no CUDA memory on the CPU

@@ -3,6 +3,7 @@ import math
 import numpy as np
 import pytest
 
+from sidiff.config import load_scene_config
 from sidiff.shapes import ShapeSpecError, available_shapes, hole_polygon, hole_wall_pieces, load_shape
 
 SHAPES = ["cuboid", "hexagonal_prism", "pentagonal_prism", "triangular_prism", "cylinder", "usb_a"]
@@ -35,6 +36,16 @@ def test_usb_clearance_per_width():
     poly = hole_polygon(spec)
     assert np.ptp(poly[:, 0]) == pytest.approx(0.0125)
     assert np.ptp(poly[:, 1]) == pytest.approx(0.00512)
+
+
+@pytest.mark.parametrize("name", SHAPES)
+def test_every_shipped_hole_takes_the_calibrated_entrance(name):
+    """The entrance chamfer is a scene parameter calibrated once on the cuboid (docs/results.md); Table I's
+    rows must all run with it, USB-A included (its own 0.3 mm held both teachers near 32 %)."""
+    hole = load_scene_config().hole
+    spec = load_shape(name)
+    assert spec.chamfer == pytest.approx(hole.chamfer)
+    assert spec.chamfer_angle == pytest.approx(hole.chamfer_angle)
 
 
 def test_unknown_shape_names_the_value():

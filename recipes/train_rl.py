@@ -3,9 +3,12 @@
     python recipes/train_rl.py --out outputs/forge --device cuda --num-envs 4096 --iterations 300
     python recipes/train_rl.py --out outputs/forge --device cuda --max-minutes 9     # one job; run again to resume
     python recipes/train_rl.py --out outputs/forge_tiny --num-envs 4 --horizon 8 --iterations 3 --minibatches 2
+    python recipes/train_rl.py --out outputs/forge --device cuda --iterations 400 --extend   # 100 more at 0.1 mm
     python recipes/evaluate.py --method forge=outputs/forge/last --device cuda --num-envs 96 --out outputs/eval
 
-Re-running with the same --out resumes from OUT/last (--no-resume starts over). Writes OUT/last (the
+Re-running with the same --out resumes from OUT/last (--no-resume starts over); a finished run goes on only
+with --extend and a larger --iterations (its curriculum stages kept, the added iterations at the last
+clearance). Writes OUT/last (the
 checkpoint), OUT/train_log.jsonl and OUT/training_curve.png. The curriculum (--curriculum, clearances in m;
 --stage-fractions, the share of the iterations of each) defaults to FORGE's 1 -> 0.4 -> 0.1 mm on the cuboid.
 """
@@ -26,6 +29,8 @@ def main(argv: list[str] | None = None):
     ap.add_argument("--max-minutes", type=float, default=None,
                     help="end this job cleanly after the iteration that passes this many minutes (resume later)")
     ap.add_argument("--no-resume", action="store_true", help="start over instead of resuming OUT/last")
+    ap.add_argument("--extend", action="store_true",
+                    help="resume a run with a larger --iterations (stages kept; the added ones at the last clearance)")
     ap.add_argument("--no-progress", action="store_true", help="no progress bar")
     add_config_args(ap, PPOConfig, group="ppo")
     add_config_args(ap, ForgeConfig, group="agent")
@@ -35,7 +40,7 @@ def main(argv: list[str] | None = None):
     ppo = config_from_args(PPOConfig, args)
     cfg = config_from_args(ForgeConfig, args)
     last = train_forge(args.out, cfg, ppo, device=args.device, resume=not args.no_resume,
-                       max_minutes=args.max_minutes, progress=not args.no_progress)
+                       max_minutes=args.max_minutes, progress=not args.no_progress, extend=args.extend)
     print(f"checkpoint: {last}")
     print(f"training curve: {last.parent / 'training_curve.png'}")
     return last

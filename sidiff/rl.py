@@ -14,7 +14,7 @@ import json
 import math
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -30,7 +30,10 @@ __all__ = ["PPOConfig", "train_forge", "build_actor_critic", "success_labels"]
 @dataclass(frozen=True)
 class PPOConfig:
     """PPO and the curriculum. ``curriculum`` holds the clearances [m] of the stages, ``stage_fractions`` the
-    share of ``iterations`` each stage gets (FORGE's 1 -> 0.4 -> 0.1 mm on the cuboid by default)."""
+    share of ``iterations`` each stage gets (FORGE's 1 -> 0.4 -> 0.1 mm on the cuboid by default).
+    ``curriculum_iterations`` lays the stages over that many iterations instead of ``iterations`` (an
+    extended run, ``train_forge(..., extend=True)``, keeps its first run's stages and spends the added
+    iterations in the last stage)."""
 
     num_envs: int = 4096
     horizon: int = 16                 # actions per world per batch
@@ -50,6 +53,7 @@ class PPOConfig:
     save_every: int = 10
     seed: int = 0
     shape: str = "cuboid"
+    curriculum_iterations: int | None = None
 
     def __post_init__(self) -> None:
         for name in ("num_envs", "horizon", "iterations", "epochs", "minibatches", "save_every"):
@@ -68,15 +72,19 @@ class PPOConfig:
                 or abs(sum(self.stage_fractions) - 1.0) > 1e-6:
             raise ValueError(f"PPOConfig.stage_fractions must be one positive share per curriculum stage summing to "
                              f"1, got {self.stage_fractions!r}")
+        ci = self.curriculum_iterations
+        if ci is not None and (isinstance(ci, bool) or not isinstance(ci, int) or not 1 <= ci <= self.iterations):
+            raise ValueError(f"PPOConfig.curriculum_iterations must be None or an int in [1, iterations = "
+                             f"{self.iterations}], got {ci!r}")
         if (self.num_envs * self.horizon) % self.minibatches:
             raise ValueError(f"PPOConfig: num_envs * horizon = {self.num_envs * self.horizon} is not divisible by "
                              f"minibatches = {self.minibatches}")
 
     def stage(self, iteration: int) -> int:
         """The curriculum stage of ``iteration`` (0-based)."""
-        edge = 0.0
+        edge, span = 0.0, self.curriculum_iterations or self.iterations
         for i, f in enumerate(self.stage_fractions):
-            edge += f * self.iterations
+            edge += f * span
             if iteration < round(edge):
                 return i
         return len(self.curriculum) - 1
@@ -119,11 +127,31 @@ def _read_log(path: Path, upto: int) -> list[dict]:
     return [r for r in rows if r["iteration"] < upto]
 
 
+def _extended(last: Path, saved: PPOConfig, given: PPOConfig) -> PPOConfig:
+    """The run's PPO config extended to ``given.iterations`` (its stages kept), or a clear error."""
+    others = [k for k in given.__dataclass_fields__ if k not in ("iterations", "curriculum_iterations")
+              and getattr(given, k) != getattr(saved, k) and getattr(given, k) != getattr(PPOConfig(), k)]
+    if others:
+        raise ValueError(f"{last}: extend changes only the iterations; also given: "
+                         + ", ".join(f"{k} {getattr(given, k)!r} (run: {getattr(saved, k)!r})" for k in others))
+    if given.iterations == saved.iterations:
+        return saved  # an extended run resumed with the same command
+    if given.iterations < saved.iterations:
+        raise ValueError(f"{last}: cannot extend a run of {saved.iterations} iterations to {given.iterations}: "
+                         "give more iterations than the run has")
+    return replace(saved, iterations=given.iterations,
+                   curriculum_iterations=saved.curriculum_iterations or saved.iterations)
+
+
 def train_forge(out: str | Path, cfg: ForgeConfig | None = None, ppo: PPOConfig | None = None, *,
                 device: str | torch.device = "cpu", resume: bool = True, max_minutes: float | None = None,
-                progress: bool = True, env_factory: Callable[..., Any] | None = None) -> Path:
+                progress: bool = True, env_factory: Callable[..., Any] | None = None,
+                extend: bool = False) -> Path:
     """Train (or resume) the FORGE-style agent into ``out``; returns ``out / "last"``. On resume the saved
-    interface and PPO configs are used (a different one given raises).
+    interface and PPO configs are used (a different one given raises). ``extend`` lets a resumed run go on
+    to the larger ``ppo.iterations`` given (every other PPO field as the run's): the curriculum keeps the
+    first run's stage boundaries (``PPOConfig.curriculum_iterations``) and the added iterations train in
+    the last stage, at the final clearance; the learning rate is constant, so nothing else restarts.
 
     ``env_factory(cfg, shape=, clearance=, num_envs=, device=, seed=)`` builds a stage's env (default
     :func:`sidiff.forge.make_forge_env`): any batched TorchRL env with ``forge_obs`` (num_envs, 26), a 6-D
@@ -140,14 +168,23 @@ def train_forge(out: str | Path, cfg: ForgeConfig | None = None, ppo: PPOConfig 
     if resume and (last / "trainer.pt").is_file():
         net0, val0, saved_cfg, meta = load_forge(last, device)
         saved_ppo = PPOConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in meta["train"]["ppo"].items()})
+        if extend:
+            ppo = _extended(last, saved_ppo, ppo)
+        elif ppo.curriculum_iterations is None:  # not given: an extended run's own
+            ppo = replace(ppo, curriculum_iterations=saved_ppo.curriculum_iterations)
         for name, given, saved, default in (("ForgeConfig", cfg, saved_cfg, ForgeConfig()),
                                             ("PPOConfig", ppo, saved_ppo, PPOConfig())):
+            if name == "PPOConfig" and extend:
+                continue  # checked by _extended
             if given != saved and given != default:
                 diff = [f"{k} {getattr(given, k)!r} (run: {getattr(saved, k)!r})" for k in given.__dataclass_fields__
                         if getattr(given, k) != getattr(saved, k)]
-                raise ValueError(f"{last}: resuming with another {name} than the run's: {', '.join(diff)} "
+                hint = " (more iterations: pass extend=True, recipes/train_rl.py --extend)" \
+                    if name == "PPOConfig" and [k for k in given.__dataclass_fields__
+                                                if getattr(given, k) != getattr(saved, k)] == ["iterations"] else ""
+                raise ValueError(f"{last}: resuming with another {name} than the run's: {', '.join(diff)}{hint} "
                                  "(start over with another --out or --no-resume)")
-        cfg, ppo = saved_cfg, saved_ppo
+        cfg, ppo = saved_cfg, (ppo if extend else saved_ppo)
         state = torch.load(last / "trainer.pt", map_location="cpu", weights_only=False)
     torch.manual_seed(ppo.seed)
     net, value, actor, critic = build_actor_critic(cfg, device)

@@ -176,8 +176,22 @@ def test_train_saves_loads_resumes_and_evaluates(tmp_path):
     assert [(r["iteration"], r["clearance"]) for r in rows] == [(0, 1e-3), (1, 1e-4)]
     actor, critic, cfg2, meta = load_forge(out / "last")
     assert cfg2 == cfg and meta["train"]["iteration"] == 2 and meta["train"]["stage"] == 1
-    with pytest.raises(ValueError, match="iterations 3"):
+    with pytest.raises(ValueError, match=r"iterations 3 \(run: 2\) \(more iterations: pass extend=True"):
         train_forge(out, cfg, PPOConfig(**{**ppo.__dict__, "iterations": 3}), progress=False)
+    with pytest.raises(ValueError, match="cannot extend a run of 2 iterations to 1"):
+        train_forge(out, cfg, PPOConfig(**{**ppo.__dict__, "iterations": 1}), progress=False, extend=True)
+    with pytest.raises(ValueError, match="extend changes only the iterations; also given: lr 0.01"):
+        train_forge(out, cfg, PPOConfig(**{**ppo.__dict__, "iterations": 3, "lr": 0.01}), progress=False, extend=True)
+    train_forge(out, cfg, PPOConfig(**{**ppo.__dict__, "iterations": 4}), progress=False, extend=True)
+    rows = [json.loads(line) for line in (out / "train_log.jsonl").read_text().splitlines()]
+    # the first run's stages kept (0 | 1), the added iterations at the last clearance
+    assert [(r["iteration"], r["clearance"]) for r in rows] == [(0, 1e-3), (1, 1e-4), (2, 1e-4), (3, 1e-4)]
+    meta = json.loads((out / "last" / "config.json").read_text())
+    assert meta["train"]["iteration"] == 4 and meta["train"]["ppo"]["curriculum_iterations"] == 2
+    longer = PPOConfig(**{**ppo.__dict__, "iterations": 4})
+    train_forge(out, cfg, longer, progress=False)  # the same command again, with or without extend: done
+    train_forge(out, cfg, longer, progress=False, extend=True)
+    assert len((out / "train_log.jsonl").read_text().splitlines()) == 4
     assert policy_schedule(str(out / "last")) == "single_stage"
     res = run_trials(str(out / "last"), torch.tensor([[2e-3, 0.0], [0.0, -3e-3]], dtype=torch.float64),
                      num_envs=2, max_time=0.3, progress=False)

@@ -187,3 +187,17 @@ def test_bench_env_runs_a_policy_in_the_loop(capsys):
     cells = [c.strip() for c in row.strip("|").split("|")]
     assert float(cells[1].replace(",", "")) > 0 and int(cells[2].replace(",", "")) > 0
     assert cells[4] == "-"  # no CUDA memory on the CPU
+
+
+def test_probe_search_follows_the_search_trial_by_trial(tmp_path):
+    """recipes/probe_search.py: per-trial closest approach, capture entries and speeds, grouped by outcome."""
+    res = _load("probe_search").main(["--distances-mm", "5", "--regions", "2", "--trials", "1", "--max-time", "0.3",
+                                      "--num-envs", "2", "--out", str(tmp_path)])
+    saved = json.loads((tmp_path / "probe_search.json").read_text())
+    assert saved["summary"] == res["summary"] and saved["capture_mm"] == 2.0
+    assert sum(res["summary"].values()) == len(res["trials"]) == 2
+    for row in res["trials"]:
+        assert not row["success"] and row["stage"] == "search" and row["outcome"] == "timeout"
+        assert 0.0 <= row["r_min_mm"] <= 5.5 <= row["r_max_mm"] + 0.5  # starts 5 mm off (plus pose errors)
+        assert row["r_min_mm"] <= row["r_max_mm"] and row["v_at_r_min_mm_s"] >= 0.0
+        assert row["capture_entries"] == 0 and row["v_in_capture_mm_s"] is None  # 0.3 s: still far out

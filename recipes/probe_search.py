@@ -1,0 +1,170 @@
+"""Probe (not a test): how the search stage of a method fails, trial by trial (docs/results.md, "Where the
+searches fail").
+
+Runs the evaluation protocol's placements (or a subset: ``--distances-mm``, ``--regions``, ``--trials``)
+with ``run_trials`` and follows the peg tip in the hole frame (``tip_pose``, docs/frames.md) through the
+search stage (mode 0). Per trial: the outcome, the closest approach of the tip to the hole axis (r_min), the
+tip's depth and lateral speed there, how often the tip entered the chamfer's capture disk (r below the
+entrance chamfer's width: a peg whose centre is that close rests on the chamfer face and can slide in),
+the mean lateral speed inside it, and the farthest excursion. The summary groups the trials by outcome:
+trials that never switched to insertion and still passed through the capture disk are fly-overs.
+
+    python recipes/probe_search.py --method teacher-r --distances-mm 5
+    python recipes/probe_search.py --method teacher-d --shape cylinder --distances-mm 4 5 --out outputs/probe_search
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+from pathlib import Path
+
+import torch
+
+from sidiff.cli import add_common_args, add_config_args, config_from_args, positive_int, run_recipe
+from sidiff.config import ProtocolConfig, TaskConfig, load_protocol_config, load_task_config
+from sidiff.evaluation import run_trials
+from sidiff.machine import machine_name
+from sidiff.placement import evaluation_grid
+
+
+class SearchTracker:
+    """``on_step`` for :func:`sidiff.evaluation.run_trials`: per trial, the search stage's tip kinematics in
+    the hole frame (mm, mm/s). ``capture`` [m]: radius of the capture disk (the entrance chamfer's width)."""
+
+    def __init__(self, total: int, capture: float) -> None:
+        self.capture = capture
+        inf = float("inf")
+        self.rows = [{"r_min": inf, "t_r_min": None, "z_at_r_min": None, "v_at_r_min": None, "r_max": 0.0,
+                      "entries": 0, "ticks_in": 0, "v_in_sum": 0.0, "switch_time": None} for _ in range(total)]
+        self._prev: dict[int, tuple[float, float, float, bool]] = {}  # trial -> (t, x, y, inside)
+        self._over: set[int] = set()
+
+    def __call__(self, td, first: int) -> None:
+        nx = td["next"]
+        tip = nx["tip_pose"].detach().to("cpu", torch.float64)
+        mode = nx["mode"].reshape(-1).cpu()
+        t_now = nx["time"].reshape(-1).to("cpu", torch.float64)
+        done = nx["done"].reshape(-1).cpu()
+        for i in range(tip.shape[0]):
+            k = first + i
+            if k >= len(self.rows) or k in self._over:
+                continue
+            row = self.rows[k]
+            t, x, y, z = float(t_now[i]), float(tip[i, 0]), float(tip[i, 1]), float(tip[i, 2])
+            if int(mode[i]) != 0:
+                if row["switch_time"] is None:
+                    row["switch_time"] = t
+                self._over.add(k)
+                continue
+            r = (x * x + y * y) ** 0.5
+            prev = self._prev.get(k)
+            v = None
+            if prev is not None and t > prev[0]:
+                v = ((x - prev[1]) ** 2 + (y - prev[2]) ** 2) ** 0.5 / (t - prev[0])
+            inside = r < self.capture
+            if inside:
+                if prev is None or not prev[3]:
+                    row["entries"] += 1
+                if v is not None:
+                    row["ticks_in"] += 1
+                    row["v_in_sum"] += v
+            if r < row["r_min"]:
+                row.update(r_min=r, t_r_min=t, z_at_r_min=z, v_at_r_min=v)
+            row["r_max"] = max(row["r_max"], r)
+            self._prev[k] = (t, x, y, inside)
+            if bool(done[i]):
+                self._over.add(k)
+
+    def table(self) -> list[dict]:
+        """One dict per trial, lengths in mm and speeds in mm/s."""
+        out = []
+        for row in self.rows:
+            v_in = row["v_in_sum"] / row["ticks_in"] if row["ticks_in"] else None
+            out.append({"r_min_mm": _mm(row["r_min"]), "t_r_min_s": row["t_r_min"],
+                        "z_at_r_min_mm": _mm(row["z_at_r_min"]),
+                        "v_at_r_min_mm_s": _mm(row["v_at_r_min"]), "r_max_mm": _mm(row["r_max"]),
+                        "capture_entries": row["entries"], "v_in_capture_mm_s": _mm(v_in),
+                        "switch_time_s": row["switch_time"]})
+        return out
+
+
+def _mm(v: float | None) -> float | None:
+    return None if v is None or v == float("inf") else round(1e3 * v, 3)
+
+
+def _median(values: list) -> str:
+    vals = [v for v in values if v is not None]
+    return f"{statistics.median(vals):.2f}" if vals else "-"
+
+
+def main(argv: list[str] | None = None) -> dict:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--method", default="teacher-r", help="a method of the policy registry (default teacher-r)")
+    add_common_args(ap)
+    ap.add_argument("--num-envs", type=positive_int, default=16, help="worlds simulated at a time (default 16)")
+    ap.add_argument("--seed", type=int, default=0, help="seed of the trials' pose errors and draws (default 0)")
+    ap.add_argument("--distances-mm", type=float, nargs="+", default=None,
+                    help="initial misalignments [mm] (default: the protocol's)")
+    add_config_args(ap, ProtocolConfig, exclude=("distances",), group="protocol", base=load_protocol_config())
+    add_config_args(ap, TaskConfig, group="task", base=load_task_config(),
+                    exclude=("search_hold", "max_offset", "insertion_offset"))
+    ap.add_argument("--out", default=None, help="folder for probe_search.json (per trial); default: print only")
+    args = ap.parse_args(argv)
+    extra = {} if args.distances_mm is None else {"distances": tuple(d * 1e-3 for d in args.distances_mm)}
+    protocol = config_from_args(ProtocolConfig, args, base=load_protocol_config(), **extra)
+    task = config_from_args(TaskConfig, args, base=load_task_config())
+    offsets = evaluation_grid(protocol=protocol)
+    from sidiff.shapes import resolve_spec  # noqa: PLC0415
+
+    spec = resolve_spec(args.shape, clearance=args.clearance)
+    tracker = SearchTracker(offsets.shape[0], spec.chamfer)
+    res = run_trials(args.method, offsets, shape=args.shape, clearance=args.clearance, num_envs=args.num_envs,
+                     task=task, seed=args.seed, device=args.device, progress=False, on_step=tracker)
+    rows = tracker.table()
+    for k, row in enumerate(rows):
+        ok, switched = bool(res.success[k]), row["switch_time_s"] is not None
+        row.update(trial=k, offset_mm=[round(1e3 * float(v), 3) for v in offsets[k]], success=ok,
+                   outcome="success" if ok else ("reflex" if bool(res.reflex[k]) else
+                                                 ("blow-up" if bool(res.blown_up[k]) else "timeout")),
+                   stage=None if ok else ("insertion" if switched else "search"))
+    print(f"machine: {machine_name(args.device)}; method {args.method}, shape {spec.name}, "
+          f"capture disk {1e3 * spec.chamfer:g} mm (the entrance chamfer's width), {len(rows)} trials, "
+          f"seed {args.seed}")
+    print("| trial | offset [mm] | outcome | failed in | r_min [mm] | depth there [mm] | speed there [mm/s] "
+          "| capture entries | speed inside [mm/s] | r_max [mm] |")
+    print("|---:|---|---|---|---:|---:|---:|---:|---:|---:|")
+    for r in rows:
+        cells = [r["r_min_mm"], r["z_at_r_min_mm"], r["v_at_r_min_mm_s"], r["capture_entries"],
+                 r["v_in_capture_mm_s"], r["r_max_mm"]]
+        print(f"| {r['trial']} | {r['offset_mm'][0]:.2f}, {r['offset_mm'][1]:.2f} | {r['outcome']} "
+              f"| {r['stage'] or '-'} | " + " | ".join("-" if c is None else f"{c:g}" for c in cells) + " |")
+    groups = {"successes": [r for r in rows if r["success"]],
+              "failed in search, entered the capture disk (fly-overs)":
+                  [r for r in rows if r["stage"] == "search" and r["capture_entries"] > 0],
+              "failed in search, never in the capture disk": [r for r in rows if r["stage"] == "search"
+                                                               and r["capture_entries"] == 0],
+              "failed in insertion": [r for r in rows if r["stage"] == "insertion"]}
+    print()
+    print("| group | trials | median r_min [mm] | median capture entries | median speed inside [mm/s] "
+          "| median r_max [mm] |")
+    print("|---|---:|---:|---:|---:|---:|")
+    summary = {}
+    for name, g in groups.items():
+        summary[name] = len(g)
+        print(f"| {name} | {len(g)} | {_median([r['r_min_mm'] for r in g])} "
+              f"| {_median([r['capture_entries'] for r in g])} | {_median([r['v_in_capture_mm_s'] for r in g])} "
+              f"| {_median([r['r_max_mm'] for r in g])} |")
+    result = {"method": args.method, "shape": spec.name, "seed": args.seed, "capture_mm": 1e3 * spec.chamfer,
+              "summary": summary, "trials": rows}
+    if args.out:
+        out = Path(args.out)
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "probe_search.json").write_text(json.dumps(result, indent=1))
+        print(f"per-trial results: {out / 'probe_search.json'}")
+    return result
+
+
+if __name__ == "__main__":
+    run_recipe(main)

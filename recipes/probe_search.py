@@ -6,8 +6,10 @@ with ``run_trials`` and follows the peg tip in the hole frame (``tip_pose``, doc
 search stage (mode 0). Per trial: the outcome, the closest approach of the tip to the hole axis (r_min), the
 tip's depth and lateral speed there, how often the tip entered the chamfer's capture disk (r below the
 entrance chamfer's width: a peg whose centre is that close rests on the chamfer face and can slide in),
-the mean lateral speed inside it, and the farthest excursion. The summary groups the trials by outcome:
-trials that never switched to insertion and still passed through the capture disk are fly-overs.
+the mean lateral speed inside it, the farthest excursion, and the commanded lateral force: its mean
+magnitude |F_ff,xy| and how fast its direction turns (the spiral's angular rate, rad/s). The summary
+groups the trials by outcome: trials that never switched to insertion and still passed through the
+capture disk are fly-overs; a second table bins the trials by the force's turn rate.
 
     python recipes/probe_search.py --method teacher-r --distances-mm 5
     python recipes/probe_search.py --method teacher-d --shape cylinder --distances-mm 4 5 --out outputs/probe_search
@@ -17,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import statistics
 from pathlib import Path
 
@@ -37,12 +40,15 @@ class SearchTracker:
         self.capture = capture
         inf = float("inf")
         self.rows = [{"r_min": inf, "t_r_min": None, "z_at_r_min": None, "v_at_r_min": None, "r_max": 0.0,
-                      "entries": 0, "ticks_in": 0, "v_in_sum": 0.0, "switch_time": None} for _ in range(total)]
+                      "entries": 0, "ticks_in": 0, "v_in_sum": 0.0, "switch_time": None,
+                      "f_sum": 0.0, "turn_sum": 0.0, "f_ticks": 0, "turn_time": 0.0} for _ in range(total)]
+        self._phi: dict[int, tuple[float, float]] = {}  # trial -> (t, direction of F_ff,xy)
         self._prev: dict[int, tuple[float, float, float, bool]] = {}  # trial -> (t, x, y, inside)
         self._over: set[int] = set()
 
     def __call__(self, td, first: int) -> None:
         nx = td["next"]
+        act = td["action"].detach().to("cpu", torch.float64)
         tip = nx["tip_pose"].detach().to("cpu", torch.float64)
         mode = nx["mode"].reshape(-1).cpu()
         t_now = nx["time"].reshape(-1).to("cpu", torch.float64)
@@ -58,6 +64,16 @@ class SearchTracker:
                     row["switch_time"] = t
                 self._over.add(k)
                 continue
+            fx, fy = float(act[i, 0]), float(act[i, 1])
+            row["f_sum"] += (fx * fx + fy * fy) ** 0.5
+            row["f_ticks"] += 1
+            if fx * fx + fy * fy > 1e-6:
+                phi = math.atan2(fy, fx)
+                last = self._phi.get(k)
+                if last is not None and t > last[0]:
+                    row["turn_sum"] += abs(math.remainder(phi - last[1], 2.0 * math.pi))
+                    row["turn_time"] += t - last[0]
+                self._phi[k] = (t, phi)
             r = (x * x + y * y) ** 0.5
             prev = self._prev.get(k)
             v = None
@@ -86,8 +102,14 @@ class SearchTracker:
                         "z_at_r_min_mm": _mm(row["z_at_r_min"]),
                         "v_at_r_min_mm_s": _mm(row["v_at_r_min"]), "r_max_mm": _mm(row["r_max"]),
                         "capture_entries": row["entries"], "v_in_capture_mm_s": _mm(v_in),
-                        "switch_time_s": row["switch_time"]})
+                        "switch_time_s": row["switch_time"],
+                        "force_xy_n": round(row["f_sum"] / row["f_ticks"], 3) if row["f_ticks"] else None,
+                        "force_turn_rate_rad_s": round(row["turn_sum"] / row["turn_time"], 3) if row["turn_time"]
+                        else None})
         return out
+
+
+_BINS = ((0.0, 5.0), (5.0, 10.0), (10.0, 15.0), (15.0, 20.0), (20.0, float("inf")))
 
 
 def _mm(v: float | None) -> float | None:
@@ -133,11 +155,11 @@ def main(argv: list[str] | None = None) -> dict:
           f"capture disk {1e3 * spec.chamfer:g} mm (the entrance chamfer's width), {len(rows)} trials, "
           f"seed {args.seed}")
     print("| trial | offset [mm] | outcome | failed in | r_min [mm] | depth there [mm] | speed there [mm/s] "
-          "| capture entries | speed inside [mm/s] | r_max [mm] |")
-    print("|---:|---|---|---|---:|---:|---:|---:|---:|---:|")
+          "| capture entries | speed inside [mm/s] | r_max [mm] | mean F_xy [N] | F_xy turn rate [rad/s] |")
+    print("|---:|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|")
     for r in rows:
         cells = [r["r_min_mm"], r["z_at_r_min_mm"], r["v_at_r_min_mm_s"], r["capture_entries"],
-                 r["v_in_capture_mm_s"], r["r_max_mm"]]
+                 r["v_in_capture_mm_s"], r["r_max_mm"], r["force_xy_n"], r["force_turn_rate_rad_s"]]
         print(f"| {r['trial']} | {r['offset_mm'][0]:.2f}, {r['offset_mm'][1]:.2f} | {r['outcome']} "
               f"| {r['stage'] or '-'} | " + " | ".join("-" if c is None else f"{c:g}" for c in cells) + " |")
     groups = {"successes": [r for r in rows if r["success"]],
@@ -148,14 +170,25 @@ def main(argv: list[str] | None = None) -> dict:
               "failed in insertion": [r for r in rows if r["stage"] == "insertion"]}
     print()
     print("| group | trials | median r_min [mm] | median capture entries | median speed inside [mm/s] "
-          "| median r_max [mm] |")
-    print("|---|---:|---:|---:|---:|---:|")
+          "| median r_max [mm] | median F_xy turn rate [rad/s] |")
+    print("|---|---:|---:|---:|---:|---:|---:|")
     summary = {}
     for name, g in groups.items():
         summary[name] = len(g)
         print(f"| {name} | {len(g)} | {_median([r['r_min_mm'] for r in g])} "
               f"| {_median([r['capture_entries'] for r in g])} | {_median([r['v_in_capture_mm_s'] for r in g])} "
-              f"| {_median([r['r_max_mm'] for r in g])} |")
+              f"| {_median([r['r_max_mm'] for r in g])} | {_median([r['force_turn_rate_rad_s'] for r in g])} |")
+    rates = [r["force_turn_rate_rad_s"] for r in rows if r["force_turn_rate_rad_s"] is not None]
+    if rates:
+        print()
+        print("| F_xy turn rate [rad/s] | trials | successes | fly-overs | median speed inside [mm/s] |")
+        print("|---|---:|---:|---:|---:|")
+        for lo, hi in _BINS:
+            g = [r for r in rows if r["force_turn_rate_rad_s"] is not None and lo <= r["force_turn_rate_rad_s"] < hi]
+            if g:
+                fly = sum(r["stage"] == "search" and r["capture_entries"] > 0 for r in g)
+                print(f"| {lo:g}-{hi:g} | {len(g)} | {sum(r['success'] for r in g)} | {fly} "
+                      f"| {_median([r['v_in_capture_mm_s'] for r in g])} |")
     result = {"method": args.method, "shape": spec.name, "seed": args.seed, "capture_mm": 1e3 * spec.chamfer,
               "summary": summary, "trials": rows}
     if args.out:

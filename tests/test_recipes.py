@@ -201,3 +201,5 @@ def test_probe_search_follows_the_search_trial_by_trial(tmp_path):
         assert 0.0 <= row["r_min_mm"] <= 5.5 <= row["r_max_mm"] + 0.5  # starts 5 mm off (plus pose errors)
         assert row["r_min_mm"] <= row["r_max_mm"] and row["v_at_r_min_mm_s"] >= 0.0
         assert row["capture_entries"] == 0 and row["v_in_capture_mm_s"] is None  # 0.3 s: still far out
+        # Algorithm 1's force: 4-12 N turning at d_theta x 500 Hz = 5-25 rad/s (Teacher-R's draws)
+        assert 3.0 < row["force_xy_n"] < 13.0 and 4.0 < row["force_turn_rate_rad_s"] < 26.0

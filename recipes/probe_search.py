@@ -112,6 +112,34 @@ class SearchTracker:
 _BINS = ((0.0, 5.0), (5.0, 10.0), (10.0, 15.0), (15.0, 20.0), (20.0, float("inf")))
 
 
+def cartesian_dynamics(shape: str, clearance: float | None = None) -> list[dict]:
+    """The arm's translational dynamics at the search start (aligned, on the MuJoCo C backend): per base-frame
+    axis the effective mass m = 1 / (J M^-1 J^T)^-1_ii over the 7 arm joints (armature included) [kg], and
+    with Eq. 2's K and D the natural frequency sqrt(K / m) [rad/s] and damping ratio D / (2 sqrt(K m)).
+    A force turning near the natural frequency drives the peg around at resonance."""
+    import mujoco  # noqa: PLC0415
+    import numpy as np  # noqa: PLC0415
+
+    from sidiff import make_sim  # noqa: PLC0415
+
+    sim = make_sim(shape, clearance=clearance, num_envs=1)
+    sim.reset(torch.zeros(1, 2, dtype=torch.float64))
+    m, d = sim.backend.mj_model, sim.backend.datas[0]
+    mujoco.mj_forward(m, d)
+    full = np.zeros((m.nv, m.nv))
+    mujoco.mj_fullM(m, d, full)
+    _, _, jac = sim.kin.forward(sim.backend.q_arm)
+    jv = jac[0, :3].cpu().numpy()
+    lam = np.linalg.inv(jv @ np.linalg.inv(full[:7, :7]) @ jv.T)
+    k, dmp = sim.cfg.controller.stiffness, sim.cfg.controller.damping
+    rows = []
+    for i, axis in enumerate("xyz"):
+        mass = float(lam[i, i])
+        rows.append({"axis": axis, "mass_kg": round(mass, 3), "natural_rad_s": round(math.sqrt(k[i] / mass), 2),
+                     "damping_ratio": round(dmp[i] / (2.0 * math.sqrt(k[i] * mass)), 3)})
+    return rows
+
+
 def _mm(v: float | None) -> float | None:
     return None if v is None or v == float("inf") else round(1e3 * v, 3)
 
@@ -142,6 +170,11 @@ def main(argv: list[str] | None = None) -> dict:
 
     spec = resolve_spec(args.shape, clearance=args.clearance)
     tracker = SearchTracker(offsets.shape[0], spec.chamfer)
+    dyn = cartesian_dynamics(args.shape, args.clearance) if args.device == "cpu" else []
+    if dyn:
+        print("arm at the search start (Eq. 2's K, D): " + "; ".join(
+            f"{r['axis']}: m {r['mass_kg']:g} kg, natural frequency {r['natural_rad_s']:g} rad/s, "
+            f"damping ratio {r['damping_ratio']:g}" for r in dyn))
     res = run_trials(args.method, offsets, shape=args.shape, clearance=args.clearance, num_envs=args.num_envs,
                      task=task, seed=args.seed, device=args.device, progress=False, on_step=tracker)
     rows = tracker.table()
@@ -190,6 +223,7 @@ def main(argv: list[str] | None = None) -> dict:
                 print(f"| {lo:g}-{hi:g} | {len(g)} | {sum(r['success'] for r in g)} | {fly} "
                       f"| {_median([r['v_in_capture_mm_s'] for r in g])} |")
     result = {"method": args.method, "shape": spec.name, "seed": args.seed, "capture_mm": 1e3 * spec.chamfer,
+              "dynamics": dyn,
               "summary": summary, "trials": rows}
     if args.out:
         out = Path(args.out)

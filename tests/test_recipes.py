@@ -196,6 +196,9 @@ def test_probe_search_follows_the_search_trial_by_trial(tmp_path):
     saved = json.loads((tmp_path / "probe_search.json").read_text())
     assert saved["summary"] == res["summary"] and saved["capture_mm"] == 2.0
     assert sum(res["summary"].values()) == len(res["trials"]) == 2
+    dyn = {r["axis"]: r for r in res["dynamics"]}
+    assert set(dyn) == {"x", "y", "z"} and all(1.0 < r["mass_kg"] < 20.0 for r in dyn.values())
+    assert all(abs(r["natural_rad_s"] - (523.91 / r["mass_kg"]) ** 0.5) < 0.01 for r in dyn.values())
     for row in res["trials"]:
         assert not row["success"] and row["stage"] == "search" and row["outcome"] == "timeout"
         assert 0.0 <= row["r_min_mm"] <= 5.5 <= row["r_max_mm"] + 0.5  # starts 5 mm off (plus pose errors)

@@ -168,23 +168,23 @@ def train_forge(out: str | Path, cfg: ForgeConfig | None = None, ppo: PPOConfig 
     if resume and (last / "trainer.pt").is_file():
         net0, val0, saved_cfg, meta = load_forge(last, device)
         saved_ppo = PPOConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in meta["train"]["ppo"].items()})
+        checks = [("ForgeConfig", cfg, saved_cfg, ForgeConfig())]
         if extend:
             ppo = _extended(last, saved_ppo, ppo)
-        elif ppo.curriculum_iterations is None:  # not given: an extended run's own
-            ppo = replace(ppo, curriculum_iterations=saved_ppo.curriculum_iterations)
-        for name, given, saved, default in (("ForgeConfig", cfg, saved_cfg, ForgeConfig()),
-                                            ("PPOConfig", ppo, saved_ppo, PPOConfig())):
-            if name == "PPOConfig" and extend:
-                continue  # checked by _extended
+        else:  # an unset curriculum_iterations is the run's own (an extended run has one)
+            own = saved_ppo.curriculum_iterations
+            given = ppo if ppo.curriculum_iterations is not None else replace(ppo, curriculum_iterations=own)
+            checks.append(("PPOConfig", given, saved_ppo, replace(PPOConfig(), curriculum_iterations=own)))
+            ppo = saved_ppo
+        for name, given, saved, default in checks:
             if given != saved and given != default:
-                diff = [f"{k} {getattr(given, k)!r} (run: {getattr(saved, k)!r})" for k in given.__dataclass_fields__
-                        if getattr(given, k) != getattr(saved, k)]
+                changed = [k for k in given.__dataclass_fields__ if getattr(given, k) != getattr(saved, k)]
+                diff = [f"{k} {getattr(given, k)!r} (run: {getattr(saved, k)!r})" for k in changed]
                 hint = " (more iterations: pass extend=True, recipes/train_rl.py --extend)" \
-                    if name == "PPOConfig" and [k for k in given.__dataclass_fields__
-                                                if getattr(given, k) != getattr(saved, k)] == ["iterations"] else ""
+                    if name == "PPOConfig" and changed == ["iterations"] else ""
                 raise ValueError(f"{last}: resuming with another {name} than the run's: {', '.join(diff)}{hint} "
                                  "(start over with another --out or --no-resume)")
-        cfg, ppo = saved_cfg, (ppo if extend else saved_ppo)
+        cfg = saved_cfg
         state = torch.load(last / "trainer.pt", map_location="cpu", weights_only=False)
     torch.manual_seed(ppo.seed)
     net, value, actor, critic = build_actor_critic(cfg, device)

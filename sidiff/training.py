@@ -98,6 +98,9 @@ class TrainConfig:
 
     An epoch is ``ceil(len(buffer) / batch_size)`` optimiser steps. ``balanced`` selects Balanced
     Batch Sampling (False: the "no BBS" ablation, uniform sampling). ``bbs_ratio``: share of mode 0.
+    ``keep_every`` (epochs, 0 = off): besides ``last/``, keep the weights of every epoch that is a multiple of
+    it as ``epoch_NNNNN/`` (no optimiser state), for success against training length; it must be a multiple
+    of ``save_every``.
     """
 
     epochs: int = 2000
@@ -110,6 +113,7 @@ class TrainConfig:
     device: str = "cpu"
     save_every: int = 50
     log_every: int = 10
+    keep_every: int = 0
 
     def __post_init__(self) -> None:
         if self.epochs < 1 or self.batch_size < 1:
@@ -120,6 +124,10 @@ class TrainConfig:
             v = getattr(self, key)
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 raise ValueError(f"{key} must be a positive integer (epochs), got {v!r}")
+        k = self.keep_every
+        if isinstance(k, bool) or not isinstance(k, int) or k < 0 or (k and k % self.save_every):
+            raise ValueError(f"keep_every must be 0 (off) or a positive multiple of save_every ({self.save_every}) "
+                             f"epochs, got {k!r}")
         if not 0.0 <= self.bbs_ratio <= 1.0:
             raise ValueError(f"bbs_ratio must lie in [0, 1], got {self.bbs_ratio!r}")
 
@@ -267,6 +275,10 @@ def train(data, out_dir: str | Path, policy_cfg: DiffusionConfig | None = None, 
                                 state={"epoch": epoch + 1, "optimizer": opt.state_dict(), "lr_segments": segments,
                                        "total_steps": total, "generator": gens[0], "generators": gens,
                                        "noise_generators": noise})
+                if cfg.keep_every and (epoch + 1) % cfg.keep_every == 0:
+                    save_checkpoint(out / f"epoch_{epoch + 1:05d}", policy, train=train_meta,
+                                    provenance={**(provenance or {}), "code_revision_at_start": rev0,
+                                                "epoch": epoch + 1})
             if world > 1:
                 dist.barrier()
     if log is not None:

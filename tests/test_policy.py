@@ -185,6 +185,20 @@ def test_training_resumes(tmp_path):
     assert json.loads(cfg_file.read_text())["provenance"]["code_revision_at_start"] == "abc123"  # kept across resumes
 
 
+def test_training_keeps_snapshots_for_success_against_epochs(tmp_path):
+    data = synthetic_two_mode(512)
+    train(data, tmp_path, DiffusionConfig(hidden_dim=32),
+          TrainConfig(epochs=4, batch_size=256, save_every=1, keep_every=2, seed=0), progress=False)
+    assert sorted(p.name for p in tmp_path.glob("epoch_*")) == ["epoch_00002", "epoch_00004"]
+    last, _ = load_checkpoint(tmp_path / "last")
+    snap, meta = load_checkpoint(tmp_path / "epoch_00004")
+    assert meta["provenance"]["epoch"] == 4 and not (tmp_path / "epoch_00004" / "trainer.pt").exists()
+    for a, b in zip(last.state_dict().values(), snap.state_dict().values(), strict=True):
+        assert torch.equal(a, b)   # the snapshot of the final epoch is the final model
+    with pytest.raises(ValueError, match="keep_every"):
+        TrainConfig(save_every=50, keep_every=75)
+
+
 def test_fused_fc_sampling_equals_the_plain_network():
     pol = ForceDiffusionPolicy(DiffusionConfig(hidden_dim=64))
     obs, mode = torch.randn(4, 36), torch.tensor([0, 1, 0, 1])

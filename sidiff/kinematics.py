@@ -15,6 +15,7 @@ z_E points *out of* the hole when the peg points down (docs/frames.md).
 from __future__ import annotations
 
 import glob
+import logging
 import site
 import sys
 from functools import cache
@@ -23,6 +24,8 @@ from pathlib import Path
 import torch
 
 __all__ = ["panda_urdf_path", "ArmKinematics", "R_TCP_TO_EE"]
+
+_log = logging.getLogger(__name__)
 
 #: Rotation from the EE frame E to the TCP frame T (pi about x): v_T = R_TCP_TO_EE @ v_E.
 R_TCP_TO_EE = ((1.0, 0.0, 0.0), (0.0, -1.0, 0.0), (0.0, 0.0, -1.0))
@@ -40,11 +43,31 @@ def panda_urdf_path() -> Path:
     raise FileNotFoundError(f"panda.urdf not found under {roots}: is example-robot-data installed?")
 
 
+def _quiet_parse(pk, urdf: bytes):
+    """The serial chain to ``panda_hand_tcp``. The example-robot-data URDF carries the Franka's friction
+    and gain parameters as extra attributes of ``<dynamics>`` (K, D, mu_coulomb, mu_viscous) that the URDF
+    parser does not know: it would print one line per attribute and joint (28) on every build. Those go
+    to this module's logger at DEBUG; any other parser message still goes to stderr."""
+    from pytorch_kinematics.urdf_parser_py.xml_reflection import core  # noqa: PLC0415
+
+    def on_error(message: str) -> None:
+        if message.startswith("Unknown attribute") and message.endswith("/dynamics"):
+            _log.debug(message)
+        else:
+            sys.stderr.write(message + "\n")
+
+    previous, core.on_error = core.on_error, on_error
+    try:
+        return pk.build_serial_chain_from_urdf(urdf, "panda_hand_tcp")
+    finally:
+        core.on_error = previous
+
+
 @cache
 def _chain_data(dtype: torch.dtype) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     import pytorch_kinematics as pk  # noqa: PLC0415 - heavy, imported on first use
 
-    chain = pk.build_serial_chain_from_urdf(panda_urdf_path().read_bytes(), "panda_hand_tcp")
+    chain = _quiet_parse(pk, panda_urdf_path().read_bytes())
     chain = chain.to(dtype=dtype)
     eye = torch.eye(4, dtype=dtype)
     local = []

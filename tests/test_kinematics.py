@@ -59,3 +59,18 @@ def test_check_wrench_errors():
     bad[1, 3] = float("inf")
     with pytest.raises(ValueError, match="inf"):
         check_wrench(bad, 2)
+
+
+def test_urdf_parse_is_quiet_about_the_franka_dynamics_attributes(capfd, caplog):
+    """The example-robot-data URDF's extra <dynamics> attributes go to the log at DEBUG, not to stderr."""
+    import logging
+
+    from sidiff import kinematics
+
+    with caplog.at_level(logging.DEBUG, logger="sidiff.kinematics"):
+        chain = kinematics._quiet_parse(pk, panda_urdf_path().read_bytes())
+    assert "Unknown attribute" not in capfd.readouterr().err
+    assert sum("Unknown attribute" in r.getMessage() for r in caplog.records) == 28
+    assert len(chain.get_joint_parameter_names()) == 7
+    from pytorch_kinematics.urdf_parser_py.xml_reflection import core
+    assert core.on_error is core.on_error_stderr   # the parser's handler is restored

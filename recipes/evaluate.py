@@ -69,6 +69,9 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--sampler", choices=SAMPLERS, default=None,
                     help="checkpoints' sampler (default: each checkpoint's own, ddpm: the paper's 50-step chain, "
                          "or consistency for a distilled one)")
+    ap.add_argument("--compile", action="store_true",
+                    help="run the FC DDPM checkpoints' 50-step chain compiled by TorchInductor (sidiff.diffusion."
+                         "compile_ddpm; same draws, outputs equal to float rounding; about 20 s to compile per run)")
     ap.add_argument("--sampler-steps", type=positive_int, default=None,
                     help="steps of the ddim (default 10) or consistency (default 2) sampler")
     ap.add_argument("--eta", type=float, default=0.0,
@@ -85,6 +88,10 @@ def main(argv: list[str] | None = None) -> dict:
     if args.sampler is None and args.eta != 0.0:  # the rest is check_sampling's
         ap.error("--eta applies to --sampler ddim")
     sampling = {"sampler": args.sampler, "steps": args.sampler_steps, "eta": args.eta}
+    if args.compile:
+        if args.sampler not in (None, "ddpm") or args.sampler_steps is not None or args.eta != 0.0:
+            ap.error("--compile runs the DDPM's own 50-step chain: leave --sampler/--sampler-steps/--eta unset")
+        sampling["compile"] = True
     extra = {} if args.distances_mm is None else {"distances": tuple(d * 1e-3 for d in args.distances_mm)}
     protocol = config_from_args(ProtocolConfig, args, base=load_protocol_config(), **extra)
     task = config_from_args(TaskConfig, args, base=load_task_config())

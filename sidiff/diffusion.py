@@ -454,17 +454,34 @@ class _Sampling(nn.Module):
         return self.policy.sample(observation, mode, **self.kwargs).to(observation.dtype)
 
 
+class _Compiled(nn.Module):
+    """The DDPM chain of :func:`compile_ddpm` as a ``forward`` (observation, mode) -> F_ff."""
+
+    def __init__(self, policy: ForceDiffusionPolicy) -> None:
+        super().__init__()
+        self.policy, self.chain = policy, compile_ddpm(policy)
+
+    def forward(self, observation: torch.Tensor, mode: torch.Tensor | None = None) -> torch.Tensor:
+        return self.chain(observation, mode).to(observation.dtype)
+
+
 def make_actor(policy: ForceDiffusionPolicy, *, sampler: str | None = None, steps: int | None = None,
-               eta: float = 0.0):
+               eta: float = 0.0, compile: bool = False):
     """Wrap the policy as a ``TensorDictModule``: in_keys (``observation``, ``mode``) -> ``action``,
     usable as the policy of a ``torchrl.collectors.Collector``. ``sampler``, ``steps`` and ``eta`` are
     those of :meth:`ForceDiffusionPolicy.sample` (default: the policy's own, for a DDPM the paper's 50-step
-    chain)."""
+    chain). ``compile``: run that 50-step chain through :func:`compile_ddpm` (FC DDPM only; the same draws
+    from torch's RNG, outputs equal to float rounding; the first tick compiles)."""
     from tensordict.nn import TensorDictModule  # noqa: PLC0415
 
     check_sampling(sampler, steps, eta, policy.cfg.objective)  # at construction, not at the first tick
     in_keys = ["observation", "mode"] if policy.cfg.use_mode else ["observation"]
     own = sampler is None or (sampler == "ddpm" and policy.cfg.objective == "ddpm")
+    if compile:
+        if not (own and (steps, eta) == (None, 0.0) and policy.cfg.objective == "ddpm" and policy.cfg.arch == "fc"):
+            raise ValueError(f"compile=True runs the FC DDPM's own 50-step chain; got arch={policy.cfg.arch!r}, "
+                             f"objective={policy.cfg.objective!r}, sampler={sampler!r}, steps={steps!r}, eta={eta!r}")
+        return TensorDictModule(_Compiled(policy), in_keys=in_keys, out_keys=["action"])
     module = policy if own and (steps, eta) == (None, 0.0) else _Sampling(policy, sampler, steps, eta)
     return TensorDictModule(module, in_keys=in_keys, out_keys=["action"])
 

@@ -111,11 +111,15 @@ def _checkpoint_schedule(path: Path) -> str:
     return "two_stage" if counts and int(counts[0]) > 0 else "single_stage"
 
 
+_COMPILED: dict[tuple[str, str, int], object] = {}
+
+
 def make_policy(name: str | Path, env, *, seed: int = 0, sampling: dict | None = None):
     """A fresh policy of method ``name`` for ``env`` (a ``PegInHoleEnv``: its ``num_envs``, ``tick_dt``,
     ``task`` and ``device``); ``seed`` seeds a randomized teacher's draws. ``sampling``: the DDPM
-    checkpoints' sampler settings (``sampler``, ``steps``, ``eta`` of :func:`sidiff.diffusion.make_actor`;
-    ignored by the other methods)."""
+    checkpoints' sampler settings (``sampler``, ``steps``, ``eta``, ``compile`` of
+    :func:`sidiff.diffusion.make_actor`; ignored by the other methods). A compiled chain is built once per
+    checkpoint and device in a process and handed out again (the DDPM actor keeps no state)."""
     name = _canonical(name)
     if str(name) in _REGISTRY:
         return _REGISTRY[str(name)].factory(env, seed)
@@ -128,8 +132,15 @@ def make_policy(name: str | Path, env, *, seed: int = 0, sampling: dict | None =
             net, _, cfg, _ = load_forge(name, device=env.device)
             return ForgePolicy(net, cfg, env, seed=seed)
 
+        sampling = dict(sampling or {})
+        if sampling.get("compile"):  # one compiled chain per checkpoint and device, reused by every chunk
+            key = (str(Path(name).resolve()), str(env.device), (Path(name) / "model.safetensors").stat().st_mtime_ns)
+            if key not in _COMPILED:
+                policy, _ = load_checkpoint(name, device=env.device)
+                _COMPILED[key] = make_actor(policy.eval(), **sampling)
+            return _COMPILED[key]
         policy, _ = load_checkpoint(name, device=env.device)
-        return make_actor(policy.eval(), **(sampling or {}))
+        return make_actor(policy.eval(), **sampling)
     if is_onnx(name):
         from sidiff.onnx_policy import OnnxPolicy  # noqa: PLC0415
 

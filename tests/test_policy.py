@@ -248,6 +248,32 @@ def test_the_compiled_ddpm_chain_equals_the_eager_one():
         compile_ddpm(ForceDiffusionPolicy(DiffusionConfig(arch="transformer")))
 
 
+@pytest.mark.slow
+def test_compiled_actor_through_the_registry_is_built_once_and_matches_eager(tmp_path):
+    """evaluate.py --compile: make_policy hands every chunk of trials the same compiled actor, whose
+    actions (torch's global RNG, as the eager actor draws them) equal the eager chain's."""
+    from types import SimpleNamespace
+
+    from tensordict import TensorDict
+
+    from sidiff.policies import make_policy
+
+    pol = ForceDiffusionPolicy(DiffusionConfig(hidden_dim=64, embed_dim=32, steps=6)).eval()
+    save_checkpoint(tmp_path / "ck", pol)
+    env = SimpleNamespace(device=torch.device("cpu"), num_envs=3)
+    fast = make_policy(tmp_path / "ck", env, sampling={"compile": True})
+    assert make_policy(tmp_path / "ck", env, sampling={"compile": True}) is fast
+    eager = make_policy(tmp_path / "ck", env)
+    td = TensorDict({"observation": torch.randn(3, 36), "mode": torch.tensor([0, 1, 0])}, [3])
+    torch.manual_seed(11)
+    a_fast = fast(td.clone())["action"]
+    torch.manual_seed(11)
+    a_eager = eager(td.clone())["action"]
+    assert torch.allclose(a_fast, a_eager, atol=1e-5), (a_fast - a_eager).abs().max()
+    with pytest.raises(ValueError, match="compile=True"):
+        make_actor(pol, sampler="ddim", compile=True)
+
+
 def test_ddim_eta():
     """eta = 1 on all 50 steps draws from the DDPM chain's distribution (the shipped checkpoint, one
     observation, 4,000 draws: per-axis mean and std within 8 % of the action's std); eta is checked."""

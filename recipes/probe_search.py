@@ -178,12 +178,10 @@ def main(argv: list[str] | None = None) -> dict:
     res = run_trials(args.method, offsets, shape=args.shape, clearance=args.clearance, num_envs=args.num_envs,
                      task=task, seed=args.seed, device=args.device, progress=False, on_step=tracker)
     rows = tracker.table()
-    for k, row in enumerate(rows):
-        ok, switched = bool(res.success[k]), row["switch_time_s"] is not None
+    for k, (row, outcome) in enumerate(zip(rows, res.labels, strict=True)):
+        ok, switched = outcome == "success", row["switch_time_s"] is not None
         row.update(trial=k, offset_mm=[round(1e3 * float(v), 3) for v in offsets[k]], success=ok,
-                   outcome="success" if ok else ("reflex" if bool(res.reflex[k]) else
-                                                 ("blow-up" if bool(res.blown_up[k]) else "timeout")),
-                   stage=None if ok else ("insertion" if switched else "search"))
+                   outcome=outcome.replace("_", "-"), stage=None if ok else ("insertion" if switched else "search"))
     print(f"machine: {machine_name(args.device)}; method {args.method}, shape {spec.name}, "
           f"capture disk {1e3 * spec.chamfer:g} mm (the entrance chamfer's width), {len(rows)} trials, "
           f"seed {args.seed}")

@@ -55,11 +55,16 @@ class TrialResults:
             self.pose_error = torch.zeros(t, 5, dtype=torch.float64)
 
     @property
+    def labels(self) -> list[str]:
+        """Each trial's outcome: ``success``, else ``reflex``, else ``blow_up``, else ``timeout``."""
+        return ["success" if s else "reflex" if r else "blow_up" if b else "timeout"
+                for s, r, b in zip(self.success.tolist(), self.reflex.tolist(), self.blown_up.tolist(), strict=True)]
+
+    @property
     def outcomes(self) -> dict[str, int]:
         """Counts of ``success``, ``timeout``, ``reflex`` and ``blow_up``."""
-        s, r, b = self.success, self.reflex & ~self.success, self.blown_up & ~self.success & ~self.reflex
-        return {"success": int(s.sum()), "timeout": int((~s & ~r & ~b).sum()), "reflex": int(r.sum()),
-                "blow_up": int(b.sum())}
+        labels = self.labels
+        return {k: labels.count(k) for k in ("success", "timeout", "reflex", "blow_up")}
 
     @property
     def success_rate(self) -> float:

@@ -270,15 +270,14 @@ def train(data, out_dir: str | Path, policy_cfg: DiffusionConfig | None = None, 
                 dist.all_gather_object(gens, gen.get_state())
                 dist.all_gather_object(noise, noise_gen.get_state().cpu())
             if lead:
-                save_checkpoint(last, policy, train=train_meta,
-                                provenance={**(provenance or {}), "code_revision_at_start": rev0},
+                prov = {**(provenance or {}), "code_revision_at_start": rev0}
+                save_checkpoint(last, policy, train=train_meta, provenance=prov,
                                 state={"epoch": epoch + 1, "optimizer": opt.state_dict(), "lr_segments": segments,
                                        "total_steps": total, "generator": gens[0], "generators": gens,
                                        "noise_generators": noise})
                 if cfg.keep_every and (epoch + 1) % cfg.keep_every == 0:
                     save_checkpoint(out / f"epoch_{epoch + 1:05d}", policy, train=train_meta,
-                                    provenance={**(provenance or {}), "code_revision_at_start": rev0,
-                                                "epoch": epoch + 1})
+                                    provenance={**prov, "epoch": epoch + 1})
             if world > 1:
                 dist.barrier()
     if log is not None:

@@ -8,6 +8,7 @@ tip-face centre lies ``length - peg_grip_offset`` beyond the TCP along the appro
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass
 
 import numpy as np
@@ -16,7 +17,21 @@ from sidiff.config import SceneConfig
 from sidiff.kinematics import panda_urdf_path
 from sidiff.shapes import ShapeSpec, convex_hull_triangles, hole_wall_pieces, peg_polygon
 
-__all__ = ["SceneInfo", "build_model", "hull_mesh", "tip_offset"]
+__all__ = ["SceneInfo", "build_model", "hull_mesh", "quiet_warp", "tip_offset"]
+
+#: set to 1 to keep Warp's informational lines (its banner and one "Module ... load" line per kernel module)
+WARP_VERBOSE_ENV = "SIDIFF_WARP_VERBOSE"
+
+
+def quiet_warp():
+    """Import Warp and, unless ``SIDIFF_WARP_VERBOSE=1`` or the caller already changed Warp's log level,
+    lower it to warnings: every env build would otherwise print Warp's banner and a dozen
+    "Module ... load on device ... took ... ms" lines. Warnings and errors still print. Returns ``warp``."""
+    import warp as wp  # noqa: PLC0415
+
+    if os.environ.get(WARP_VERBOSE_ENV, "") not in ("1", "true", "yes") and wp.config.log_level == wp.LOG_INFO:
+        wp.config.log_level = wp.LOG_WARNING
+    return wp
 
 
 @dataclass(frozen=True)
@@ -37,6 +52,7 @@ def tip_offset(spec: ShapeSpec, cfg: SceneConfig) -> float:
 
 def hull_mesh(vertices: np.ndarray):
     """A ``newton.Mesh`` of the convex hull of ``vertices`` (k, 3)."""
+    quiet_warp()
     import newton  # noqa: PLC0415
 
     tris = convex_hull_triangles(vertices)
@@ -66,8 +82,8 @@ def build_model(spec: ShapeSpec, cfg: SceneConfig, *, num_worlds: int = 1, devic
 
     Returns: ``(model, info)``.
     """
+    wp = quiet_warp()
     import newton  # noqa: PLC0415
-    import warp as wp  # noqa: PLC0415
 
     robot = newton.ModelBuilder()
     robot.add_urdf(str(panda_urdf_path()), floating=False, enable_self_collisions=False,

@@ -74,3 +74,24 @@ def test_urdf_parse_is_quiet_about_the_franka_dynamics_attributes(capfd, caplog)
     assert len(chain.get_joint_parameter_names()) == 7
     from pytorch_kinematics.urdf_parser_py.xml_reflection import core
     assert core.on_error is core.on_error_stderr   # the parser's handler is restored
+
+
+def test_env_build_is_quiet_about_warp_module_loads_unless_asked():
+    """A fresh process that builds the Newton model prints no Warp banner or "Module ... load" lines; with
+    SIDIFF_WARP_VERBOSE=1 it does, and a log level the caller set is left alone."""
+    import os
+    import subprocess
+    import sys
+
+    code = ("import warp as wp; from sidiff.scene import build_model, quiet_warp; from sidiff.shapes import load_shape;"
+            " from sidiff.config import load_scene_config; build_model(load_shape('cuboid'), load_scene_config());"
+            " print('level', wp.config.log_level)")
+    env = {k: v for k, v in os.environ.items() if k != "SIDIFF_WARP_VERBOSE"}
+    quiet = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=300)
+    assert quiet.returncode == 0, quiet.stderr
+    out = quiet.stdout + quiet.stderr
+    assert "Module " not in out and "initialized" not in out and "level 30" in out
+    loud = subprocess.run([sys.executable, "-c", code], env={**env, "SIDIFF_WARP_VERBOSE": "1"},
+                          capture_output=True, text=True, timeout=300)
+    assert loud.returncode == 0, loud.stderr
+    assert "Module " in loud.stdout + loud.stderr and "level 20" in loud.stdout

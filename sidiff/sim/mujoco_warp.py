@@ -17,7 +17,7 @@ import numpy as np
 import torch
 
 from sidiff.config import SceneConfig
-from sidiff.scene import build_model
+from sidiff.scene import build_model, quiet_warp
 from sidiff.shapes import ShapeSpec
 from sidiff.sim.backend import (
     PhysicsBackend,
@@ -39,8 +39,8 @@ class MujocoWarpBackend(PhysicsBackend):
 
     def __init__(self, spec: ShapeSpec, cfg: SceneConfig, num_envs: int, device: str | torch.device = "cuda:0") -> None:
         import mujoco  # noqa: PLC0415
-        import warp as wp  # noqa: PLC0415
 
+        wp = quiet_warp()
         self._wp = wp
         self.cfg = cfg
         self.num_envs = n = num_envs

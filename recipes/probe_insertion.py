@@ -7,6 +7,9 @@ Three measurements, each printed as a table with the machine named:
 * ``contact``: the peg inside the hole pressed sideways against a wall with 5-20 N: the contacts'
   interpenetration and the effective clearance (how far the peg's axis moves off the hole's axis, against
   the geometric 50 um per side of a 0.1 mm clearance); and pressed down on the hole floor.
+* ``spectra``: the insertion stage's signals (F_ff, the sensed f_ext, f_in, w_z) against the real episodes'
+  magnitudes (``sidiff.signals.REAL_INSERTION``): percentiles, mean amplitude spectra, the share of power in
+  the real wiggle's 0.6-2.5 Hz band, and a figure (``--out``/spectra_<method>.png) per method.
 * ``starts``: push-down and the wiggle insertion teacher from aligned and near-aligned starts (0, 0.5,
   1.0 mm x 8 directions by default) with the scene's pose errors: success (95 % Wilson interval),
   time over successes, outcomes, the share of trials in which the stuck detector fired, and the 99th
@@ -14,13 +17,16 @@ Three measurements, each printed as a table with the machine named:
 
     python recipes/probe_insertion.py jam contact
     python recipes/probe_insertion.py starts --distances 0 0.0005 0.001 --grasp-tilt 0.5
+    python recipes/probe_insertion.py spectra --methods insertion-teacher checkpoints/sidiff-cuboid --repeats 2
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
 import math
+from pathlib import Path
 
 import torch
 
@@ -102,8 +108,7 @@ def starts(scene, task, distances, methods, seed: int, wiggle: dict | None = Non
     ``insertion-teacher`` instead of its defaults."""
     from sidiff.evaluation import run_trials  # noqa: PLC0415
 
-    offs = torch.tensor([[d * math.cos(a * math.pi / 4), d * math.sin(a * math.pi / 4)]
-                         for d in distances for a in range(8)] * repeats, dtype=torch.float64)
+    offs = _offsets(distances, repeats)
     rows = []
     for method in methods:
         f_ext: list[torch.Tensor] = []
@@ -142,6 +147,52 @@ def starts(scene, task, distances, methods, seed: int, wiggle: dict | None = Non
     return rows
 
 
+def _offsets(distances, repeats: int) -> torch.Tensor:
+    """``distances`` [m] x 8 directions x ``repeats``, (T, 2) [m]."""
+    return torch.tensor([[d * math.cos(a * math.pi / 4), d * math.sin(a * math.pi / 4)]
+                         for d in distances for a in range(8)] * repeats, dtype=torch.float64)
+
+
+def spectra(scene, task, distances, methods, seed: int, repeats: int = 1, out: Path | None = None,
+            max_time: float | None = None) -> list[dict]:
+    """Each method's insertion-stage signals from ``distances`` x 8 directions x ``repeats``: one row per
+    method and signal, the real reference beside it; a figure per method under ``out``."""
+    from sidiff.figures import plot_insertion_signals  # noqa: PLC0415
+    from sidiff.signals import REAL_INSERTION as R  # noqa: PLC0415
+    from sidiff.signals import record_insertions, summarize_insertions  # noqa: PLC0415
+
+    offs = _offsets(distances, repeats)
+    real = {**{c: f"|.| <= {v}" for c, v in R["ff_abs_max"].items()},
+            "f_ext,z": f"{R['f_ext_z_range_N'][0]:g} to {R['f_ext_z_range_N'][1]:g}, never 0",
+            "f_in,z": f"{R['f_in_z_range_N'][0]:g} to {R['f_in_z_range_N'][1]:g}, constant",
+            "f_in,x": f"|.| <= {R['f_in_xy_abs_max_N']}", "f_in,y": f"|.| <= {R['f_in_xy_abs_max_N']}",
+            "w_z": f"|.| <= {R['w_z_abs_max_rad_s']}"}
+    rows = []
+    for method in methods:
+        kw = {"max_time": max_time} if max_time else {}
+        recs, res = record_insertions(method, offs, num_envs=min(8, offs.shape[0]), progress=False, seed=seed,
+                                      scene_cfg=scene, task=task, **kw)
+        summ = summarize_insertions(recs, scene.controller.tick)
+        label = Path(method).name if Path(method).exists() else method
+        if out is not None:
+            png = plot_insertion_signals(recs, summ, Path(out) / f"spectra_{label}.png",
+                                         title=f"{label}: {int(res.success.sum())}/{offs.shape[0]} successes, "
+                                               f"median insertion {summ['insertion_s_median']:.2f} s")
+            print(f"figure: {png}")
+        print(f"{label}: {int(res.success.sum())}/{offs.shape[0]} successes; {summ['with_insertion']} trials "
+              f"reached the insertion mode, {summ['spectral_trials']} lasted >= 0.8 s (spectra); median "
+              f"insertion {summ['insertion_s_median']:.2f} s (real {R['duration_s']} s); f_ext,z < 0.5 N on "
+              f"{100 * summ['f_ext_z_below_0.5N']:.1f} % of the insertion ticks after the first contact; p99 |f_ext| "
+              f"{summ['f_ext_norm_p99']:.1f} N")
+        for c, v in summ["channels"].items():
+            rows.append({"method": label, "signal": c, "p01": round(v["p01"], 2), "p50": round(v["p50"], 2),
+                         "p99": round(v["p99"], 2), "p99_abs": round(v["p99_abs"], 2),
+                         "peak_hz": round(v["peak_hz"], 2) if "peak_hz" in v else None,
+                         "band_share_0.6-2.5Hz": round(v["band_share"], 2) if "band_share" in v else None,
+                         "real": real.get(c, "-")})
+    return rows
+
+
 def _table(rows: list[dict]) -> str:
     if not rows:
         return ""
@@ -153,7 +204,7 @@ def _table(rows: list[dict]) -> str:
 
 def main(argv: list[str] | None = None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("what", nargs="+", choices=("jam", "contact", "starts"))
+    ap.add_argument("what", nargs="+", choices=("jam", "contact", "starts", "spectra"))
     ap.add_argument("--distances", type=float, nargs="+", default=[0.0, 0.0005, 0.001], help="[m]")
     ap.add_argument("--methods", nargs="+", default=["push-down", "insertion-teacher"])
     ap.add_argument("--wiggle-amplitudes", type=float, nargs=6, default=None, metavar="A",
@@ -161,6 +212,9 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--wiggle-frequencies", type=float, nargs=6, default=None, metavar="F", help="[Hz]")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--repeats", type=int, default=1, help="trials per start (each with its own pose errors)")
+    ap.add_argument("--out", type=Path, default=Path("outputs/probe_insertion"),
+                    help="folder for the spectra figures and probe_insertion.json")
+    ap.add_argument("--max-time", type=float, default=None, help="trial cut-off [s] (default: the task's)")
     add_config_args(ap, SensorConfig, prefix="sensor-", group="sensor")
     add_config_args(ap, PoseErrorConfig, group="pose errors")
     add_config_args(ap, ContactConfig, prefix="contact-", group="contact")
@@ -182,12 +236,16 @@ def main(argv: list[str] | None = None) -> dict:
     out = {}
     for what in args.what:
         rows = (jam(scene) if what == "jam" else contact(scene) if what == "contact"
+                else spectra(scene, task, args.distances, args.methods, args.seed, args.repeats, args.out,
+                             args.max_time) if what == "spectra"
                 else starts(scene, task, args.distances, args.methods, args.seed, wiggle={
                     k: v for k, v in (("amplitudes", args.wiggle_amplitudes),
                                       ("frequencies", args.wiggle_frequencies)) if v is not None},
                     repeats=args.repeats))
         out[what] = rows
         print(f"\n## {what}\n" + _table(rows), flush=True)
+    args.out.mkdir(parents=True, exist_ok=True)
+    (args.out / "probe_insertion.json").write_text(json.dumps(out, indent=1))
     return out
 
 

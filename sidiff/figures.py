@@ -10,7 +10,7 @@ from pathlib import Path
 
 import torch
 
-__all__ = ["plot_heatmap", "plot_trace", "plot_training_curve"]
+__all__ = ["plot_heatmap", "plot_insertion_signals", "plot_trace", "plot_training_curve"]
 
 
 def _plt():
@@ -88,6 +88,56 @@ def plot_trace(trace: dict, path: str | Path, title: str = "") -> Path:
         axes[0].annotate("search -> insertion", (switch, axes[0].get_ylim()[1]), fontsize=7, color="r",
                          ha="left", va="top")
     return _save(plt, fig, title or ("success" if trace.get("success") else "failure"), path)
+
+
+def plot_insertion_signals(records: list[dict], summary: dict, path: str | Path, title: str = "") -> Path:
+    """The insertion stage against the real episodes' magnitudes (:data:`sidiff.signals.REAL_INSERTION`,
+    grey): one trial's f_ext,z, f_in,z and F_ff,x/y over time (the longest successful insertion, else the
+    longest); the mean amplitude spectra of F_ff and of the sensed f_ext with the real wiggle's band shaded;
+    and each signal's 99th percentile of |.| beside the real maximum. ``records`` and ``summary``:
+    :func:`sidiff.signals.record_insertions` and :func:`sidiff.signals.summarize_insertions`."""
+    from sidiff.signals import REAL_INSERTION as R  # noqa: PLC0415
+
+    plt = _plt()
+    fig, axes = plt.subplots(2, 2, figsize=(10, 7))
+    ok = [r for r in records if r["success"] and r["time"].numel()] or [r for r in records if r["time"].numel()]
+    ax = axes[0, 0]
+    if ok:
+        r = max(ok, key=lambda r: r["time"].numel())
+        t = (r["time"] - r["time"][0]).numpy()
+        ax.axhspan(*R["f_ext_z_range_N"], color="0.85", label="real f_ext,z")
+        ax.axhspan(*R["f_in_z_range_N"], color="0.65", label="real f_in,z")
+        for c, style in (("f_ext,z", "-"), ("f_in,z", "-"), ("F_ff,x", "--"), ("F_ff,y", "--")):
+            ax.plot(t, r[c].numpy(), style, lw=1, label=c)
+        ax.set_title(f"trial {r['trial']} ({'success' if r['success'] else 'failure'})", fontsize=8)
+    ax.set_xlabel("time in the insertion stage [s]")
+    ax.set_ylabel("[N]")
+    ax.legend(fontsize=6, ncol=3)
+    lo, hi = R["ff_band_hz"]
+    for ax, names, label in ((axes[0, 1], ("F_ff,x", "F_ff,y", "F_ff,rx", "F_ff,ry", "F_ff,rz"), "F_ff"),
+                             (axes[1, 0], ("f_ext,x", "f_ext,y", "f_ext,z"), "sensed f_ext")):
+        ax.axvspan(lo, hi, color="0.85", label=f"real wiggle {lo:g}-{hi:g} Hz")
+        for c in names:
+            if c in summary["spectra"]:
+                f, a = summary["spectra"][c]
+                ax.plot(f.numpy(), a.numpy(), lw=1, label=c)
+        ax.set_xscale("log")
+        ax.set_xlim(0.2, 1.0 / (2 * summary["dt_s"]))
+        ax.set_xlabel("frequency [Hz]")
+        ax.set_ylabel(f"{label} amplitude [N, N m]")
+        ax.legend(fontsize=6)
+        ax.set_title(f"mean amplitude spectrum, {summary['spectral_trials']} insertions", fontsize=8)
+    ax = axes[1, 1]
+    real = {**R["ff_abs_max"], "f_in,x": R["f_in_xy_abs_max_N"], "f_in,y": R["f_in_xy_abs_max_N"],
+            "f_ext,z": R["f_ext_z_range_N"][1], "w_z": R["w_z_abs_max_rad_s"]}
+    names = list(real)
+    ys = range(len(names))
+    ax.barh(list(ys), [summary["channels"][c]["p99_abs"] for c in names], color="C0", label="sim, p99 |.|")
+    ax.scatter([real[c] for c in names], list(ys), color="k", marker="|", s=200, label="real, max |.|")
+    ax.set_yticks(list(ys), names, fontsize=7)
+    ax.set_xlabel("[N, N m, rad/s]")
+    ax.legend(fontsize=6)
+    return _save(plt, fig, title or "insertion signals against the real episodes", path)
 
 
 def plot_training_curve(rows: list[dict], path: str | Path, curriculum=(), title: str = "PPO training") -> Path:

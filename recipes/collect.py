@@ -20,6 +20,7 @@ from sidiff.config import TaskConfig, load_task_config
 def main(argv: list[str] | None = None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--out", required=True, help="buffer folder (created or resumed)")
+    ap.add_argument("--no-progress", action="store_true", help="no progress bars")
     ap.add_argument("--teacher", choices=["R", "D"], default=None,
                     help="search teacher: randomized (Teacher-R, default) or fixed (Teacher-D)")
     add_config_args(ap, CollectConfig, exclude=("randomized", "task"), group="collection")
@@ -32,7 +33,7 @@ def main(argv: list[str] | None = None) -> dict:
     if args.record and args.record_worlds is None:
         extra["record_worlds"] = 1
     cfg = config_from_args(CollectConfig, args, base=CollectConfig(task=task), **extra)
-    summary = collect(args.out, cfg)
+    summary = collect(args.out, cfg, progress=not args.no_progress)
     print(json.dumps(summary, indent=2))
     return summary
 

@@ -24,10 +24,11 @@ def test_insert_recipe():
 
 
 @pytest.mark.slow
-def test_collect_then_train_recipes(tmp_path):
+def test_collect_then_train_recipes(tmp_path, capsys):
     summary = _load("collect").main(["--out", str(tmp_path / "demos"), "--search-trials", "0",
                                      "--insertion-trials", "2", "--num-envs", "2", "--max-time", "1.0",
-                                     "--record", str(tmp_path / "demos.rrd")])
+                                     "--record", str(tmp_path / "demos.rrd"), "--no-progress"])
+    assert "insertion trials" not in capsys.readouterr().err  # --no-progress: no bar, as train/evaluate
     assert (tmp_path / "demos_insertion.rrd").stat().st_size > 10_000
     assert summary["samples"]["insertion"] > 0
     _load("train").main(["--data", str(tmp_path / "demos"), "--out", str(tmp_path / "run"), "--epochs", "2",

@@ -115,6 +115,7 @@ def main(argv: list[str] | None = None) -> dict:
                          "(not in the paper)")
     ap.add_argument("--distill-epochs", type=positive_int, default=None,
                     help="override the preset's distillation epochs")
+    ap.add_argument("--no-progress", action="store_true", help="no progress bars in any stage")
     args = ap.parse_args(argv)
     p = PRESETS[args.preset]
     over = {k: getattr(args, k) for k in ("epochs", "search_trials", "insertion_trials", "trials")
@@ -130,6 +131,7 @@ def main(argv: list[str] | None = None) -> dict:
         over["rl"] = (*p.rl[:2], args.rl_iterations)
     p = dataclasses.replace(p, **over)
     epochs = p.epochs
+    quiet = ["--no-progress"] if args.no_progress else []
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "preset.json").write_text(json.dumps({"preset": args.preset, "seed": args.seed, "device": args.device,
@@ -144,23 +146,23 @@ def main(argv: list[str] | None = None) -> dict:
                 _run([str(HERE / "collect.py"), "--out", str(out / buf), "--teacher", teacher,
                       "--search-trials", str(p.search_trials), "--insertion-trials", str(p.insertion_trials),
                       "--num-envs", str(p.collect_envs), "--seed", str(args.seed), "--workers", str(args.workers),
-                      "--device", args.device], log)
+                      "--device", args.device, *quiet], log)
         if "train" in args.stages:
             for m in learned:
                 buf, extra = _TRAINING[m]
                 _run([str(HERE / "train.py"), "--data", str(out / buf), "--out", str(out / "runs" / m),
                       "--epochs", str(epochs), "--batch-size", str(p.batch_size), "--seed", str(args.seed),
-                      "--device", args.device, *extra], log)
+                      "--device", args.device, *extra, *quiet], log)
             if DISTILLED in p.methods:
                 _run([str(HERE / "distill.py"), "--teacher", str(out / "runs" / "ours" / "last"), "--data",
                       str(out / "demos_r"), "--out", str(out / "runs" / DISTILLED), "--epochs", str(p.distill_epochs),
                       "--batch-size", str(p.batch_size), "--seed", str(args.seed), "--device", args.device,
-                      "--no-progress"], log)
+                      *quiet], log)
             if "forge" in p.methods:
                 envs, horizon, iters = p.rl
                 _run([str(HERE / "train_rl.py"), "--out", str(out / "runs" / "forge"), "--num-envs", str(envs),
                       "--horizon", str(horizon), "--iterations", str(iters), "--seed", str(args.seed),
-                      "--device", args.device, "--no-progress"], log)
+                      "--device", args.device, *quiet], log)
         if "evaluate" in args.stages:
             dist = ["--distances-mm", *map(str, args.distances_mm)] if args.distances_mm else []
             if args.max_time is not None:
@@ -175,7 +177,7 @@ def main(argv: list[str] | None = None) -> dict:
                 _run([str(HERE / "evaluate.py"), "--method", f"{m}={src}", "--shape", shape,
                       "--clearance", f"{mm * 1e-3:g}", "--trials", str(p.trials), "--num-envs", str(p.eval_envs),
                       "--regions", str(args.regions), "--seed", str(args.seed), "--device", args.device,
-                      "--out", str(folder), "--no-progress", *dist], log)
+                      "--out", str(folder), *quiet, *dist], log)
     written = {}
     if "report" in args.stages:
         written = _report(out, p, args)

@@ -62,11 +62,13 @@ def test_evaluate_recipe(tmp_path):
 
 
 @pytest.mark.slow
-def test_reproduce_recipe_chains_and_resumes(tmp_path):
+def test_reproduce_recipe_chains_and_resumes(tmp_path, capfd):
     argv = ["--preset", "quick", "--out", str(tmp_path), "--search-trials", "4", "--insertion-trials", "2",
             "--epochs", "1", "--trials", "1", "--regions", "1", "--distances-mm", "2", "--max-time", "2.0",
-            "--forge", "--rl-iterations", "2", "--distill", "--distill-epochs", "1"]
+            "--forge", "--rl-iterations", "2", "--distill", "--distill-epochs", "1", "--no-progress"]
     written = _load("reproduce").main(argv)
+    err = capfd.readouterr().err
+    assert "%|" not in err  # --no-progress reached every stage: no tqdm bar anywhere
     table = (tmp_path / "table1.md").read_text()
     assert "| cuboid | 0.1 | ours-distilled | sim |" in table  # distilled from "ours" and evaluated
     distilled = json.loads((tmp_path / "runs" / "ours-distilled" / "last" / "config.json").read_text())

@@ -371,3 +371,41 @@ def test_sampled_actions_are_clipped_to_the_demonstrated_range_per_mode(tmp_path
     assert torch.isinf(old.act_lo).all()
     with torch.no_grad():
         assert torch.equal(old.sample(obs, mode, generator=torch.Generator().manual_seed(0)), raw)
+
+
+_HIDE_SIM = """
+import importlib.abc, importlib.util, runpy, sys
+HIDDEN = ("warp", "newton", "mujoco", "mujoco_warp", "pytorch_kinematics", "rerun")
+class Hide(importlib.abc.MetaPathFinder):
+    def find_spec(self, name, path, target=None):
+        if name.split(".")[0] in HIDDEN:
+            raise ModuleNotFoundError(f"hidden: {name}", name=name)
+        return None
+_find = importlib.util.find_spec
+importlib.util.find_spec = lambda name, package=None: None if name.split(".")[0] in HIDDEN else _find(name, package)
+sys.meta_path.insert(0, Hide())
+sys.argv = ["train.py", *sys.argv[1:]]
+runpy.run_path(RECIPE, run_name="__main__")
+"""
+
+
+def test_training_from_a_buffer_needs_no_simulator_packages(tmp_path):
+    """Training reads a buffer and writes a checkpoint with Warp, Newton, MuJoCo, pytorch-kinematics and Rerun
+    unimportable: a GPU machine that lacks them needs only the TorchRL / TensorDict wheels to train."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    rb = make_buffer(1000, tmp_path / "scratch")
+    rb.extend(synthetic_two_mode(512))
+    save_buffer(rb, tmp_path / "demos")
+    recipe = Path(__file__).resolve().parents[1] / "recipes" / "train.py"
+    code = _HIDE_SIM.replace("RECIPE", repr(str(recipe)))
+    res = subprocess.run([sys.executable, "-c", code, "--data", str(tmp_path / "demos"), "--out", str(tmp_path / "run"),
+                          "--epochs", "1", "--batch-size", "128", "--no-progress"],
+                         capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stdout + res.stderr
+    assert (tmp_path / "run" / "last" / "model.safetensors").is_file()
+    probe = subprocess.run([sys.executable, "-c", code.split("sys.argv = ")[0] + "import warp"],
+                           capture_output=True, text=True, timeout=60)
+    assert probe.returncode != 0 and "hidden: warp" in probe.stderr  # the packages really were hidden

@@ -1,4 +1,7 @@
 import json
+import subprocess
+import sys
+from pathlib import Path
 
 import pytest
 import torch
@@ -384,28 +387,22 @@ class Hide(importlib.abc.MetaPathFinder):
 _find = importlib.util.find_spec
 importlib.util.find_spec = lambda name, package=None: None if name.split(".")[0] in HIDDEN else _find(name, package)
 sys.meta_path.insert(0, Hide())
-sys.argv = ["train.py", *sys.argv[1:]]
-runpy.run_path(RECIPE, run_name="__main__")
 """
 
 
 def test_training_from_a_buffer_needs_no_simulator_packages(tmp_path):
     """Training reads a buffer and writes a checkpoint with Warp, Newton, MuJoCo, pytorch-kinematics and Rerun
     unimportable: a GPU machine that lacks them needs only the TorchRL / TensorDict wheels to train."""
-    import subprocess
-    import sys
-    from pathlib import Path
-
     rb = make_buffer(1000, tmp_path / "scratch")
     rb.extend(synthetic_two_mode(512))
     save_buffer(rb, tmp_path / "demos")
     recipe = Path(__file__).resolve().parents[1] / "recipes" / "train.py"
-    code = _HIDE_SIM.replace("RECIPE", repr(str(recipe)))
+    code = _HIDE_SIM + f"sys.argv = ['train.py', *sys.argv[1:]]\nrunpy.run_path({str(recipe)!r}, run_name='__main__')\n"
     res = subprocess.run([sys.executable, "-c", code, "--data", str(tmp_path / "demos"), "--out", str(tmp_path / "run"),
                           "--epochs", "1", "--batch-size", "128", "--no-progress"],
                          capture_output=True, text=True, timeout=300)
     assert res.returncode == 0, res.stdout + res.stderr
     assert (tmp_path / "run" / "last" / "model.safetensors").is_file()
-    probe = subprocess.run([sys.executable, "-c", code.split("sys.argv = ")[0] + "import warp"],
+    probe = subprocess.run([sys.executable, "-c", _HIDE_SIM + "import warp"],
                            capture_output=True, text=True, timeout=60)
     assert probe.returncode != 0 and "hidden: warp" in probe.stderr  # the packages really were hidden

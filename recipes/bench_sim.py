@@ -40,9 +40,13 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--shape", default="cuboid")
     ap.add_argument("--threads", type=int, default=1, help="torch intra-op threads")
     ap.add_argument("--device", default="cpu", help="cpu (MuJoCo C) or cuda[:k] (MuJoCo Warp)")
+    ap.add_argument("--repeats", type=int, default=1,
+                    help="time this many runs of --ticks in a row and report the fastest (robust to a busy machine)")
     ap.add_argument("--graph", nargs="+", default=["off"], choices=["off", "whole", "split", "auto"],
                     help="CUDA: PegInHoleSimWarp graph modes to time")
     args = ap.parse_args(argv)
+    if args.ticks < 1 or args.repeats < 1:
+        raise ValueError(f"--ticks and --repeats must be >= 1, got {args.ticks} and {args.repeats}")
     torch.set_num_threads(args.threads)
     cuda = args.device.startswith("cuda")
     modes = args.graph if cuda else ["off"]
@@ -65,14 +69,16 @@ def main(argv: list[str] | None = None) -> None:
             for _ in range(5):  # the first ticks load kernels and capture the graph
                 sim.policy_step(f)
             sync()
-            t = time.perf_counter()
-            for _ in range(args.ticks):
-                sim.policy_step(f)
-            sync()
-            rate = args.ticks * dec / (time.perf_counter() - t)
+            rate = 0.0
+            for _ in range(args.repeats):
+                t = time.perf_counter()
+                for _ in range(args.ticks):
+                    sim.policy_step(f)
+                sync()
+                rate = max(rate, args.ticks * dec / (time.perf_counter() - t))
             diff = ""
             if twin is not None:
-                for _ in range(5 + args.ticks):
+                for _ in range(5 + args.ticks * args.repeats):
                     twin.policy_step(f)
                 diff = f"{float((sim.depth() - twin.depth()).abs().max()):.2e}"
             used = getattr(sim, "graph_used", mode)

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import torch
 
 from sidiff.kinematics import orientation_error
@@ -111,6 +112,13 @@ class LowPassFilter:
         self.a = (2.0 * (k * k - 1.0) * norm, (1.0 - math.sqrt(2.0) * k + k * k) * norm)
         self._x = torch.zeros((2, *shape), dtype=dtype, device=device)
         self._y = torch.zeros((2, *shape), dtype=dtype, device=device)
+        # fixed views of the two taps (no indexing per step; fixed addresses, so a CUDA graph replays them)
+        self._x0, self._x1 = self._x[0], self._x[1]
+        self._y0, self._y1 = self._y[0], self._y[1]
+        # float64 on the CPU: the same IEEE operations in NumPy on views of the state (bit-identical results,
+        # a third of torch's dispatch cost per 1 kHz step at a few worlds)
+        self._host = ((self._x0.numpy(), self._x1.numpy(), self._y0.numpy(), self._y1.numpy())
+                      if self._x.device.type == "cpu" and dtype == torch.float64 else None)
 
     def reset(self, value: torch.Tensor | None = None, mask: torch.Tensor | None = None) -> None:
         """Set the filter at rest on ``value`` (default 0) for the worlds in ``mask`` (default all)."""
@@ -127,9 +135,20 @@ class LowPassFilter:
         """One filter step on input ``u`` (num_envs, 6); returns the filtered output."""
         b0, b1, b2 = self.b
         a1, a2 = self.a
-        y = b0 * u + b1 * self._x[0] + b2 * self._x[1] - a1 * self._y[0] - a2 * self._y[1]
-        self._x[1] = self._x[0]
-        self._x[0] = u
-        self._y[1] = self._y[0]
-        self._y[0] = y
+        if (self._host is not None and u.device.type == "cpu" and u.dtype == torch.float64
+                and not u.requires_grad):
+            x0, x1, y0, y1 = self._host
+            un = u.numpy()
+            yn = b0 * un + b1 * x0 + b2 * x1 - a1 * y0 - a2 * y1
+            np.copyto(x1, x0)
+            np.copyto(x0, un)
+            np.copyto(y1, y0)
+            np.copyto(y0, yn)
+            return torch.from_numpy(yn)
+        x0, x1, y0, y1 = self._x0, self._x1, self._y0, self._y1
+        y = b0 * u + b1 * x0 + b2 * x1 - a1 * y0 - a2 * y1
+        x1.copy_(x0)
+        x0.copy_(u)
+        y1.copy_(y0)
+        y0.copy_(y)
         return y

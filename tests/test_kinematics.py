@@ -47,6 +47,25 @@ def test_low_pass_filter_unit_gain_and_smoothing():
     assert torch.allclose(y, u, atol=1e-6)
 
 
+def test_low_pass_filter_host_path_equals_the_torch_path_bit_for_bit():
+    """The CPU float64 filter steps in NumPy on views of its state; the torch path (CUDA, float32, autograd) must
+    give the same bits, through masked resets and non-contiguous inputs."""
+    fast, ref = LowPassFilter(10.0, 1e-3, (3, 6)), LowPassFilter(10.0, 1e-3, (3, 6))
+    ref._host = None  # force the torch operations
+    assert fast._host is not None and LowPassFilter(10.0, 1e-3, (3, 6), dtype=torch.float32)._host is None
+    gen = torch.Generator().manual_seed(1)
+    for k in range(200):
+        u = torch.randn(6, 3, dtype=torch.float64, generator=gen).T * 20.0  # a transposed, non-contiguous view
+        if k == 80:
+            mask = torch.tensor([True, False, True])
+            start = torch.randn(3, 6, dtype=torch.float64, generator=gen)
+            fast.reset(start, mask=mask)
+            ref.reset(start, mask=mask)
+        a, b = fast(u), ref(u)
+        assert torch.equal(a, b), k
+    assert torch.equal(fast._x, ref._x) and torch.equal(fast._y, ref._y)
+
+
 def test_check_wrench_errors():
     import pytest
 

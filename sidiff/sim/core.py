@@ -196,6 +196,8 @@ class PegInHoleSim:
         self.p_des = torch.zeros(n, 3, dtype=dt, device=dev)
         self.r_des = torch.eye(3, dtype=dt, device=dev).repeat(n, 1, 1)
         self._history = torch.zeros(ctl.history_steps + 1, n, FRAME_DIM, dtype=dt, device=dev)  # oldest first
+        # fixed views for the shift of every step: frames 0..H-1 take 1..H, the newest lands in frame H
+        self._hist_old, self._hist_new, self._hist_last = self._history[:-1], self._history[1:], self._history[-1]
         self.time = torch.zeros(n, dtype=dt, device=dev)
         self.blown_up = torch.zeros(n, dtype=torch.bool, device=dev)
         self.blowup_events: list[tuple[int, float, str]] = []
@@ -474,6 +476,9 @@ class PegInHoleSim:
         """Flag the worlds whose sensed wrench or arm joint speed is beyond their reflex limits."""
         if not self._reflex_on:
             return
+        if self._host and not ((np.abs(f_ext.numpy()) > self.reflex_wrench.numpy()).any()
+                               or (np.abs(self.backend.qd_arm.numpy()) > self.reflex_joint_velocity.numpy()).any()):
+            return  # the common case, no world beyond a limit, told by NumPy on views (a third of torch's cost)
         over_f = (f_ext.abs() > self.reflex_wrench).any(dim=1)
         over_v = (self.backend.qd_arm.abs() > self.reflex_joint_velocity).any(dim=1)
         new = (over_f | over_v) & ~self.reflexed
@@ -499,8 +504,8 @@ class PegInHoleSim:
         f_raw = self._contact_wrench(jac_e)
         f_ext = self._sense(f_raw)
         self._reflex(f_ext)
-        self._history[:-1] = self._history[1:].clone()  # a shift, not a ring index: graph-replayable
-        self._history[-1] = torch.cat([f_ext, f_in, twist], dim=1)
+        self._hist_old.copy_(self._hist_new.clone())  # a shift, not a ring index: graph-replayable
+        torch.cat([f_ext, f_in, twist], dim=1, out=self._hist_last)
         self.time += self.dt
         self.signals = Signals(f_ext=f_ext, f_ext_raw=f_raw, f_in=f_in, twist=twist, command=cmd, f_ff=f_ff,
                                error=err, tcp_pos=p, rot=r)

@@ -16,6 +16,7 @@ __all__ = [
     "pose_error",
     "impedance_wrench",
     "impedance_torques",
+    "jjt_factor",
     "wrench_from_joint_torques",
     "ee_twist",
     "check_wrench",
@@ -44,32 +45,49 @@ def impedance_wrench(f_ff: torch.Tensor, e: torch.Tensor, twist: torch.Tensor, s
     return f_ff + stiffness * e - damping * twist
 
 
+def jjt_factor(jac_e: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """LU factors ``(LU, pivots)`` of J J^T (n, 6, 6) for J in E (n, 6, 7): one factorisation that
+    :func:`impedance_torques` and :func:`wrench_from_joint_torques` can share within a step (the same bits
+    as each solving on its own)."""
+    lu, piv, _ = torch.linalg.lu_factor_ex(jac_e @ jac_e.transpose(1, 2))
+    return lu, piv
+
+
+def _solve_jjt(jac_e: torch.Tensor, rhs: torch.Tensor,
+               lu: tuple[torch.Tensor, torch.Tensor] | None) -> torch.Tensor:
+    """(J J^T)^-1 rhs for rhs (n, 6, 1), with the factors of :func:`jjt_factor` when given."""
+    if lu is None:
+        return torch.linalg.solve_ex(jac_e @ jac_e.transpose(1, 2), rhs)[0]
+    return torch.linalg.lu_solve(lu[0], lu[1], rhs)
+
+
 def impedance_torques(wrench: torch.Tensor, jac_e: torch.Tensor, bias: torch.Tensor, *, qd: torch.Tensor,
                       q: torch.Tensor, q_home: torch.Tensor, ns_stiffness: float, ns_damping: float,
-                      effort_limit: torch.Tensor) -> torch.Tensor:
+                      effort_limit: torch.Tensor,
+                      lu: tuple[torch.Tensor, torch.Tensor] | None = None) -> torch.Tensor:
     """Joint torques tau_m = J^T F + C q_dot + g (Eq. 2), plus a posture spring projected into the
     null space of J^T so that it adds no wrench at the EE, clipped to the joint effort limits.
 
     Args: wrench F (n, 6) in E; jac_e J in E (n, 6, 7); bias C q_dot + g (n, 7) [N m];
-    qd, q, q_home (n, 7)/(7,); effort_limit (7,) [N m]. Returns tau_m (n, 7) [N m].
+    qd, q, q_home (n, 7)/(7,); effort_limit (7,) [N m]; lu: :func:`jjt_factor` of ``jac_e``, if at hand.
+    Returns tau_m (n, 7) [N m].
     """
     jt = jac_e.transpose(1, 2)
     tau_task = (jt @ wrench[:, :, None])[..., 0]
     posture = ns_stiffness * (q_home - q) - ns_damping * qd
     # Dynamically inconsistent projector I - J^T J^T+ (J^T+ = (J J^T)^-1 J): exact zero EE wrench.
-    jjt = jac_e @ jt
-    proj = posture - (jt @ torch.linalg.solve_ex(jjt, jac_e @ posture[:, :, None])[0])[..., 0]
+    proj = posture - (jt @ _solve_jjt(jac_e, jac_e @ posture[:, :, None], lu))[..., 0]
     tau = tau_task + proj + bias
     return torch.clamp(tau, -effort_limit, effort_limit)
 
 
-def wrench_from_joint_torques(tau: torch.Tensor, jac_e: torch.Tensor) -> torch.Tensor:
+def wrench_from_joint_torques(tau: torch.Tensor, jac_e: torch.Tensor,
+                              lu: tuple[torch.Tensor, torch.Tensor] | None = None) -> torch.Tensor:
     """The EE wrench that joint torques ``tau`` (n, 7) balance: (J^T)^+ tau = (J J^T)^-1 J tau,
     in E (n, 6) [N, N m]. With tau = tau_m - C q_dot - g this is tau_in of Eq. 4; with the
     constraint (contact) torques it is tau_ext, the wrench a Franka estimates from its joint
-    torque sensors."""
-    jjt = jac_e @ jac_e.transpose(1, 2)
-    return torch.linalg.solve_ex(jjt, jac_e @ tau[:, :, None])[0][..., 0]
+    torque sensors. ``lu``: :func:`jjt_factor` of ``jac_e``, if at hand."""
+    return _solve_jjt(jac_e, jac_e @ tau[:, :, None], lu)[..., 0]
 
 
 def ee_twist(jac_e: torch.Tensor, qd: torch.Tensor) -> torch.Tensor:

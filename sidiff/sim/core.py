@@ -45,6 +45,7 @@ from sidiff.controller import (
     ee_twist,
     impedance_torques,
     impedance_wrench,
+    jjt_factor,
     pose_error,
     wrench_from_joint_torques,
 )
@@ -200,6 +201,7 @@ class PegInHoleSim:
         self._hist_old, self._hist_new, self._hist_last = self._history[:-1], self._history[1:], self._history[-1]
         self.time = torch.zeros(n, dtype=dt, device=dev)
         self.blown_up = torch.zeros(n, dtype=torch.bool, device=dev)
+        self._jjt_lu: tuple[torch.Tensor | None, tuple[torch.Tensor, torch.Tensor] | None] = (None, None)
         self.blowup_events: list[tuple[int, float, str]] = []
         self.signals: Signals | None = None
         self.f_ext_mean = torch.zeros(n, 6, dtype=dt, device=dev)
@@ -451,9 +453,12 @@ class PegInHoleSim:
         err = pose_error(self.p_des, self.r_des, p, r)
         cmd = impedance_wrench(f_ff, err, twist, self.stiffness, self.damping)
         ctl = self.cfg.controller
+        # the CPU factors J J^T once per step for its three solves (CUDA keeps one solve each: graph-friendly)
+        lu = jjt_factor(jac_e) if self._host else None
+        self._jjt_lu = (jac_e, lu)
         tau = impedance_torques(cmd, jac_e, bias, qd=qd, q=q, q_home=self.q_home, ns_stiffness=ctl.nullspace_stiffness,
-                                ns_damping=ctl.nullspace_damping, effort_limit=self.effort)
-        f_in = wrench_from_joint_torques(tau - bias, jac_e)
+                                ns_damping=ctl.nullspace_damping, effort_limit=self.effort, lu=lu)
+        f_in = wrench_from_joint_torques(tau - bias, jac_e, lu)
         b.tau_arm.copy_(tau)
         rc = self.cfg.robot
         b.tau_fingers.copy_(rc.finger_kp * (rc.finger_opening - b.q_fingers) - rc.finger_kd * b.qd_fingers
@@ -462,7 +467,8 @@ class PegInHoleSim:
 
     def _contact_wrench(self, jac_e: torch.Tensor) -> torch.Tensor:
         """The raw external wrench (num_envs, 6) in E from the backend's contact torques."""
-        return wrench_from_joint_torques(self.backend.contact_arm, jac_e)
+        jac_lu, lu = self._jjt_lu
+        return wrench_from_joint_torques(self.backend.contact_arm, jac_e, lu if jac_lu is jac_e else None)
 
     def _sense(self, f_raw: torch.Tensor) -> torch.Tensor:
         """One 1 kHz sample of the wrench estimate: low-pass and noise on the raw wrench (``[sensor]``)."""

@@ -135,7 +135,7 @@ class LowPassFilter:
         self._y0, self._y1 = self._y[0], self._y[1]
         # float64 on the CPU: the same IEEE operations in NumPy on views of the state (bit-identical results,
         # a third of torch's dispatch cost per 1 kHz step at a few worlds)
-        self._host = ((self._x0.numpy(), self._x1.numpy(), self._y0.numpy(), self._y1.numpy())
+        self._np_state = ((self._x0.numpy(), self._x1.numpy(), self._y0.numpy(), self._y1.numpy())
                       if self._x.device.type == "cpu" and dtype == torch.float64 else None)
 
     def reset(self, value: torch.Tensor | None = None, mask: torch.Tensor | None = None) -> None:
@@ -153,9 +153,9 @@ class LowPassFilter:
         """One filter step on input ``u`` (num_envs, 6); returns the filtered output."""
         b0, b1, b2 = self.b
         a1, a2 = self.a
-        if (self._host is not None and u.device.type == "cpu" and u.dtype == torch.float64
+        if (self._np_state is not None and u.device.type == "cpu" and u.dtype == torch.float64
                 and not u.requires_grad):
-            x0, x1, y0, y1 = self._host
+            x0, x1, y0, y1 = self._np_state
             un = u.numpy()
             yn = b0 * un + b1 * x0 + b2 * x1 - a1 * y0 - a2 * y1
             np.copyto(x1, x0)

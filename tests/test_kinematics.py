@@ -51,8 +51,8 @@ def test_low_pass_filter_host_path_equals_the_torch_path_bit_for_bit():
     """The CPU float64 filter steps in NumPy on views of its state; the torch path (CUDA, float32, autograd) must
     give the same bits, through masked resets and non-contiguous inputs."""
     fast, ref = LowPassFilter(10.0, 1e-3, (3, 6)), LowPassFilter(10.0, 1e-3, (3, 6))
-    ref._host = None  # force the torch operations
-    assert fast._host is not None and LowPassFilter(10.0, 1e-3, (3, 6), dtype=torch.float32)._host is None
+    ref._np_state = None  # force the torch operations
+    assert fast._np_state is not None and LowPassFilter(10.0, 1e-3, (3, 6), dtype=torch.float32)._np_state is None
     gen = torch.Generator().manual_seed(1)
     for k in range(200):
         u = torch.randn(6, 3, dtype=torch.float64, generator=gen).T * 20.0  # a transposed, non-contiguous view

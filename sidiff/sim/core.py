@@ -201,7 +201,6 @@ class PegInHoleSim:
         self._hist_old, self._hist_new, self._hist_last = self._history[:-1], self._history[1:], self._history[-1]
         self.time = torch.zeros(n, dtype=dt, device=dev)
         self.blown_up = torch.zeros(n, dtype=torch.bool, device=dev)
-        self._jjt_lu: tuple[torch.Tensor | None, tuple[torch.Tensor, torch.Tensor] | None] = (None, None)
         self.blowup_events: list[tuple[int, float, str]] = []
         self.signals: Signals | None = None
         self.f_ext_mean = torch.zeros(n, 6, dtype=dt, device=dev)
@@ -316,8 +315,8 @@ class PegInHoleSim:
         # fill the observation history, the signals and the tick's mean wrench of the reset worlds with what
         # is measured at rest: nothing of a world's previous trial reaches its next one
         zero = torch.zeros(n, 6, dtype=dt, device=dev)
-        cmd, err_now, p_now, r_now, jac_e, twist, f_in = self.control(zero)
-        f_raw = self._contact_wrench(jac_e)
+        cmd, err_now, p_now, r_now, jac_e, twist, f_in, lu = self.control(zero)
+        f_raw = self._contact_wrench(jac_e, lu)
         if self.sensor_filter is not None:  # the estimate starts settled on what is measured at rest
             self.sensor_filter.reset(f_raw, mask=mask)
         frame = torch.cat([f_raw, f_in, twist], dim=1)
@@ -444,7 +443,8 @@ class PegInHoleSim:
 
     def control(self, f_ff: torch.Tensor) -> tuple[torch.Tensor, ...]:
         """Eq. 2 at the backend's state: writes the joint torques for the step and returns
-        ``(command, error, tcp_pos, rot, jac_e, twist, f_in)``."""
+        ``(command, error, tcp_pos, rot, jac_e, twist, f_in, lu)``; ``lu``: the LU factors of J J^T that the
+        CPU makes once per step for its three solves (``None`` on CUDA: one solve each, graph-friendly)."""
         b = self.backend
         q, qd, bias = b.q_arm, b.qd_arm, b.bias_arm
         p, r, jac = self.kin.forward(q)
@@ -453,9 +453,7 @@ class PegInHoleSim:
         err = pose_error(self.p_des, self.r_des, p, r)
         cmd = impedance_wrench(f_ff, err, twist, self.stiffness, self.damping)
         ctl = self.cfg.controller
-        # the CPU factors J J^T once per step for its three solves (CUDA keeps one solve each: graph-friendly)
         lu = jjt_factor(jac_e) if self._host else None
-        self._jjt_lu = (jac_e, lu)
         tau = impedance_torques(cmd, jac_e, bias, qd=qd, q=q, q_home=self.q_home, ns_stiffness=ctl.nullspace_stiffness,
                                 ns_damping=ctl.nullspace_damping, effort_limit=self.effort, lu=lu)
         f_in = wrench_from_joint_torques(tau - bias, jac_e, lu)
@@ -463,12 +461,13 @@ class PegInHoleSim:
         rc = self.cfg.robot
         b.tau_fingers.copy_(rc.finger_kp * (rc.finger_opening - b.q_fingers) - rc.finger_kd * b.qd_fingers
                             + b.bias_fingers)
-        return cmd, err, p, r, jac_e, twist, f_in
+        return cmd, err, p, r, jac_e, twist, f_in, lu
 
-    def _contact_wrench(self, jac_e: torch.Tensor) -> torch.Tensor:
-        """The raw external wrench (num_envs, 6) in E from the backend's contact torques."""
-        jac_lu, lu = self._jjt_lu
-        return wrench_from_joint_torques(self.backend.contact_arm, jac_e, lu if jac_lu is jac_e else None)
+    def _contact_wrench(self, jac_e: torch.Tensor,
+                        lu: tuple[torch.Tensor, torch.Tensor] | None = None) -> torch.Tensor:
+        """The raw external wrench (num_envs, 6) in E from the backend's contact torques (``lu``: the
+        step's factors of J J^T, when the CPU made them)."""
+        return wrench_from_joint_torques(self.backend.contact_arm, jac_e, lu)
 
     def _sense(self, f_raw: torch.Tensor) -> torch.Tensor:
         """One 1 kHz sample of the wrench estimate: low-pass and noise on the raw wrench (``[sensor]``)."""
@@ -504,10 +503,11 @@ class PegInHoleSim:
         return self.finish_step(f_ff, *ctl)
 
     def finish_step(self, f_ff: torch.Tensor, cmd: torch.Tensor, err: torch.Tensor, p: torch.Tensor,
-                     r: torch.Tensor, jac_e: torch.Tensor, twist: torch.Tensor, f_in: torch.Tensor) -> Signals:
+                     r: torch.Tensor, jac_e: torch.Tensor, twist: torch.Tensor, f_in: torch.Tensor,
+                     lu: tuple[torch.Tensor, torch.Tensor] | None = None) -> Signals:
         """Sensing after the physics: external wrench (raw and sensed), reflexes, history, clock and
         :attr:`signals`."""
-        f_raw = self._contact_wrench(jac_e)
+        f_raw = self._contact_wrench(jac_e, lu)
         f_ext = self._sense(f_raw)
         self._reflex(f_ext)
         self._hist_old.copy_(self._hist_new.clone())  # a shift, not a ring index: graph-replayable

@@ -28,13 +28,17 @@ from sidiff.env import SCHEDULES
 from sidiff.evaluation import run_trials
 from sidiff.figures import plot_heatmap
 from sidiff.placement import evaluation_grid
-from sidiff.policies import available_policies, is_checkpoint
+from sidiff.policies import available_policies, is_checkpoint, split_staged
 from sidiff.report import write_tables
 from sidiff.shapes import load_shape
 
 
 def _key(method: str) -> str:
-    """A results key unique per method: the name, or a checkpoint folder's path with '/' as '_'."""
+    """A results key unique per method: the name, or a checkpoint folder's path with '/' as '_' (a staged
+    method: its two halves' keys joined by '+')."""
+    staged = split_staged(method)
+    if staged is not None:
+        return "+".join(_key(half) for half in staged)
     if not is_checkpoint(method):
         return method
     return Path(method).as_posix().strip("/").replace("/", "_")
@@ -53,8 +57,9 @@ def split_label(spec: str) -> tuple[str, str]:
 def main(argv: list[str] | None = None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--method", action="append", metavar="[LABEL=]METHOD",
-                    help=f"{' | '.join(available_policies())} | a checkpoint folder, optionally labelled "
-                         "(repeatable; default teacher-d and teacher-r)")
+                    help=f"{' | '.join(available_policies())} | a checkpoint folder | SEARCH+INSERTION (one "
+                         "method's search, another's insertion), optionally labelled (repeatable; default "
+                         "teacher-d and teacher-r)")
     add_common_args(ap, shapes=True)
     ap.add_argument("--num-envs", type=positive_int, default=32, help="worlds simulated at a time (default 32)")
     ap.add_argument("--seed", type=int, default=0,

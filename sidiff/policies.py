@@ -14,6 +14,13 @@ TensorDict policy for the env's worlds (teachers keep per-world state) built wit
 | a checkpoint folder | two_stage with a mode token or search data, else single_stage | the trained DDPM |
 | a FORGE checkpoint folder (``kind: forge``) | single_stage | the PPO agent of :mod:`sidiff.forge` |
 | a ``*.onnx`` file | its sidecar's (default single_stage) | a user's policy, TacDiffusion's interface |
+| ``SEARCH+INSERTION`` | two_stage | method SEARCH in mode 0, method INSERTION in mode 1 (stage isolation) |
+
+A staged method composes two methods with :class:`sidiff.teachers.StagedPolicy`: ``teacher-r+insertion-teacher``
+is Teacher-R again; ``outputs/runs/x/last+insertion-teacher`` runs a checkpoint's search with the wiggle
+teacher's insertion. Both halves are built with the same ``seed`` and see every tick, so a half's per-world
+state follows the trial and a teacher half makes the draws its own method makes. A name that is itself a
+checkpoint folder or ONNX file is never split.
 
 Checkpoints load through ``sidiff.diffusion`` (FORGE ones through ``sidiff.forge``), ONNX files through
 ``sidiff.onnx_policy``.
@@ -29,7 +36,7 @@ from typing import Any
 from sidiff.env import SCHEDULES
 
 __all__ = ["PolicyEntry", "register_policy", "available_policies", "policy_schedule", "make_policy",
-           "is_checkpoint", "is_onnx"]
+           "is_checkpoint", "is_onnx", "split_staged"]
 
 
 @dataclass(frozen=True)
@@ -81,9 +88,27 @@ def _canonical(name: str | Path) -> str | Path:
     return ALIASES.get(str(name), name)
 
 
+def split_staged(name: str | Path) -> tuple[str, str] | None:
+    """``(search, insertion)`` of a staged method ``SEARCH+INSERTION``, else None (a registered name, a
+    checkpoint folder or an ONNX file is never split). Raises ValueError naming the method for an empty half
+    or more than one ``+``."""
+    text = str(name)
+    if "+" not in text or text in _REGISTRY or text in ALIASES or is_checkpoint(text) or is_onnx(text):
+        return None
+    parts = text.split("+")
+    if len(parts) != 2 or not all(parts):
+        raise ValueError(f"staged policy {text!r}: expected SEARCH+INSERTION, two methods joined by one '+'")
+    return parts[0], parts[1]
+
+
 def policy_schedule(name: str | Path) -> str:
     """The schedule method ``name`` runs under."""
     name = _canonical(name)
+    staged = split_staged(name)
+    if staged is not None:
+        for half in staged:
+            policy_schedule(half)  # each half must be a method: an unknown one is named here
+        return "two_stage"
     if str(name) in _REGISTRY:
         return _REGISTRY[str(name)].schedule
     if is_checkpoint(name):
@@ -121,6 +146,12 @@ def make_policy(name: str | Path, env, *, seed: int = 0, sampling: dict | None =
     :func:`sidiff.diffusion.make_actor`; ignored by the other methods). A compiled chain is built once per
     checkpoint and device in a process and handed out again (the DDPM actor keeps no state)."""
     name = _canonical(name)
+    staged = split_staged(name)
+    if staged is not None:
+        from sidiff.teachers import StagedPolicy  # noqa: PLC0415
+
+        search, insertion = (make_policy(half, env, seed=seed, sampling=sampling) for half in staged)
+        return StagedPolicy(search, insertion)
     if str(name) in _REGISTRY:
         return _REGISTRY[str(name)].factory(env, seed)
     if is_checkpoint(name):

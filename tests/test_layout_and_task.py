@@ -115,3 +115,38 @@ def test_cli_flags_are_derived_from_the_dataclasses():
     assert config_from_args(TrainConfig, ap.parse_args(["--no-balanced"])).balanced is False
     with pytest.raises(ValueError, match="max_time"):
         config_from_args(TaskConfig, argparse.Namespace(max_time=-3.0))
+
+
+def test_a_staged_method_composes_two_methods_and_names_a_bad_half(tmp_path):
+    """``SEARCH+INSERTION`` (stage isolation, docs/evaluation.md): ``teacher-r+insertion-teacher`` is
+    Teacher-R tick for tick through the switch (both halves share the seed and see every tick)."""
+    from sidiff.env import PegInHoleEnv
+    from sidiff.policies import make_policy, policy_schedule, split_staged
+    from sidiff.teachers import InsertionTeacher, StagedPolicy
+
+    assert split_staged("teacher-r+insertion-teacher") == ("teacher-r", "insertion-teacher")
+    assert split_staged("teacher-r") is None and split_staged("insertion") is None
+    (tmp_path / "a+b").mkdir()
+    (tmp_path / "a+b" / "model.safetensors").write_bytes(b"")
+    assert split_staged(tmp_path / "a+b") is None                      # a checkpoint folder is never split
+    assert policy_schedule("push-down+insertion-teacher") == "two_stage"
+    with pytest.raises(ValueError, match="unknown policy 'teacher-x'"):
+        policy_schedule("teacher-r+teacher-x")
+    with pytest.raises(ValueError, match="'teacher-r\\+'.*SEARCH\\+INSERTION"):
+        policy_schedule("teacher-r+")
+    with pytest.raises(ValueError, match="'a\\+b\\+c'"):
+        make_policy("a+b+c", None)
+
+    env = PegInHoleEnv("cuboid", num_envs=2)
+    staged = make_policy("teacher-r+insertion-teacher", env, seed=5)
+    assert isinstance(staged, StagedPolicy) and isinstance(staged.insertion, InsertionTeacher)
+    plain = make_policy("teacher-r", env, seed=5)
+    td = env.reset(TensorDict({"offset": torch.tensor([[0.002, 0.0], [0.0, -0.002]], dtype=torch.float64)}, [2]))
+    modes = set()
+    for _ in range(60):
+        a = staged(td.copy())["action"]
+        b = plain(td.copy())["action"]
+        assert torch.equal(a, b)
+        td = env.step(td.set("action", a))["next"]
+        modes |= set(td["mode"].reshape(-1).tolist())
+    assert modes == {0, 1}                                              # the 60 ticks cross the switch

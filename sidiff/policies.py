@@ -93,7 +93,7 @@ def split_staged(name: str | Path) -> tuple[str, str] | None:
     checkpoint folder or an ONNX file is never split). Raises ValueError naming the method for an empty half
     or more than one ``+``."""
     text = str(name)
-    if "+" not in text or text in _REGISTRY or text in ALIASES or is_checkpoint(text) or is_onnx(text):
+    if "+" not in text or text in _REGISTRY or is_checkpoint(text) or is_onnx(text):
         return None
     parts = text.split("+")
     if len(parts) != 2 or not all(parts):

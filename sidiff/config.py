@@ -307,7 +307,9 @@ class TaskConfig:
         success_tolerance: success once z_disp >= insertion depth - tolerance (the impedance law
             approaches its desired pose asymptotically).
         max_offset: radius of the uniformly drawn x-y misalignment of a training trial.
-        insertion_offset: radius of the misalignment of an insertion demonstration (near-aligned).
+        insertion_offset: radius of the uniformly drawn misalignment of an insertion demonstration: 2 mm, as
+            far off the hole's axis as a search hands over (0.2 mm, near-aligned, until 2026-12-18;
+            docs/results.md, "Insertion demonstrations from off-axis starts").
         insertion_z: how the insertion stage drives z: ``"impedance"`` (Eq. 2 towards the desired pose
             shifted into the hole, the default) or ``"feedforward"`` (z stiffness 0 from the switch on, as the
             real 1kHz-BT expert ran: the push is the policy's F_ff,z alone).
@@ -325,7 +327,7 @@ class TaskConfig:
     max_time: float = 6.0
     success_tolerance: float = 5.0e-4
     max_offset: float = 5.0e-3
-    insertion_offset: float = 2.0e-4
+    insertion_offset: float = 2.0e-3
     insertion_z: str = "impedance"
     insertion_base: str = "current"
 

@@ -22,7 +22,8 @@ def test_filter_rules():
 
 
 def _cfg(**kw):
-    task = dataclasses.replace(load_task_config(), max_offset=2e-4, max_time=1.5)
+    # near-aligned starts, so that every tiny trial succeeds within the short cut-off
+    task = dataclasses.replace(load_task_config(), max_offset=2e-4, insertion_offset=2e-4, max_time=1.5)
     base = dict(search_trials=2, insertion_trials=2, num_envs=2, task=task)
     base.update(kw)
     return CollectConfig(**base)

@@ -74,7 +74,7 @@ def test_multisync_collection_two_workers(tmp_path):
     from sidiff.config import load_task_config
 
     cfg = CollectConfig(search_trials=0, insertion_trials=4, num_envs=1, workers=2,
-                        task=dataclasses.replace(load_task_config(), max_time=1.0))
+                        task=dataclasses.replace(load_task_config(), max_time=1.0, insertion_offset=2e-4))
     summary = collect(tmp_path / "demos", cfg, progress=False)
     assert summary["insertion"]["trials"] == 4
     meta = json.loads((tmp_path / "demos" / "sidiff_buffer.json").read_text())

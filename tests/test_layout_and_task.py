@@ -31,6 +31,7 @@ def test_layout_indices():
 def test_task_file_values_and_validation(tmp_path):
     task, proto = load_task_config(), load_protocol_config()
     assert task.switch_depth == 3e-3 and task.max_time == 6.0 and task.search_hold == 0.25
+    assert task.insertion_offset == 2e-3 == TaskConfig().insertion_offset  # the file and the dataclass agree
     assert proto.num_trials == 96 and proto.distances == (0.002, 0.003, 0.004, 0.005)
     with pytest.raises(ValueError, match=r"task.max_time must be > 0.0, got -1"):
         TaskConfig(max_time=-1.0)

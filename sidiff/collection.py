@@ -2,14 +2,14 @@
 ``PegInHoleEnv``; finished episodes are filtered (paper Sec. IV-A) and written, one item per policy
 tick, to a TensorDict replay buffer on disk (schema in :mod:`sidiff.data`).
 
-Search demonstrations: ``schedule="search_only"`` with Algorithm 1 (Teacher-R by default), placed in
-contact within ``task.max_offset`` of the hole; kept when the search succeeds (``task.switch_depth``
-reached and held ``task.search_hold``) within ``max_duration`` (2.5 s). Insertion demonstrations:
-``schedule="single_stage"`` with the wiggle teacher from near-aligned starts (within
-``task.insertion_offset``); kept when they succeed. Switch demonstrations (``switch_trials``, 0 by default, not
-in the paper): two-stage trials of Teacher-R with the wiggle teacher after the switch, placed as the search
-trials; when a trial succeeds its mode-1 ticks are kept as insertion demonstrations, so that the insertion data
-also starts where a search hands over (the history frames of the first insertion ticks hold the search's).
+Search demonstrations: ``schedule="search_only"`` with Algorithm 1 (Teacher-R by default), placed in contact
+within ``task.max_offset`` of the hole; kept when the search succeeds (``task.switch_depth`` reached and held
+``task.search_hold``) within ``max_duration`` (2.5 s). Insertion demonstrations: ``schedule="single_stage"``
+with the wiggle teacher from starts within ``task.insertion_offset`` (2 mm, as far off the hole's axis as a
+search hands over); kept when they succeed. Switch demonstrations (``switch_trials``, 0 by default, not in the
+paper): two-stage trials of Teacher-R with the wiggle teacher after the switch, placed as the search trials;
+when a trial succeeds its mode-1 ticks are kept as insertion demonstrations, so that the insertion data also
+starts where a search hands over (the history frames of the first insertion ticks hold the search's).
 The task is one :class:`~sidiff.config.TaskConfig`.
 
 Trials are counted and kept by trial id, not by finishing order: world i of worker w runs trials

@@ -12,6 +12,8 @@ from sidiff.diffusion import DiffusionConfig, ForceDiffusionPolicy, compile_ddpm
 from sidiff.sampler import BalancedModeSampler
 from sidiff.training import TrainConfig, train
 
+CHECKPOINTS = Path(__file__).resolve().parent.parent / "checkpoints"  # the shipped releases
+
 
 def _imbalanced(n0=300, n1=1500):
     td = synthetic_two_mode(n0 + n1)
@@ -301,13 +303,11 @@ def test_ddim_eta():
 def test_the_shipped_checkpoint_loads_and_acts(name):
     """checkpoints/sidiff-cuboid(-offaxis): strict load (format version, checksum), a mode-conditioned FC
     DDPM-50 that gives finite F_ff for both modes; its model card names its data and figures."""
-    from pathlib import Path
-
     from tensordict import TensorDict
 
     from sidiff.policies import policy_schedule
 
-    ckpt = Path(__file__).resolve().parent.parent / "checkpoints" / name
+    ckpt = CHECKPOINTS / name
     pol, meta = load_checkpoint(ckpt)
     assert meta["format_version"] == 1 and pol.cfg.use_mode and pol.cfg.steps == 50
     assert meta["train"]["mode_counts"][0] > 0 and policy_schedule(ckpt) == "two_stage"
@@ -323,28 +323,25 @@ def test_the_shipped_checkpoint_loads_and_acts(name):
 def test_the_shipped_distilled_checkpoint_is_its_teachers_network_with_its_own_sampler(teacher_name):
     """checkpoints/<teacher>-consistency: strict load, objective consistency, the teacher's architecture
     and normalisation (its data), runs two-stage with its own 2-step sampler, refuses the DDPM chain."""
-    from pathlib import Path
-
     from tensordict import TensorDict
 
     from sidiff.policies import policy_schedule
 
-    root = Path(__file__).resolve().parent.parent / "checkpoints"
     name = f"{teacher_name}-consistency"
-    pol, meta = load_checkpoint(root / name)
-    teacher, teacher_meta = load_checkpoint(root / teacher_name)
+    pol, meta = load_checkpoint(CHECKPOINTS / name)
+    teacher, teacher_meta = load_checkpoint(CHECKPOINTS / teacher_name)
     assert pol.cfg.objective == "consistency" and meta["provenance"]["teacher"] == f"checkpoints/{teacher_name}"
     assert meta["provenance"]["data"] == teacher_meta["provenance"]["data"]
     assert meta["train"]["mode_counts"] == teacher_meta["train"]["mode_counts"]
     assert {**pol.cfg.to_dict(), "objective": "ddpm"} == teacher.cfg.to_dict()
     assert torch.equal(pol.act_mean, teacher.act_mean) and torch.equal(pol.obs_std, teacher.obs_std)
-    assert policy_schedule(root / name) == "two_stage"
+    assert policy_schedule(CHECKPOINTS / name) == "two_stage"
     td = TensorDict({"observation": torch.randn(2, 36), "mode": torch.tensor([[0], [1]])}, [2])
     act = make_actor(pol.eval())(td)["action"]
     assert act.shape == (2, 6) and bool(torch.isfinite(act).all())
     with pytest.raises(ValueError, match="consistency"):
         pol.sample(td["observation"], td["mode"], sampler="ddpm")
-    assert "288" in (root / name / "README.md").read_text()
+    assert "288" in (CHECKPOINTS / name / "README.md").read_text()
 
 
 def test_sampled_actions_are_clipped_to_the_demonstrated_range_per_mode(tmp_path):

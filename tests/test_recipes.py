@@ -88,8 +88,9 @@ def test_reproduce_recipe_chains_and_resumes(tmp_path, capfd):
 
 
 def test_main_job_evaluates_the_shipped_checkpoint(tmp_path):
-    """The README's main job, at smoke size: the shipped policy on one trial, table, heatmap and recording."""
-    ckpt = RECIPES.parent / "checkpoints" / "sidiff-cuboid"
+    """The README's main job, at smoke size: the recommended shipped policy (the 2-step student) on one trial,
+    table, heatmap and recording."""
+    ckpt = RECIPES.parent / "checkpoints" / "sidiff-cuboid-offaxis-consistency"
     res = _load("evaluate").main(["--method", f"ours={ckpt}", "--trials", "1", "--regions", "1", "--distances-mm", "2",
                                   "--max-time", "0.3", "--num-envs", "1", "--record", "1", "--out", str(tmp_path),
                                   "--no-progress"])

@@ -8,7 +8,10 @@ tip-face centre lies ``length - peg_grip_offset`` beyond the TCP along the appro
 
 from __future__ import annotations
 
+import ctypes
 import os
+import sys
+import tempfile
 from dataclasses import dataclass
 
 import numpy as np
@@ -23,14 +26,67 @@ __all__ = ["SceneInfo", "build_model", "hull_mesh", "quiet_warp", "tip_offset"]
 WARP_VERBOSE_ENV = "SIDIFF_WARP_VERBOSE"
 
 
+#: the line Warp's native library writes to stderr at its initialisation on a machine with no CUDA driver
+_NO_DRIVER_LINE = "Could not find or load the NVIDIA CUDA driver"
+
+
+def _cuda_driver_loadable() -> bool:
+    """Whether the NVIDIA driver library that Warp looks for can be loaded on this machine."""
+    for name in ("libcuda.so", "libcuda.so.1", "nvcuda.dll"):
+        try:
+            ctypes.CDLL(name)
+            return True
+        except OSError:
+            continue
+    return False
+
+
+def _warp_context(wp):
+    """Warp's context module (where its runtime lives once initialised), or None if this Warp lays it out
+    differently (then Warp initialises itself, with its warning)."""
+    try:
+        from warp._src import context  # noqa: PLC0415
+    except ImportError:
+        context = getattr(wp, "context", None)
+    return context
+
+
+def _init_warp_without_driver_warning(wp) -> None:
+    """``wp.init()`` on a machine with no CUDA driver, without the one line Warp's native code prints there
+    unconditionally ("Warp CUDA warning: Could not find or load the NVIDIA CUDA driver ..."), which every
+    process (every collection worker, every test worker) would otherwise repeat. Everything else written to
+    stderr during the initialisation is written again afterwards, in order."""
+    sys.stderr.flush()
+    saved = os.dup(2)
+    with tempfile.TemporaryFile() as tmp:
+        os.dup2(tmp.fileno(), 2)
+        try:
+            wp.init()
+        finally:
+            sys.stderr.flush()
+            os.dup2(saved, 2)
+            os.close(saved)
+        tmp.seek(0)
+        text = tmp.read().decode("utf-8", errors="replace")
+    kept = "".join(line for line in text.splitlines(keepends=True) if _NO_DRIVER_LINE not in line)
+    if kept:
+        sys.stderr.write(kept)
+        sys.stderr.flush()
+
+
 def quiet_warp():
     """Import Warp and, unless ``SIDIFF_WARP_VERBOSE=1`` or the caller already changed Warp's log level,
     lower it to warnings: every env build would otherwise print Warp's banner and a dozen
-    "Module ... load on device ... took ... ms" lines. Warnings and errors still print. Returns ``warp``."""
+    "Module ... load on device ... took ... ms" lines. Warnings and errors still print. On a machine with no
+    CUDA driver (CPU only), Warp is initialised here without its "Could not find or load the NVIDIA CUDA
+    driver" line (with ``SIDIFF_WARP_VERBOSE=1`` the line stays). Returns ``warp``."""
     import warp as wp  # noqa: PLC0415
 
-    if os.environ.get(WARP_VERBOSE_ENV, "") not in ("1", "true", "yes") and wp.config.log_level == wp.LOG_INFO:
+    verbose = os.environ.get(WARP_VERBOSE_ENV, "") in ("1", "true", "yes")
+    if not verbose and wp.config.log_level == wp.LOG_INFO:
         wp.config.log_level = wp.LOG_WARNING
+    if not verbose and getattr(_warp_context(wp), "runtime", True) is None and not _cuda_driver_loadable():
+        _init_warp_without_driver_warning(wp)
     return wp
 
 

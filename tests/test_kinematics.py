@@ -114,3 +114,27 @@ def test_env_build_is_quiet_about_warp_module_loads_unless_asked():
                           capture_output=True, text=True, timeout=300)
     assert loud.returncode == 0, loud.stderr
     assert "Module " in loud.stdout + loud.stderr and "level 20" in loud.stdout
+    # Warp's native "no CUDA driver" line: gone from the quiet process on a machine without a driver, kept
+    # with SIDIFF_WARP_VERBOSE=1 (on a machine with a driver it never prints)
+    from sidiff.scene import _NO_DRIVER_LINE, _cuda_driver_loadable
+
+    assert _NO_DRIVER_LINE not in out
+    if not _cuda_driver_loadable():
+        assert _NO_DRIVER_LINE in loud.stderr
+
+
+def test_warp_init_without_the_driver_line_keeps_everything_else_on_stderr(capfd):
+    """The quiet initialisation drops the one driver line and writes any other stderr output again."""
+    import os
+
+    from sidiff import scene
+
+    class FakeWarp:
+        @staticmethod
+        def init():
+            os.write(2, b"Warp CUDA warning: Could not find or load the NVIDIA CUDA driver. GPU ...\n")
+            os.write(2, b"another line\n")
+
+    scene._init_warp_without_driver_warning(FakeWarp)
+    err = capfd.readouterr().err
+    assert err == "another line\n"

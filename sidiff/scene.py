@@ -41,14 +41,14 @@ def _cuda_driver_loadable() -> bool:
     return False
 
 
-def _warp_context(wp):
-    """Warp's context module (where its runtime lives once initialised), or None if this Warp lays it out
-    differently (then Warp initialises itself, with its warning)."""
+def _warp_started(wp) -> bool:
+    """Whether Warp's runtime is already initialised (True too where this Warp keeps it elsewhere: then it
+    initialises itself, with its warning)."""
     try:
         from warp._src import context  # noqa: PLC0415
     except ImportError:
         context = getattr(wp, "context", None)
-    return context
+    return getattr(context, "runtime", None) is not None or context is None
 
 
 def _init_warp_without_driver_warning(wp) -> None:
@@ -85,7 +85,7 @@ def quiet_warp():
     verbose = os.environ.get(WARP_VERBOSE_ENV, "") in ("1", "true", "yes")
     if not verbose and wp.config.log_level == wp.LOG_INFO:
         wp.config.log_level = wp.LOG_WARNING
-    if not verbose and getattr(_warp_context(wp), "runtime", True) is None and not _cuda_driver_loadable():
+    if not verbose and not _warp_started(wp) and not _cuda_driver_loadable():
         _init_warp_without_driver_warning(wp)
     return wp
 

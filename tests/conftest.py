@@ -33,8 +33,11 @@ def pytest_collection_modifyitems(config, items):
 
 @pytest.fixture(scope="session", autouse=True)
 def _quiet_warp():
-    import warp as wp
-
+    try:  # the tests that need no simulator (the policy's, the Triton chain's) run where Warp is absent
+        import warp as wp
+    except ImportError:
+        yield
+        return
     wp.config.quiet = True
     yield
 

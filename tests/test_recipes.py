@@ -240,3 +240,57 @@ def test_probe_search_follows_the_search_trial_by_trial(tmp_path):
     light = _load("probe_search").cartesian_dynamics(
         "cuboid", None, override_scene(load_scene_config(), ["robot.armature=0.01"]))  # what --set passes
     assert light[0]["axis"] == "x" and light[0]["mass_kg"] < 0.6 * dyn["x"]["mass_kg"]  # the armature's share
+
+
+class _Parsed(Exception):
+    """Raised in place of running a recipe once its flags have parsed."""
+
+
+def test_gpu_rows_steps_name_flags_their_recipes_accept_and_resume_by_step(tmp_path, monkeypatch, capsys):
+    import argparse
+
+    rows = _load("gpu_rows")
+    data = tmp_path / "demos"
+    data.mkdir()
+    plan = rows.steps(tmp_path / "out", data)
+    assert len({s.name for s in plan}) == len(plan) == 12
+    real = argparse.ArgumentParser.parse_args
+
+    def parse_only(self, args=None, namespace=None):
+        raise _Parsed(real(self, args, namespace))
+
+    monkeypatch.setattr(argparse.ArgumentParser, "parse_args", parse_only)
+    checked = []
+    for s in plan:  # every recipe step's flags parse in that recipe's own parser (no GPU time lost to a typo)
+        if s.argv[0].startswith("recipes/"):
+            with pytest.raises(_Parsed) as got:
+                _load(Path(s.argv[0]).stem).main(list(s.argv[1:]))
+            checked.append((s.name, got.value.args[0]))
+    monkeypatch.setattr(argparse.ArgumentParser, "parse_args", real)
+    assert len(checked) == 10
+    ns = dict(checked)
+    assert ns["train-2000"].epochs == 2000 and ns["train-2000"].device == "cuda"
+    assert ns["train-2000"].data == str(data)  # --data feeds both training steps
+    assert ns["distill-2000"].teacher.endswith("ours2000/last")
+    assert ns["blowups-01"].shape == ["cuboid", "cylinder", "usb_a", "hexagonal_prism", "pentagonal_prism",
+                                      "triangular_prism"]
+    assert ns["blowups-02"].clearance == 0.0002 and len(ns["blowups-02"].shape) == 3
+    assert rows.steps(tmp_path / "out", None)[3].argv[2] == str(tmp_path / "out" / "demos_gpu")  # collect's buffer
+
+    assert rows.main(["--out", str(tmp_path / "out"), "--dry-run"])["steps"][0] == "policy-bench"
+    with pytest.raises(SystemExit):
+        rows.main(["--out", str(tmp_path / "out"), "--only", "train-200"])
+    assert "unknown step(s) ['train-200']" in capsys.readouterr().err
+
+    marker = tmp_path / "ran.txt"  # a run cut short goes on with the first unfinished step
+    fake = [rows.Step("one", ("-c", f"open({str(marker)!r}, 'a').write('1')"), "first"),
+            rows.Step("two", ("-c", "raise SystemExit(3)"), "fails")]
+    monkeypatch.setattr(rows, "steps", lambda out, data: fake)
+    first = rows.main(["--out", str(tmp_path / "o2")])
+    assert first["one"].startswith("rc 0") and first["two"].startswith("rc 3")
+    again = rows.main(["--out", str(tmp_path / "o2")])
+    assert again["one"].startswith("done before") and again["two"].startswith("rc 3")
+    assert marker.read_text() == "1"
+    fake[:] = [rows.Step("slow", ("-c", "import time; time.sleep(1.2)"), "past the budget"), fake[1]]
+    cut = rows.main(["--out", str(tmp_path / "o3"), "--budget-s", "1"])
+    assert cut["slow"].startswith("rc 0") and cut["two"] == "not started (budget)"

@@ -1,0 +1,154 @@
+"""The GPU rows of docs/benchmarks.md in one command (benchmarks, not tests), resumable step by step.
+
+    python recipes/gpu_rows.py --out outputs/gpu_rows --data outputs/demos_off2         # every step
+    python recipes/gpu_rows.py --out outputs/gpu_rows --only policy-bench triton-tests  # some steps
+    python recipes/gpu_rows.py --out outputs/gpu_rows --dry-run                         # the commands
+
+Each step is one recipe run with the flags docs/benchmarks.md gives; its output goes to ``OUT/logs/NAME.log``
+and a finished step (exit 0) writes ``OUT/logs/NAME.done`` with its wall time, so a run cut by a job's time
+limit is started again with the same command and goes on with the first unfinished step (the training step
+resumes its own checkpoint). ``--budget-s`` starts no step after that many seconds, for jobs of a fixed
+length. Needs a CUDA device; the env steps also need Warp, Newton and MuJoCo Warp, the training steps only
+torch, tensordict and torchrl. ``--data`` is a demonstration buffer (``recipes/collect.py``); without it the
+training steps train on the buffer the ``collect`` step writes with the CUDA env.
+"""
+
+from __future__ import annotations
+
+import argparse
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+from sidiff.cli import positive_int, run_recipe
+from sidiff.machine import machine_name
+
+ROOT = Path(__file__).resolve().parent.parent
+SHAPES = ["cuboid", "cylinder", "usb_a", "hexagonal_prism", "pentagonal_prism", "triangular_prism"]
+
+
+@dataclass(frozen=True)
+class Step:
+    """One benchmark run: ``argv`` after the interpreter (a recipe path or ``-m module``)."""
+
+    name: str
+    argv: tuple[str, ...]
+    what: str
+
+
+def steps(out: Path, data: Path | None) -> list[Step]:
+    """The GPU rows in the order they run (the cheap, self-contained ones first)."""
+    runs = out / "runs"
+    demos = data if data is not None else out / "demos_gpu"
+    ddpm, student = "checkpoints/sidiff-cuboid-offaxis", "checkpoints/sidiff-cuboid-offaxis-consistency"
+    rows = [a for s in SHAPES for a in ("--shape", s)]  # the six shapes at their 0.1 mm clearance
+    prisms = [a for s in SHAPES[3:] for a in ("--shape", s)]
+    return [
+        Step("policy-bench", ("recipes/bench_policy.py", "--device", "cuda", "--batch", "1", "4096", "--tf32", "--bf16",
+                              "--triton-cols", "8", "16"),
+             "batch-1 and batch-4096 actions/s: the 50-step chain eager, CUDA graph, one Triton kernel; few-step"),
+        Step("triton-tests", ("-m", "pytest", "-q", "-m", "gpu", "tests/test_triton_chain.py",
+                              "-p", "no:cacheprovider"),
+             "the one-kernel chain against the eager chain with 64 programs, eager and replayed"),
+        Step("collect", ("recipes/collect.py", "--device", "cuda", "--out", str(out / "demos_gpu"),
+                         "--num-envs", "512", "--no-progress"),
+             "the paper-sized collection (300 search + 1,500 insertion trials) on the CUDA env, timed"),
+        Step("train-2000", ("recipes/train.py", "--data", str(demos), "--out", str(runs / "ours2000"),
+                            "--epochs", "2000", "--save-every", "50", "--keep-every", "250", "--device", "cuda",
+                            "--no-progress"),
+             "the paper's 2,000 epochs, every 250th epoch kept for success against training length"),
+        Step("distill-2000", ("recipes/distill.py", "--teacher", str(runs / "ours2000" / "last"), "--data", str(demos),
+                              "--out", str(runs / "cm2000"), "--epochs", "60", "--seed", "2", "--device", "cuda",
+                              "--no-progress"),
+             "the 2-step consistency student of the 2,000-epoch DDPM"),
+        Step("env-scaling", ("recipes/bench_env.py", "--device", "cuda", "--num-envs", "4096", "16384", "32768",
+                             "--ticks", "20"),
+             "env-steps/s and CUDA memory per world at 4,096 / 16,384 / 32,768 worlds"),
+        Step("env-ddpm", ("recipes/bench_env.py", "--device", "cuda", "--num-envs", "4096", "--ticks", "20",
+                          "--policy", ddpm),
+             "policy (DDPM-50) and env in the loop at 4,096 worlds"),
+        Step("env-student", ("recipes/bench_env.py", "--device", "cuda", "--num-envs", "4096", "--ticks", "20",
+                             "--policy", student),
+             "policy (2-step student) and env in the loop at 4,096 worlds"),
+        Step("mjw-anchor", ("-c", _MJW_ANCHOR, "4096", "16384"),
+             "MuJoCo Warp's own testspeed on the contact-rich aloha_pot scene its wheel ships, same card"),
+        Step("soak", ("recipes/soak_env.py", "--device", "cuda", "--num-envs", "4096", "--ticks", "2000",
+                      "--policy", "teacher-r", "--reports", "5"),
+             "8.2 M world-ticks of Teacher-R under a collector: NaNs, blow-ups, memory drift"),
+        Step("blowups-01", ("recipes/evaluate.py", "--method", "teacher-r", "--device", "cuda", "--num-envs", "1152",
+                            "--trials", "36", *rows, "--out", str(out / "eval_01"), "--no-progress"),
+             "Teacher-R, 1,152 trials on each 0.1 mm row of Table I: the blow-up count"),
+        Step("blowups-02", ("recipes/evaluate.py", "--method", "teacher-r", "--device", "cuda", "--num-envs", "1152",
+                            "--trials", "36", "--clearance", "0.0002", *prisms, "--out", str(out / "eval_02"),
+                            "--no-progress"),
+             "the same on the three prisms at 0.2 mm (10,368 trials over the nine rows)"),
+    ]
+
+
+_MJW_ANCHOR = """
+import pathlib, subprocess, sys
+import mujoco_warp
+scene = pathlib.Path(mujoco_warp.__file__).parent / "test_data" / "aloha_pot" / "scene.xml"
+for n in sys.argv[1:]:
+    print(f"aloha_pot, {n} worlds:", flush=True)
+    subprocess.run([sys.executable, "-m", "mujoco_warp.testspeed", str(scene), "--nworld", n, "--nstep", "200",
+                    "--format", "short"], check=True)
+"""
+
+
+def main(argv: list[str] | None = None) -> dict:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--out", default="outputs/gpu_rows", help="output folder (default outputs/gpu_rows)")
+    ap.add_argument("--data", default=None, help="demonstration buffer for the training steps (default: collect's)")
+    ap.add_argument("--only", nargs="+", default=None, metavar="STEP", help="run these steps (default: all)")
+    ap.add_argument("--budget-s", type=positive_int, default=None,
+                    help="start no step after this many seconds (the step in flight finishes)")
+    ap.add_argument("--redo", action="store_true", help="run finished steps again")
+    ap.add_argument("--dry-run", action="store_true", help="print the commands and exit")
+    args = ap.parse_args(argv)
+    out = Path(args.out).resolve()  # the steps run in the repository root
+    plan = steps(out, Path(args.data).resolve() if args.data else None)
+    names = [s.name for s in plan]
+    if args.only:
+        unknown = [n for n in args.only if n not in names]
+        if unknown:
+            ap.error(f"--only: unknown step(s) {unknown} (one of {names})")
+        plan = [s for s in plan if s.name in args.only]
+    if args.data is not None and not Path(args.data).is_dir():
+        ap.error(f"--data {args.data!r}: no such buffer folder")
+    if args.dry_run:
+        for s in plan:
+            print(f"{s.name}: {s.what}\n    python {' '.join(s.argv)}")
+        return {"steps": [s.name for s in plan]}
+    logs = out / "logs"
+    logs.mkdir(parents=True, exist_ok=True)
+    print(f"machine: {machine_name()}")
+    t0, summary = time.monotonic(), {}
+    for s in plan:
+        done = logs / f"{s.name}.done"
+        if done.exists() and not args.redo:
+            summary[s.name] = f"done before ({done.read_text().strip()})"
+            continue
+        if args.budget_s is not None and time.monotonic() - t0 > args.budget_s:
+            summary[s.name] = "not started (budget)"
+            continue
+        print(f"== {s.name}: {s.what}", flush=True)
+        t = time.monotonic()
+        with open(logs / f"{s.name}.log", "w") as fh:
+            rc = subprocess.run([sys.executable, *s.argv], cwd=ROOT, stdout=fh, stderr=subprocess.STDOUT).returncode
+        wall = time.monotonic() - t
+        if rc == 0:
+            done.write_text(f"{wall:.1f} s\n")
+        summary[s.name] = f"rc {rc}, {wall:.1f} s"
+        tail = (logs / f"{s.name}.log").read_text().splitlines()[-6:]
+        print("\n".join(f"    {line}" for line in tail), flush=True)
+    print("| step | status |\n|---|---|")
+    for name, status in summary.items():
+        print(f"| {name} | {status} |")
+    return summary
+
+
+if __name__ == "__main__":
+    run_recipe(main)

@@ -22,6 +22,8 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+import torch
+
 from sidiff.cli import positive_int, run_recipe
 from sidiff.machine import machine_name
 
@@ -118,6 +120,8 @@ def main(argv: list[str] | None = None) -> dict:
         plan = [s for s in plan if s.name in args.only]
     if args.data is not None and not Path(args.data).is_dir():
         ap.error(f"--data {args.data!r}: no such buffer folder")
+    if not args.dry_run and not torch.cuda.is_available():  # on a CPU the GPU tests would pass by skipping
+        ap.error("needs a CUDA device, and torch sees none (--dry-run prints the commands)")
     if args.dry_run:
         for s in plan:
             print(f"{s.name}: {s.what}\n    python {' '.join(s.argv)}")

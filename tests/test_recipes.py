@@ -282,6 +282,11 @@ def test_gpu_rows_steps_name_flags_their_recipes_accept_and_resume_by_step(tmp_p
         rows.main(["--out", str(tmp_path / "out"), "--only", "train-200"])
     assert "unknown step(s) ['train-200']" in capsys.readouterr().err
 
+    if not rows.torch.cuda.is_available():  # a CPU-only machine is refused: its GPU tests would pass by skipping
+        with pytest.raises(SystemExit):
+            rows.main(["--out", str(tmp_path / "out")])
+        assert "needs a CUDA device" in capsys.readouterr().err
+        monkeypatch.setattr(rows.torch.cuda, "is_available", lambda: True)
     marker = tmp_path / "ran.txt"  # a run cut short goes on with the first unfinished step
     fake = [rows.Step("one", ("-c", f"open({str(marker)!r}, 'a').write('1')"), "first"),
             rows.Step("two", ("-c", "raise SystemExit(3)"), "fails")]

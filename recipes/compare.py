@@ -74,9 +74,10 @@ def main(argv: list[str] | None = None) -> dict:
     print(f"both {r.both}, only A {r.only_a}, only B {r.only_b}, neither {r.neither}")
     print(f"A - B: {100 * r.diff:+.1f} points, 95 % interval [{100 * lo:+.1f}, {100 * hi:+.1f}]; "
           f"exact McNemar p = {r.p_value:.3g}")
-    for na, nb in dict.fromkeys(scenes):
+    scenes = list(dict.fromkeys(scenes))  # each pair of scenes once, in order
+    for na, nb in scenes:
         print(f"the same trials on two scenes: A on {na}, B on {nb}")
-    return {"a": names[0], "b": names[1], **r.__dict__, "scenes": list(dict.fromkeys(scenes))}
+    return {"a": names[0], "b": names[1], **r.__dict__, "scenes": scenes}
 
 
 if __name__ == "__main__":

@@ -31,6 +31,18 @@ ROOT = Path(__file__).resolve().parent.parent
 SHAPES = ["cuboid", "cylinder", "usb_a", "hexagonal_prism", "pentagonal_prism", "triangular_prism"]
 
 
+#: MuJoCo Warp's own benchmark on the contact-rich scene its wheel ships, at the world counts given.
+_MJW_ANCHOR = """
+import pathlib, subprocess, sys
+import mujoco_warp
+scene = pathlib.Path(mujoco_warp.__file__).parent / "test_data" / "aloha_pot" / "scene.xml"
+for n in sys.argv[1:]:
+    print(f"aloha_pot, {n} worlds:", flush=True)
+    subprocess.run([sys.executable, "-m", "mujoco_warp.testspeed", str(scene), "--nworld", n, "--nstep", "200",
+                    "--format", "short"], check=True)
+"""
+
+
 @dataclass(frozen=True)
 class Step:
     """One benchmark run: ``argv`` after the interpreter (a recipe path or ``-m module``)."""
@@ -87,17 +99,6 @@ def steps(out: Path, data: Path | None) -> list[Step]:
                             "--no-progress"),
              "the same on the three prisms at 0.2 mm (10,368 trials over the nine rows)"),
     ]
-
-
-_MJW_ANCHOR = """
-import pathlib, subprocess, sys
-import mujoco_warp
-scene = pathlib.Path(mujoco_warp.__file__).parent / "test_data" / "aloha_pot" / "scene.xml"
-for n in sys.argv[1:]:
-    print(f"aloha_pot, {n} worlds:", flush=True)
-    subprocess.run([sys.executable, "-m", "mujoco_warp.testspeed", str(scene), "--nworld", n, "--nstep", "200",
-                    "--format", "short"], check=True)
-"""
 
 
 def main(argv: list[str] | None = None) -> dict:

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import math
 import tomllib
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, fields, replace
 from functools import cache
 from pathlib import Path
 
@@ -310,8 +310,6 @@ def override_scene(cfg: SceneConfig, assignments: list[str] | tuple[str, ...], *
     0.6]``, ``safety.reflex=false``). Each value must have the field's type (an integer is taken for a float,
     a list of the field's length for a tuple), and the section's own checks run on the result. Errors are
     ``ValueError`` naming ``source`` and the assignment."""
-    import dataclasses  # noqa: PLC0415
-
     sections = {f.name: f for f in fields(SceneConfig)}
     for text in assignments:
         where = f"{source} {text!r}"
@@ -331,10 +329,10 @@ def override_scene(cfg: SceneConfig, assignments: list[str] | tuple[str, ...], *
             raise ValueError(f"{where}: the value is not valid TOML ({exc}); strings need quotes") from None
         new = _override_value(getattr(sub, key), raw, f"{where} ({section}.{key})")
         try:
-            sub = dataclasses.replace(sub, **{key: new})
+            sub = replace(sub, **{key: new})
         except ValueError as exc:
             raise ValueError(f"{where}: {exc}") from None
-        cfg = dataclasses.replace(cfg, **{section: sub})
+        cfg = replace(cfg, **{section: sub})
     return cfg
 
 

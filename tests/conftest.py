@@ -35,10 +35,10 @@ def pytest_collection_modifyitems(config, items):
 def _quiet_warp():
     try:  # the tests that need no simulator (the policy's, the Triton chain's) run where Warp is absent
         import warp as wp
+
+        wp.config.quiet = True
     except ImportError:
-        yield
-        return
-    wp.config.quiet = True
+        pass
     yield
 
 

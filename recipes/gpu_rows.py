@@ -28,6 +28,7 @@ from sidiff.cli import positive_int, run_recipe
 from sidiff.machine import machine_name
 
 ROOT = Path(__file__).resolve().parent.parent
+KEPT = range(250, 2001, 250)  #: the training step's kept epochs (--keep-every 250)
 SHAPES = ["cuboid", "cylinder", "usb_a", "hexagonal_prism", "pentagonal_prism", "triangular_prism"]
 
 
@@ -77,6 +78,15 @@ def steps(out: Path, data: Path | None) -> list[Step]:
                               "--out", str(runs / "cm2000"), "--epochs", "60", "--seed", "2", "--device", "cuda",
                               "--no-progress"),
              "the 2-step consistency student of the 2,000-epoch DDPM"),
+        Step("epochs-eval", ("recipes/evaluate.py", "--device", "cuda", "--num-envs", "96", "--shape", "cuboid",
+                             *[a for e in KEPT for a in ("--method", f"e{e}={runs / 'ours2000' / f'epoch_{e:05d}'}")],
+                             "--method", f"cm2000={runs / 'cm2000' / 'last'}", "--out", str(out / "eval_epochs"),
+                             "--no-progress"),
+             "success against training length: the kept DDPM-50 snapshots and the student, 96 cuboid trials each"),
+        Step("student-shapes", ("recipes/evaluate.py", "--device", "cuda", "--num-envs", "288", "--trials", "9",
+                                "--method", f"cm2000={runs / 'cm2000' / 'last'}", "--shape", "cuboid", "--shape",
+                                "cylinder", "--shape", "usb_a", "--out", str(out / "eval_student"), "--no-progress"),
+             "the 2,000-epoch student on the cuboid and the two unseen shapes of issue 15, 288 trials each"),
         Step("env-scaling", ("recipes/bench_env.py", "--device", "cuda", "--num-envs", "4096", "16384", "32768",
                              "--ticks", "20"),
              "env-steps/s and CUDA memory per world at 4,096 / 16,384 / 32,768 worlds"),

@@ -44,6 +44,10 @@ def _positive(owner: str, **values: float) -> None:
             raise ValueError(f"{owner}.{key} must be a positive finite number, got {val!r}")
 
 
+#: The joint friction models of ``[robot].joint_friction_model``.
+JOINT_FRICTION_MODELS = ("coulomb", "sigmoid")
+
+
 @dataclass(frozen=True)
 class RobotConfig:
     armature: float = 0.1
@@ -52,7 +56,18 @@ class RobotConfig:
     finger_kp: float = 200.0
     finger_kd: float = 5.0
     #: Coulomb friction of joints 1-7 [N m] (MuJoCo ``frictionloss``); the wrist-sensor wrench excludes it.
+    #: Under ``joint_friction_model = "sigmoid"`` the same numbers are the sigmoid's amplitude phi_1.
     joint_friction: tuple[float, ...] = (0.0,) * 7
+    #: ``"coulomb"``: MuJoCo's friction loss (a constraint: stiction up to ``joint_friction``, then that
+    #: torque at any speed). ``"sigmoid"``: the speed-dependent model Gaz et al. (RA-L 2019) identified on
+    #: the Panda, tau_f(qd) = phi_1 [s(phi_2 (qd + phi_3)) - s(phi_2 phi_3)] with s the logistic function,
+    #: applied as a joint torque from the step's start velocity (no stiction; about viscous below 1/phi_2).
+    joint_friction_model: str = "coulomb"
+    #: phi_2 of joints 1-7 [s/rad] (Gaz et al.'s identified values); used by the sigmoid model only.
+    joint_friction_rate: tuple[float, ...] = (5.1181, 9.0657, 10.136, 5.5903, 8.3469, 17.133, 10.336)
+    #: phi_3 of joints 1-7 [rad/s] (Gaz et al.'s identified values); used by the sigmoid model only.
+    joint_friction_offset: tuple[float, ...] = (0.039533, 0.025882, -0.04607, 0.036194, 0.026226, -0.021047,
+                                                0.0035526)
     #: Tilt compliance of the grasp about the TCP's x and y axes [N m/rad]; 0 = the peg is rigid in the hand.
     grasp_stiffness: float = 0.0
     grasp_damping: float = 0.05      # [N m s/rad]
@@ -70,6 +85,14 @@ class RobotConfig:
         if len(self.home_q) != 7:
             raise ValueError(f"robot.home_q needs 7 joint angles, got {len(self.home_q)}")
         _vector("robot", "joint_friction", self.joint_friction, 7, positive=False)
+        if self.joint_friction_model not in JOINT_FRICTION_MODELS:
+            raise ValueError(f"robot.joint_friction_model must be one of {JOINT_FRICTION_MODELS}, "
+                             f"got {self.joint_friction_model!r}")
+        _vector("robot", "joint_friction_rate", self.joint_friction_rate, 7)
+        off = self.joint_friction_offset
+        if not (isinstance(off, (tuple, list)) and len(off) == 7
+                and all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in off)):
+            raise ValueError(f"robot.joint_friction_offset needs 7 finite numbers, got {off!r}")
 
 
 #: Allowed angle of a chamfer face from the hole axis [deg] (here and in every shape spec).

@@ -156,7 +156,8 @@ def build_model(spec: ShapeSpec, cfg: SceneConfig, *, num_worlds: int = 1, devic
         if lab in arm:
             start = robot.joint_qd_start[j]
             robot.joint_armature[start] = cfg.robot.armature
-            robot.joint_friction[start] = cfg.robot.joint_friction[int(lab[-1]) - 1]
+            coulomb = cfg.robot.joint_friction_model == "coulomb"  # the sigmoid model is a torque (sim core)
+            robot.joint_friction[start] = cfg.robot.joint_friction[int(lab[-1]) - 1] if coulomb else 0.0
 
     c = cfg.contact
     shape_cfg = newton.ModelBuilder.ShapeConfig(

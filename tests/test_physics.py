@@ -182,7 +182,44 @@ def test_joint_friction_is_felt_by_the_arm_but_not_by_the_wrist_sensor():
     assert float(sig.f_ext_raw.abs().max()) < 1e-9                 # ... and is not an external wrench
     with pytest.raises(ValueError, match="joint_friction"):
         RobotConfig(joint_friction=(1.0, -1.0, 0, 0, 0, 0, 0))
+    with pytest.raises(ValueError, match="joint_friction_model.*'stribeck'"):
+        RobotConfig(joint_friction_model="stribeck")
+    with pytest.raises(ValueError, match="joint_friction_rate"):
+        RobotConfig(joint_friction_rate=(5.0,) * 6 + (float("nan"),))
     with pytest.raises(ValueError, match="grasp_stiffness"):
         RobotConfig(grasp_stiffness=float("nan"))
     with pytest.raises(ValueError, match="grasp_damping"):
         RobotConfig(grasp_damping=-0.1)
+
+
+def test_sigmoid_joint_friction_is_a_torque_against_the_motion_and_none_at_rest():
+    import dataclasses
+
+    from sidiff.config import load_scene_config
+
+    base = load_scene_config()
+    cfg = dataclasses.replace(base, robot=dataclasses.replace(base.robot, joint_friction_model="sigmoid"))
+    sim = PegInHoleSim("cuboid", num_envs=1, scene_cfg=cfg)
+    assert np.all(sim.backend.mj_model.dof_frictionloss[:7] == 0)  # no friction-loss constraint rows
+    sim.reset(lift=0.05)  # free space
+    push = torch.tensor([[3.0, 0.0, 0.0, 0.0, 0.0, 0.0]], dtype=F64)
+    model = sim._sigmoid_friction
+    for _ in range(50):
+        sim.begin_step()
+        sim._sigmoid_friction = None  # the motor torque alone at this state ...
+        sim.control(push)
+        motor = sim.backend.tau_arm.clone()
+        sim._sigmoid_friction = model  # ... and with the joints' friction
+        ctl = sim.control(push)
+        qd = sim.backend.qd_arm.clone()
+        sim.backend.end_step()
+        sig = sim.finish_step(push, *ctl)
+    a, k, c, zero = model
+    tau_f = a * torch.sigmoid(k * (qd + c)) - zero  # Gaz et al.'s model at the step's start velocity
+    assert torch.allclose(sim.backend.tau_arm, motor - tau_f, atol=1e-12)
+    moving = qd.abs() > 1e-3
+    assert bool(moving.any())
+    assert torch.all(torch.sign(tau_f[moving]) == torch.sign(qd[moving]))  # against the motion ...
+    assert float(tau_f.abs().max()) < float(a.max())                       # ... below the amplitude phi_1
+    assert float((a * torch.sigmoid(k * c) - zero).abs().max()) < 1e-12    # none at rest: no stiction
+    assert float(sig.f_ext_raw.abs().max()) < 1e-9  # the joints' friction is not an external wrench

@@ -274,7 +274,8 @@ def test_gpu_rows_steps_name_flags_their_recipes_accept_and_resume_by_step(tmp_p
     assert ns["distill-2000"].teacher.endswith("ours2000/last")
     kept = [m.split("=", 1)[1] for m in ns["epochs-eval"].method]  # the snapshots train-2000 keeps, in order
     assert kept[:-1] == [str(tmp_path / "out" / "runs" / "ours2000" / f"epoch_{e:05d}") for e in range(250, 2001, 250)]
-    assert kept[-1] == ns["distill-2000"].out + "/last" and ns["student-shapes"].shape == ["cuboid", "cylinder", "usb_a"]
+    assert kept[-1] == ns["distill-2000"].out + "/last"
+    assert ns["student-shapes"].shape == ["cuboid", "cylinder", "usb_a"]
     assert ns["blowups-01"].shape == ["cuboid", "cylinder", "usb_a", "hexagonal_prism", "pentagonal_prism",
                                       "triangular_prism"]
     assert ns["blowups-02"].clearance == 0.0002 and len(ns["blowups-02"].shape) == 3

@@ -191,6 +191,12 @@ class PegInHoleSim:
         self._grasp_k = cfg.robot.grasp_stiffness
         self.q_home = torch.tensor(cfg.robot.home_q, dtype=dt, device=dev)
         self.effort = torch.tensor(cfg.robot.effort_limit, dtype=dt, device=dev)
+        rc = cfg.robot
+        self._sigmoid_friction = None  # (phi_1, phi_2, phi_3, tau_f(0) offset) per joint, sigmoid model only
+        if rc.joint_friction_model == "sigmoid" and any(rc.joint_friction):
+            phi = [torch.tensor(v, dtype=dt, device=dev) for v in
+                   (rc.joint_friction, rc.joint_friction_rate, rc.joint_friction_offset)]
+            self._sigmoid_friction = (*phi, phi[0] * torch.sigmoid(phi[1] * phi[2]))
         self.filter = LowPassFilter(ctl.filter_cutoff, self.dt, (n, 6), dtype=dt, device=dev)
         self.hole_pos = torch.tensor(cfg.hole.position, dtype=torch.float64)
         self.tip_offset = tip_offset(spec, cfg)
@@ -463,7 +469,11 @@ class PegInHoleSim:
         tau = impedance_torques(cmd, jac_e, bias, qd=qd, q=q, q_home=self.q_home, ns_stiffness=ctl.nullspace_stiffness,
                                 ns_damping=ctl.nullspace_damping, effort_limit=self.effort, lu=lu)
         f_in = wrench_from_joint_torques(tau - bias, jac_e, lu)
-        b.tau_arm.copy_(tau)
+        if self._sigmoid_friction is not None:  # the joints' own friction: in the torque, not in f_in or f_ext
+            a, k, c, zero = self._sigmoid_friction
+            b.tau_arm.copy_(tau - (a * torch.sigmoid(k * (qd + c)) - zero))
+        else:
+            b.tau_arm.copy_(tau)
         rc = self.cfg.robot
         b.tau_fingers.copy_(rc.finger_kp * (rc.finger_opening - b.q_fingers) - rc.finger_kd * b.qd_fingers
                             + b.bias_fingers)

@@ -105,8 +105,13 @@ class HoleConfig:
     chamfer: float = 1.0e-3
     chamfer_angle: float = 45.0
     peg_grip_offset: float = 0.02
+    #: 45-degree chamfer of the peg tip's edges [m] for box and prism specs that set no ``tip_chamfer``.
+    peg_tip_chamfer: float = 0.0
 
     def __post_init__(self) -> None:
+        if not (isinstance(self.peg_tip_chamfer, (int, float)) and not isinstance(self.peg_tip_chamfer, bool)
+                and math.isfinite(self.peg_tip_chamfer) and self.peg_tip_chamfer >= 0):
+            raise ValueError(f"hole.peg_tip_chamfer must be >= 0, got {self.peg_tip_chamfer!r}")
         if len(self.position) != 3:
             raise ValueError(f"hole.position needs 3 coordinates, got {self.position!r}")
         if not (math.isfinite(self.chamfer) and self.chamfer >= 0):

@@ -18,7 +18,7 @@ import numpy as np
 
 from sidiff.config import SceneConfig
 from sidiff.kinematics import panda_urdf_path
-from sidiff.shapes import ShapeSpec, convex_hull_triangles, hole_wall_pieces, peg_polygon
+from sidiff.shapes import ShapeSpec, convex_hull_triangles, hole_wall_pieces, offset_polygon, peg_polygon
 
 __all__ = ["SceneInfo", "build_model", "hull_mesh", "quiet_warp", "tip_offset"]
 
@@ -119,10 +119,10 @@ def _peg_vertices_tcp(spec: ShapeSpec, cfg: SceneConfig) -> np.ndarray:
     """Prism peg vertices in the TCP frame T (x_T = x_E, y_T = -y_E, z_T = -z_E)."""
     poly = peg_polygon(spec)
     d = tip_offset(spec, cfg)
-    pts = []
-    for z_p in (0.0, spec.length):
-        for x, y in poly:
-            pts.append((x, -y, d - z_p))
+    w = spec.tip_chamfer
+    rings = [(0.0, poly), (spec.length, poly)] if w <= 0 else [(0.0, offset_polygon(poly, -w)), (w, poly),
+                                                              (spec.length, poly)]
+    pts = [(x, -y, d - z_p) for z_p, ring in rings for x, y in ring]  # z_p: height above the tip face
     return np.asarray(pts)
 
 
@@ -175,7 +175,7 @@ def build_model(spec: ShapeSpec, cfg: SceneConfig, *, num_worlds: int = 1, devic
                 for ax in (newton.Axis.X, newton.Axis.Y)]
         j = robot.add_joint_d6(tcp, holder, angular_axes=tilt, label="grasp", collision_filter_parent=True)
         robot.joint_articulation[j] = robot.articulation_count - 1  # join the arm (its last joint is just before)
-    if spec.kind == "box":
+    if spec.kind == "box" and spec.tip_chamfer <= 0:
         hx, hy = spec.peg_half_widths()
         peg = robot.add_shape_box(holder, xform=centre, hx=hx, hy=hy, hz=0.5 * spec.length, cfg=shape_cfg, label="peg")
     elif spec.kind == "cylinder":

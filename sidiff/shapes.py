@@ -28,6 +28,7 @@ __all__ = [
     "peg_polygon",
     "hole_polygon",
     "hole_wall_pieces",
+    "offset_polygon",
     "convex_hull_triangles",
     "resolve_spec",
     "shape_dirs",
@@ -71,6 +72,8 @@ class ShapeSpec:
         peg_inflation: grows the *peg* by this much across every width [m] while the hole keeps
             its size; 0 for every task. The physics tests set it above the clearance to build a
             peg that cannot fit.
+        tip_chamfer: 45-degree chamfer of the edges of the peg's tip face, this wide and deep [m] (box and
+            prism pegs; a box peg with one becomes a convex hull); 0: sharp edges.
     """
 
     name: str
@@ -89,12 +92,13 @@ class ShapeSpec:
     wall_thickness: float = 0.030
     peg_inflation: float = 0.0
     chamfer_angle: float = 45.0
+    tip_chamfer: float = 0.0
 
     def __post_init__(self) -> None:
         if self.kind not in _KINDS:
             raise ShapeSpecError(f"shape {self.name!r}: unknown kind {self.kind!r}; expected one of {_KINDS}")
         for key in ("length", "chamfer", "chamfer_angle", "insertion_depth", "single_stage_depth", "hole_depth",
-                    "wall_thickness", "peg_inflation", "apothem", "diameter"):
+                    "wall_thickness", "peg_inflation", "apothem", "diameter", "tip_chamfer"):
             v = getattr(self, key)
             if v is not None and (isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v)):
                 raise ShapeSpecError(f"shape {self.name!r}: {key} must be a finite number, got {v!r}")
@@ -147,6 +151,11 @@ class ShapeSpec:
                 f"is larger than the hole (half width {half:.4g} m, wall {self.wall_thickness} m, "
                 f"depth {self.hole_depth} m)"
             )
+        if not 0.0 <= self.tip_chamfer < min(half, 0.5 * self.length):
+            raise ShapeSpecError(f"shape {self.name!r}: tip_chamfer {self.tip_chamfer!r} m must lie in [0, "
+                                 f"{min(half, 0.5 * self.length):.4g}) (the peg's half width and half length)")
+        if self.tip_chamfer > 0.0 and self.kind == "cylinder":
+            raise ShapeSpecError(f"shape {self.name!r}: tip_chamfer is for box and prism pegs, not a cylinder")
         if not 0.0 < self.insertion_depth < self.hole_depth:
             raise ShapeSpecError(
                 f"shape {self.name!r}: insertion_depth {self.insertion_depth!r} m must lie in (0, hole_depth="
@@ -254,6 +263,7 @@ def _find_spec(name: str, directory: Path | None) -> Path:
 def load_shape(
     name: str, *, clearance: float | tuple[float, float] | None = None, chamfer: float | None = None,
     directory: Path | None = None, default_chamfer: float | None = None, default_chamfer_angle: float | None = None,
+    default_tip_chamfer: float = 0.0,
 ) -> ShapeSpec:
     """Load the spec ``<directory>/<name>.toml``.
 
@@ -265,6 +275,8 @@ def load_shape(
         directory: where to look (default: the shipped ``envs/shapes``).
         default_chamfer: chamfer [m] for specs that set none (a scene config's ``hole.chamfer``).
         default_chamfer_angle: chamfer angle [deg] for specs that set none (``hole.chamfer_angle``).
+        default_tip_chamfer: peg tip chamfer [m] for box and prism specs that set no ``tip_chamfer``
+            (``hole.peg_tip_chamfer``).
     """
     path = _find_spec(name, directory)
     name = path.stem
@@ -305,7 +317,7 @@ def load_shape(
     angle = float(angle)
     known = {"name", "kind", "size", "sides", "flat_to_flat", "side", "diameter", "hole_sides", "length",
              "clearance", "chamfer", "chamfer_angle", "insertion_depth", "single_stage_depth", "hole_depth",
-             "wall_thickness"}
+             "wall_thickness", "tip_chamfer"}
     unknown = set(raw) - known
     if unknown:
         raise ShapeSpecError(f"{path}: unknown keys {sorted(unknown)}")
@@ -329,6 +341,7 @@ def load_shape(
             single_stage_depth=_get(raw, "single_stage_depth", path, float, depth),
             hole_depth=_get(raw, "hole_depth", path, float, 0.030),
             wall_thickness=_get(raw, "wall_thickness", path, float, 0.030),
+            tip_chamfer=_get(raw, "tip_chamfer", path, float, 0.0 if kind == "cylinder" else default_tip_chamfer),
             **kw,
         )
     except ShapeSpecError as exc:
@@ -371,7 +384,7 @@ def hole_polygon(spec: ShapeSpec) -> np.ndarray:
     return _regular_polygon(spec.hole_sides, 0.5 * (spec.diameter + spec.clearance[0]), 0.0)
 
 
-def _offset_polygon(poly: np.ndarray, dist: float) -> np.ndarray:
+def offset_polygon(poly: np.ndarray, dist: float) -> np.ndarray:
     """Move every edge of a convex CCW polygon outward by ``dist`` [m]; returns the new vertices."""
     n = len(poly)
     edges = np.roll(poly, -1, axis=0) - poly
@@ -394,8 +407,8 @@ def hole_wall_pieces(spec: ShapeSpec) -> list[np.ndarray]:
     The convex hull of each vertex set is the piece.
     """
     inner = hole_polygon(spec)
-    outer = _offset_polygon(inner, spec.wall_thickness)
-    top_inner = _offset_polygon(inner, spec.chamfer) if spec.chamfer > 0.0 else inner
+    outer = offset_polygon(inner, spec.wall_thickness)
+    top_inner = offset_polygon(inner, spec.chamfer) if spec.chamfer > 0.0 else inner
     zb, zt, zc = -spec.hole_depth, 0.0, -spec.chamfer_depth
     pieces = []
     n = len(inner)
@@ -435,4 +448,4 @@ def resolve_spec(shape: str | ShapeSpec, cfg=None, *, clearance: float | None = 
         raise ShapeSpecError(f"shape must be a spec name, a spec file path or a ShapeSpec, got {shape!r}")
     cfg = cfg or load_scene_config()
     return load_shape(str(shape), clearance=clearance, chamfer=chamfer, default_chamfer=cfg.hole.chamfer,
-                      default_chamfer_angle=cfg.hole.chamfer_angle)
+                      default_chamfer_angle=cfg.hole.chamfer_angle, default_tip_chamfer=cfg.hole.peg_tip_chamfer)

@@ -137,3 +137,32 @@ def test_user_shape_folder_by_path(tmp_path, monkeypatch):
     monkeypatch.setenv("SIDIFF_SHAPES_PATH", str(tmp_path))
     assert "my_block" in available_shapes() and load_shape("my_block").name == "my_block"
     assert resolve_spec(str(tmp_path / "my_block.toml")).name == "my_block"
+
+
+def test_peg_tip_chamfer_makes_a_hull_whose_tip_face_is_inset(tmp_path):
+    import dataclasses
+
+    from sidiff.scene import _peg_vertices_tcp, tip_offset
+    from sidiff.shapes import resolve_spec
+
+    base = load_scene_config()
+    assert resolve_spec("cuboid", base).tip_chamfer == 0.0  # the shipped scene: sharp tips
+    cfg = dataclasses.replace(base, hole=dataclasses.replace(base.hole, peg_tip_chamfer=5e-4))
+    spec = resolve_spec("cuboid", cfg)
+    assert spec.tip_chamfer == 5e-4 and resolve_spec("cylinder", cfg).tip_chamfer == 0.0  # box and prisms only
+    pts = _peg_vertices_tcp(spec, cfg)
+    assert pts.shape == (12, 3)
+    tip = pts[np.isclose(pts[:, 2], tip_offset(spec, cfg))]  # the tip face (z_T grows towards the tip)
+    assert np.abs(tip[:, :2]).max(axis=0) == pytest.approx([0.0175 - 5e-4, 0.0125 - 5e-4])
+    ring = pts[np.isclose(pts[:, 2], tip_offset(spec, cfg) - 5e-4)]  # full section 0.5 mm above the tip
+    assert np.abs(ring[:, :2]).max(axis=0) == pytest.approx([0.0175, 0.0125])
+    with pytest.raises(ShapeSpecError, match="tip_chamfer 0.02"):
+        dataclasses.replace(spec, tip_chamfer=0.02)
+    with pytest.raises(ShapeSpecError, match="not a cylinder"):
+        dataclasses.replace(resolve_spec("cylinder", base), tip_chamfer=1e-4)
+    (tmp_path / "soft.toml").write_text(
+        'name = "soft"\nkind = "prism"\nsides = 6\nflat_to_flat = 0.02\nlength = 0.05\n'
+        'clearance = 2e-4\ninsertion_depth = 0.02\ntip_chamfer = 3e-4\n')
+    assert load_shape("soft", directory=tmp_path).tip_chamfer == 3e-4  # a spec sets its own
+    with pytest.raises(ValueError, match="peg_tip_chamfer"):
+        dataclasses.replace(base.hole, peg_tip_chamfer=-1e-3)

@@ -89,10 +89,7 @@ class RobotConfig:
             raise ValueError(f"robot.joint_friction_model must be one of {JOINT_FRICTION_MODELS}, "
                              f"got {self.joint_friction_model!r}")
         _vector("robot", "joint_friction_rate", self.joint_friction_rate, 7)
-        off = self.joint_friction_offset
-        if not (isinstance(off, (tuple, list)) and len(off) == 7
-                and all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in off)):
-            raise ValueError(f"robot.joint_friction_offset needs 7 finite numbers, got {off!r}")
+        _vector("robot", "joint_friction_offset", self.joint_friction_offset, 7, positive=None)
 
 
 #: Allowed angle of a chamfer face from the hole axis [deg] (here and in every shape spec).
@@ -183,14 +180,15 @@ def _number(owner: str, key: str, val, *, lo: float | None = None, hi: float | N
         raise ValueError(f"{owner}.{key} must be <= {hi}, got {val!r}")
 
 
-def _vector(owner: str, key: str, val, n: int, *, positive: bool = True) -> None:
-    """``val`` must hold ``n`` finite real numbers (> 0 with ``positive``, else >= 0)."""
+def _vector(owner: str, key: str, val, n: int, *, positive: bool | None = True) -> None:
+    """``val`` must hold ``n`` finite real numbers (> 0 with ``positive``, >= 0 with ``False``, any sign with
+    ``None``)."""
     ok = isinstance(val, (tuple, list)) and len(val) == n and all(
-        not isinstance(v, bool) and isinstance(v, (int, float)) and math.isfinite(v) and (v > 0 if positive else v >= 0)
-        for v in val)
+        not isinstance(v, bool) and isinstance(v, (int, float)) and math.isfinite(v)
+        and (positive is None or (v > 0 if positive else v >= 0)) for v in val)
     if not ok:
-        raise ValueError(f"{owner}.{key} needs {n} {'positive' if positive else 'non-negative'} finite numbers, "
-                         f"got {val!r}")
+        what = {True: "positive ", False: "non-negative ", None: ""}[positive]
+        raise ValueError(f"{owner}.{key} needs {n} {what}finite numbers, got {val!r}")
 
 
 @dataclass(frozen=True)

@@ -116,7 +116,8 @@ def hull_mesh(vertices: np.ndarray):
 
 
 def _peg_vertices_tcp(spec: ShapeSpec, cfg: SceneConfig) -> np.ndarray:
-    """Prism peg vertices in the TCP frame T (x_T = x_E, y_T = -y_E, z_T = -z_E)."""
+    """Hull vertices of a prism peg, or of a box or prism peg with a tip chamfer, in the TCP frame T
+    (x_T = x_E, y_T = -y_E, z_T = -z_E): (2 k, 3), or (3 k, 3) with the inset tip ring, k polygon corners."""
     poly = peg_polygon(spec)
     d = tip_offset(spec, cfg)
     w = spec.tip_chamfer
@@ -152,11 +153,11 @@ def build_model(spec: ShapeSpec, cfg: SceneConfig, *, num_worlds: int = 1, devic
     arm = tuple(lab for lab in robot.joint_label if lab.split("/")[-1].startswith("panda_joint")
                 and lab.split("/")[-1][-1] in "1234567")
     fingers = tuple(lab for lab in robot.joint_label if "finger_joint" in lab)
+    coulomb = cfg.robot.joint_friction_model == "coulomb"  # the sigmoid model is a torque (sim core)
     for j, lab in enumerate(robot.joint_label):
         if lab in arm:
             start = robot.joint_qd_start[j]
             robot.joint_armature[start] = cfg.robot.armature
-            coulomb = cfg.robot.joint_friction_model == "coulomb"  # the sigmoid model is a torque (sim core)
             robot.joint_friction[start] = cfg.robot.joint_friction[int(lab[-1]) - 1] if coulomb else 0.0
 
     c = cfg.contact

@@ -106,9 +106,7 @@ class HoleConfig:
     peg_tip_chamfer: float = 0.0
 
     def __post_init__(self) -> None:
-        if not (isinstance(self.peg_tip_chamfer, (int, float)) and not isinstance(self.peg_tip_chamfer, bool)
-                and math.isfinite(self.peg_tip_chamfer) and self.peg_tip_chamfer >= 0):
-            raise ValueError(f"hole.peg_tip_chamfer must be >= 0, got {self.peg_tip_chamfer!r}")
+        _number("hole", "peg_tip_chamfer", self.peg_tip_chamfer, lo=0.0)
         if len(self.position) != 3:
             raise ValueError(f"hole.position needs 3 coordinates, got {self.position!r}")
         if not (math.isfinite(self.chamfer) and self.chamfer >= 0):

@@ -149,6 +149,8 @@ def main(argv: list[str] | None = None) -> dict:
                             "ci95": list(res.interval),
                             "reflex": res.reflex.tolist(), "blown_up": res.blown_up.tolist(),
                             "pose_error_rad": res.pose_error.tolist()}
+            if res.params is not None:  # a staged teacher's Algorithm 1 draws, trial by trial
+                results[key]["teacher_params"] = {k: v.tolist() for k, v in res.params.items()}
             succ_t = "-" if res.mean_success_time != res.mean_success_time else f"{res.mean_success_time:.2f}"
             o, (lo, hi) = res.outcomes, res.interval
             ci = f"[{100 * lo:.1f}, {100 * hi:.1f}] %"

@@ -36,7 +36,9 @@ class TrialResults:
     """Per-trial outcome: ``offsets`` (T, 2) [m], ``success`` (T,) bool, ``time`` (T,) [s] (6 s for a
     failure), ``reflex`` (T,) bool (a reflex stopped the trial), ``blown_up`` (T,) bool (a numerical blow-up
     ended it: a bug, counted apart), ``pose_error`` (T, 5) [rad] (the trial's pose errors). A failure that is
-    neither reflex nor blow-up is a timeout."""
+    neither reflex nor blow-up is a timeout. ``params``: the policy's per-trial draws, name -> (T,) float64
+    (a staged teacher's Algorithm 1 parameters, :meth:`sidiff.teachers.SearchTeacher.trial_params`), or
+    ``None`` for a policy without any."""
 
     offsets: torch.Tensor
     success: torch.Tensor
@@ -44,6 +46,7 @@ class TrialResults:
     reflex: torch.Tensor | None = None
     blown_up: torch.Tensor | None = None
     pose_error: torch.Tensor | None = None
+    params: dict[str, torch.Tensor] | None = None
 
     def __post_init__(self) -> None:
         t = self.success.shape[0]
@@ -140,6 +143,7 @@ def _run_trials(policy, offsets: torch.Tensor, named: bool, *, shape, clearance,
     blown = torch.zeros(total, dtype=torch.bool)
     times = torch.zeros(total, dtype=torch.float64)
     pose_err = torch.zeros(total, 5, dtype=torch.float64)
+    params: dict[str, torch.Tensor] | None = None
     env = None
     bar = tqdm(total=total, desc=f"trials {shape}", unit="trial", disable=not progress)
     for start in range(0, total, num_envs):
@@ -168,8 +172,17 @@ def _run_trials(policy, offsets: torch.Tensor, named: bool, *, shape, clearance,
         t_end = torch.full((n,), base.max_time, dtype=torch.float64)
         torch.manual_seed(batch_seed)  # inside run_trials' fork of the caller's RNG
         base.sim.seed_noise(batch_seed)  # a batch's sensor noise owes nothing to earlier batches
+        first_tick = True
         while not bool(done.all()):
             td = pol(td)
+            if first_tick:  # the trials' draws are made on their first tick
+                first_tick = False
+                drawn = _trial_params(pol)
+                if drawn is not None:
+                    if params is None:
+                        params = {k: torch.full((total,), float("nan"), dtype=torch.float64) for k in drawn}
+                    for k, v in drawn.items():
+                        params[k][start:start + n] = v.reshape(-1)[:n].to(torch.float64)
             if bool(done.any()):  # a finished trial's world holds still (F_ff = 0) until the batch is done:
                 # pushed on after a reflex stop it could blow up, which would cost time and count nothing
                 td.set("action", td["action"].masked_fill(done.to(td.device)[:, None], 0.0))
@@ -194,7 +207,14 @@ def _run_trials(policy, offsets: torch.Tensor, named: bool, *, shape, clearance,
     bar.close()
     if env is not None:
         env.close()
-    return TrialResults(offsets=offsets, success=succ, time=times, reflex=reflex, blown_up=blown, pose_error=pose_err)
+    return TrialResults(offsets=offsets, success=succ, time=times, reflex=reflex, blown_up=blown, pose_error=pose_err,
+                        params=params)
+
+
+def _trial_params(policy) -> dict[str, torch.Tensor] | None:
+    """A policy's per-world draws for the trials just started (its ``trial_params()``), or ``None``."""
+    fn = getattr(policy, "trial_params", None)
+    return fn() if callable(fn) else None
 
 
 def record_trace(policy: str | Path | Callable[[int], Callable], offset: torch.Tensor, *, shape: str = "cuboid",

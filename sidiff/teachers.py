@@ -152,12 +152,17 @@ class SearchTeacher(TensorDictModuleBase):
         z = lambda: torch.zeros(n, dtype=_F64)  # noqa: E731
         self.p_s, self.d_x, self.d_y = z(), z(), z()
         self.a, self.b, self.c, self.theta, self.d_theta, self.f_z = z(), z(), z(), z(), z(), z()
+        self.theta0 = z()  # theta at the trial's start (the draw; theta itself runs)
         self.stopped = torch.zeros(n, dtype=torch.bool)
         self.stop_time = z()
         self.last = torch.zeros(n, 6, dtype=_F64)
         self.reset()
 
-    _STATE = ("p_s", "d_x", "d_y", "a", "b", "c", "theta", "d_theta", "f_z", "stopped", "stop_time", "last")
+    _STATE = ("p_s", "d_x", "d_y", "a", "b", "c", "theta", "theta0", "d_theta", "f_z", "stopped", "stop_time",
+              "last")
+
+    #: Names of :meth:`trial_params`' entries: Algorithm 1's draws (``theta`` is the start value).
+    PARAM_NAMES = ("p_s", "d_x", "d_y", "a", "b", "c", "theta", "d_theta")
 
     def draw(self, n: int, generator: torch.Generator | None = None) -> dict[str, torch.Tensor]:
         """Parameters for ``n`` worlds: Algorithm 1's distributions (Teacher-R, from ``generator``, default the
@@ -194,9 +199,16 @@ class SearchTeacher(TensorDictModuleBase):
         for name, val in p.items():
             getattr(self, name)[mask] = torch.as_tensor(val, dtype=_F64).to(dev).reshape(-1).expand(k)
         self.f_z[mask] = self.c[mask]
+        self.theta0[mask] = self.theta[mask]
         self.stopped[mask] = False
         self.stop_time[mask] = 0.0
         self.last[mask] = 0.0
+
+    def trial_params(self) -> dict[str, torch.Tensor]:
+        """The parameters every world's current trial drew (Teacher-R) or was given (Teacher-D): a dict of
+        :data:`PARAM_NAMES` -> (num_envs,) float64 on the CPU; ``theta`` is its value at the trial's start."""
+        return {k: (self.theta0 if k == "theta" else getattr(self, k)).detach().to("cpu", copy=True)
+                for k in self.PARAM_NAMES}
 
     def iterate(self, f_ext_z: torch.Tensor, active: torch.Tensor) -> torch.Tensor:
         """One control-loop iteration of Algorithm 1 for the worlds in ``active`` (n,) bool, with the
@@ -335,6 +347,11 @@ class StagedPolicy(TensorDictModuleBase):
         mode = td["mode"].reshape(-1, 1)
         td.set("action", torch.where(mode == L.SEARCH, a_search, a_ins))
         return td
+
+    def trial_params(self) -> dict[str, torch.Tensor] | None:
+        """The search half's per-world draws (:meth:`SearchTeacher.trial_params`), if it has any."""
+        fn = getattr(self.search, "trial_params", None)
+        return fn() if callable(fn) else None
 
 
 class PushDown(TensorDictModuleBase):

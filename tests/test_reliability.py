@@ -282,9 +282,13 @@ def test_evaluate_labels_and_paper_tables(tmp_path):
     spec = importlib.util.spec_from_file_location("evaluate", ROOT / "recipes" / "evaluate.py")
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
-    res = mod.main(["--method", f"ours={ROOT / 'tests' / 'data' / 'tiny_fc'}", "--trials", "1", "--distances-mm",
-                    "2", "--max-time", "0.05", "--regions", "2", "--num-envs", "2", "--out", str(tmp_path)])
-    assert list(res) == ["ours/cuboid"] and res["ours/cuboid"]["clearance_mm"] == pytest.approx(0.1)
+    res = mod.main(["--method", f"ours={ROOT / 'tests' / 'data' / 'tiny_fc'}", "--method", "teacher-d", "--trials",
+                    "1", "--distances-mm", "2", "--max-time", "0.05", "--regions", "2", "--num-envs", "2",
+                    "--out", str(tmp_path)])
+    assert list(res) == ["ours/cuboid", "teacher-d/cuboid"] and res["ours/cuboid"]["clearance_mm"] == pytest.approx(0.1)
+    saved = json.loads((tmp_path / "results.json").read_text())
+    assert "teacher_params" not in saved["ours/cuboid"]  # a learned policy draws nothing of Algorithm 1
+    assert saved["teacher-d/cuboid"]["teacher_params"]["d_theta"] == [-5.5e-3, -5.5e-3]  # Teacher-D's footnote
     table = (tmp_path / "table1.md").read_text()
     assert "| cuboid | 0.1 | ours | sim | 0/2 |" in table and "| ours | paper | 24/24 |" in table
     with pytest.raises(SystemExit, match="expected LABEL=METHOD"):
@@ -299,6 +303,11 @@ def test_a_split_evaluation_equals_the_whole_one():
     part = run_trials("teacher-r", offsets[2:], num_envs=2, max_time=0.1, progress=False, seed=3, first_trial=2)
     assert torch.equal(whole.pose_error[2:], part.pose_error)
     assert torch.equal(whole.time[2:], part.time)
+    # every trial's Algorithm 1 draws are recorded, and a part draws as the whole did
+    assert set(whole.params) == {"p_s", "d_x", "d_y", "a", "b", "c", "theta", "d_theta"}
+    assert all(v.shape == (4,) and bool(torch.isfinite(v).all()) for v in whole.params.values())
+    assert float(whole.params["d_theta"].max()) <= -0.01 and float(whole.params["c"].min()) >= -10.0
+    assert all(torch.equal(whole.params[k][2:], part.params[k]) for k in part.params)
 
 
 def _sensed_wrench_by_batch(offsets, first_trial=0, **kwargs):

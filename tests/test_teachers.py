@@ -70,6 +70,23 @@ def test_teacher_r_draws_within_algorithm1_ranges_and_teacher_d_is_fixed():
     assert torch.all(d.c == -7.0) and torch.all(d.theta == -50.0) and torch.all(d.d_theta == -5.5e-3)
 
 
+def test_trial_params_report_the_draws_with_the_start_angle():
+    t = SearchTeacher(3, randomized=True, seed=2)
+    t(_td(3, 7.0, 0.0, 0.0))  # the trials' first tick draws their parameters; theta runs on from there
+    start = t.trial_params()
+    assert set(start) == set(SearchTeacher.PARAM_NAMES)
+    assert all(v.shape == (3,) and v.dtype == torch.float64 for v in start.values())
+    assert torch.allclose(t.theta - start["theta"], t.iterations_per_tick * start["d_theta"])
+    assert float(start["theta"].min()) >= -60.0 and float(start["theta"].max()) <= -40.0
+    t(_td(3, 7.0, 0.0, 0.01))
+    assert torch.equal(t.trial_params()["theta"], start["theta"])  # the reported start stays
+    assert torch.allclose(t.theta - start["theta"], 2 * t.iterations_per_tick * start["d_theta"])
+    d = SearchTeacher(2, randomized=False).trial_params()
+    assert d["a"].tolist() == [-0.15, -0.15] and d["theta"].tolist() == [-50.0, -50.0]
+    staged = StagedPolicy(SearchTeacher(2, randomized=False), InsertionTeacher(2))
+    assert staged.trial_params()["c"].tolist() == [-7.0, -7.0]
+
+
 def test_loop_rate_must_give_whole_iterations_per_tick():
     assert SearchTeacher(1).iterations_per_tick == 5  # the calibrated 500 Hz at a 100 Hz policy tick
     with pytest.raises(ValueError, match="250"):

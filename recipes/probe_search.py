@@ -197,6 +197,8 @@ def main(argv: list[str] | None = None) -> dict:
         ok, switched = outcome == "success", row["switch_time_s"] is not None
         row.update(trial=k, offset_mm=[round(1e3 * float(v), 3) for v in offsets[k]], success=ok,
                    outcome=outcome.replace("_", "-"), stage=None if ok else ("insertion" if switched else "search"))
+        if res.params is not None:  # a teacher's Algorithm 1 draws for this trial
+            row["teacher_params"] = {name: float(v[k]) for name, v in res.params.items()}
     print(f"machine: {machine_name(args.device)}; method {args.method}, shape {spec.name}, "
           f"capture disk {1e3 * spec.chamfer:g} mm (the entrance chamfer's width), {len(rows)} trials, "
           f"seed {args.seed}")

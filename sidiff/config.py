@@ -68,6 +68,9 @@ class RobotConfig:
     #: phi_3 of joints 1-7 [rad/s] (Gaz et al.'s identified values); used by the sigmoid model only.
     joint_friction_offset: tuple[float, ...] = (0.039533, 0.025882, -0.04607, 0.036194, 0.026226, -0.021047,
                                                 0.0035526)
+    #: Viscous damping of joints 1-7 [N m s/rad] (MuJoCo ``dof_damping``, through Newton's ``joint_damping``);
+    #: the default is the Panda URDF's 0.003. Like the joint friction, the wrist-sensor wrench excludes it.
+    joint_damping: tuple[float, ...] = (0.003,) * 7
     #: Tilt compliance of the grasp about the TCP's x and y axes [N m/rad]; 0 = the peg is rigid in the hand.
     grasp_stiffness: float = 0.0
     grasp_damping: float = 0.05      # [N m s/rad]
@@ -85,6 +88,7 @@ class RobotConfig:
         if len(self.home_q) != 7:
             raise ValueError(f"robot.home_q needs 7 joint angles, got {len(self.home_q)}")
         _vector("robot", "joint_friction", self.joint_friction, 7, positive=False)
+        _vector("robot", "joint_damping", self.joint_damping, 7, positive=False)
         if self.joint_friction_model not in JOINT_FRICTION_MODELS:
             raise ValueError(f"robot.joint_friction_model must be one of {JOINT_FRICTION_MODELS}, "
                              f"got {self.joint_friction_model!r}")

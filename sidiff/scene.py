@@ -159,6 +159,7 @@ def build_model(spec: ShapeSpec, cfg: SceneConfig, *, num_worlds: int = 1, devic
             start = robot.joint_qd_start[j]
             robot.joint_armature[start] = cfg.robot.armature
             robot.joint_friction[start] = cfg.robot.joint_friction[int(lab[-1]) - 1] if coulomb else 0.0
+            robot.joint_damping[start] = cfg.robot.joint_damping[int(lab[-1]) - 1]
 
     c = cfg.contact
     shape_cfg = newton.ModelBuilder.ShapeConfig(

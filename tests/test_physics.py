@@ -192,6 +192,31 @@ def test_joint_friction_is_felt_by_the_arm_but_not_by_the_wrist_sensor():
         RobotConfig(grasp_damping=-0.1)
 
 
+def test_joint_damping_slows_the_arm_and_is_not_an_external_wrench():
+    import dataclasses
+
+    from sidiff.config import RobotConfig, load_scene_config
+
+    base = load_scene_config()
+    assert base.robot.joint_damping == (0.003,) * 7  # the Panda URDF's value, as before the knob existed
+    speeds = []
+    for damping in ((0.003,) * 7, (6.0,) * 7):
+        cfg = dataclasses.replace(base, robot=dataclasses.replace(base.robot, joint_damping=damping,
+                                                                  joint_friction=(0.0,) * 7))  # no stiction
+        sim = PegInHoleSim("cuboid", num_envs=1, scene_cfg=cfg)
+        assert np.allclose(sim.backend.mj_model.dof_damping[:7], damping)
+        sim.reset(lift=0.05)  # free space
+        for _ in range(100):
+            sig = sim.control_step(torch.tensor([[6.0, 0.0, 0.0, 0.0, 0.0, 0.0]], dtype=F64))
+        assert float(sig.f_ext_raw.abs().max()) < 1e-9  # damping acts on the joints, not at the wrist
+        speeds.append(float(sim.backend.qd_raw[0, :7].abs().max()))
+    assert speeds[1] < 0.8 * speeds[0]  # 6 N m s/rad on every joint slows the pushed arm
+    with pytest.raises(ValueError, match="joint_damping"):
+        RobotConfig(joint_damping=(1.0, -1.0, 0, 0, 0, 0, 0))
+    with pytest.raises(ValueError, match="joint_damping"):
+        RobotConfig(joint_damping=(1.0,) * 6)
+
+
 def test_sigmoid_joint_friction_is_a_torque_against_the_motion_and_none_at_rest():
     import dataclasses
 

@@ -83,3 +83,22 @@ def test_device_reset_places_only_masked_worlds_to_a_micrometre():
     assert torch.equal(torch.from_numpy(sim.qpos())[3], before[3])   # the unmasked world is untouched
     with pytest.raises(ValueError, match="finite"):
         sim.reset(torch.full((4, 2), float("nan")))
+
+
+def test_joint_damping_reaches_both_backends():
+    """robot.joint_damping goes through Newton's joint_damping into MuJoCo's dof_damping on either backend."""
+    import dataclasses
+
+    import numpy as np
+
+    from sidiff.config import load_scene_config
+    from sidiff.sim import PegInHoleSim
+
+    cfg = load_scene_config()
+    damping = (1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0)
+    cfg = dataclasses.replace(cfg, robot=dataclasses.replace(cfg.robot, joint_damping=damping))
+    c_sim = PegInHoleSim("cuboid", num_envs=1, scene_cfg=cfg)
+    w_sim = PegInHoleSimWarp("cuboid", num_envs=2, scene_cfg=cfg, device="cpu")
+    assert np.allclose(c_sim.backend.mj_model.dof_damping[:7], damping)
+    w = w_sim.backend._solver.mjw_model.dof_damping.numpy()
+    assert np.allclose(w.reshape(-1, w.shape[-1])[:, :7], damping)  # every world

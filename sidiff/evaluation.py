@@ -15,6 +15,7 @@ from tqdm import tqdm
 
 from sidiff.env import PegInHoleEnv
 from sidiff.placement import sample_pose_errors, trial_generator
+from sidiff.teachers import trial_params_of
 
 __all__ = ["TrialResults", "record_trace", "run_trials", "wilson_interval"]
 
@@ -177,7 +178,7 @@ def _run_trials(policy, offsets: torch.Tensor, named: bool, *, shape, clearance,
             td = pol(td)
             if first_tick:  # the trials' draws are made on their first tick
                 first_tick = False
-                drawn = _trial_params(pol)
+                drawn = trial_params_of(pol)
                 if drawn is not None:
                     if params is None:
                         params = {k: torch.full((total,), float("nan"), dtype=torch.float64) for k in drawn}
@@ -209,12 +210,6 @@ def _run_trials(policy, offsets: torch.Tensor, named: bool, *, shape, clearance,
         env.close()
     return TrialResults(offsets=offsets, success=succ, time=times, reflex=reflex, blown_up=blown, pose_error=pose_err,
                         params=params)
-
-
-def _trial_params(policy) -> dict[str, torch.Tensor] | None:
-    """A policy's per-world draws for the trials just started (its ``trial_params()``), or ``None``."""
-    fn = getattr(policy, "trial_params", None)
-    return fn() if callable(fn) else None
 
 
 def record_trace(policy: str | Path | Callable[[int], Callable], offset: torch.Tensor, *, shape: str = "cuboid",

@@ -156,10 +156,10 @@ def build_model(spec: ShapeSpec, cfg: SceneConfig, *, num_worlds: int = 1, devic
     coulomb = cfg.robot.joint_friction_model == "coulomb"  # the sigmoid model is a torque (sim core)
     for j, lab in enumerate(robot.joint_label):
         if lab in arm:
-            start = robot.joint_qd_start[j]
+            start, i = robot.joint_qd_start[j], int(lab[-1]) - 1
             robot.joint_armature[start] = cfg.robot.armature
-            robot.joint_friction[start] = cfg.robot.joint_friction[int(lab[-1]) - 1] if coulomb else 0.0
-            robot.joint_damping[start] = cfg.robot.joint_damping[int(lab[-1]) - 1]
+            robot.joint_friction[start] = cfg.robot.joint_friction[i] if coulomb else 0.0
+            robot.joint_damping[start] = cfg.robot.joint_damping[i]
 
     c = cfg.contact
     shape_cfg = newton.ModelBuilder.ShapeConfig(

@@ -28,7 +28,7 @@ from sidiff import layout as L
 from sidiff.config import TaskConfig, load_scene_config, load_task_config
 
 __all__ = ["SearchParams", "SearchTeacher", "InsertionTeacher", "StagedPolicy", "PushDown", "TEACHER_D",
-           "SEARCH_LOOP_RATE"]
+           "SEARCH_LOOP_RATE", "trial_params_of"]
 
 #: Rate of Algorithm 1's control loop [Hz]: how often theta advances by d_theta. The paper does not
 #: give it; 500 Hz is the calibrated value (docs/results.md).
@@ -350,8 +350,13 @@ class StagedPolicy(TensorDictModuleBase):
 
     def trial_params(self) -> dict[str, torch.Tensor] | None:
         """The search half's per-world draws (:meth:`SearchTeacher.trial_params`), if it has any."""
-        fn = getattr(self.search, "trial_params", None)
-        return fn() if callable(fn) else None
+        return trial_params_of(self.search)
+
+
+def trial_params_of(policy) -> dict[str, torch.Tensor] | None:
+    """``policy.trial_params()`` (its per-world draws for the current trials) if it has one, else ``None``."""
+    fn = getattr(policy, "trial_params", None)
+    return fn() if callable(fn) else None
 
 
 class PushDown(TensorDictModuleBase):

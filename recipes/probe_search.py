@@ -9,7 +9,8 @@ entrance chamfer's width: a peg whose centre is that close rests on the chamfer 
 the mean lateral speed inside it, the farthest excursion, and the commanded lateral force: its mean
 magnitude |F_ff,xy| and how fast its direction turns (the spiral's angular rate, rad/s). The summary
 groups the trials by outcome: trials that never switched to insertion and still passed through the
-capture disk are fly-overs; a second table bins the trials by the force's turn rate.
+capture disk are fly-overs; a second table bins the trials by the force's turn rate. With ``--out``, each
+trial's row in probe_search.json also holds a teacher's Algorithm 1 draws (``teacher_params``).
 
     python recipes/probe_search.py --method teacher-r --distances-mm 5
     python recipes/probe_search.py --method teacher-d --shape cylinder --distances-mm 4 5 --out outputs/probe_search

@@ -128,8 +128,11 @@ def cartesian_dynamics(shape: str, clearance: float | None = None,
     """The arm's translational dynamics at the search start (aligned, on the MuJoCo C backend): per base-frame
     axis the effective mass m = 1 / (J M^-1 J^T)^-1_ii over the 7 arm joints (armature included) [kg], and
     with Eq. 2's K and D the natural frequency sqrt(K / m) [rad/s] and damping ratio D / (2 sqrt(K m)).
-    A force turning near the natural frequency drives the peg around at resonance. ``scene_cfg``: another
-    scene (default the shipped one)."""
+    A force turning near the natural frequency drives the peg around at resonance. ``joint_friction_n``: the
+    joints' Coulomb friction (``[robot].joint_friction``) felt at the TCP when it slides along that axis
+    without turning, sum_i tau_f,i |qd_i| per unit TCP speed [N], with qd from the 6-D Jacobian's
+    dynamically consistent inverse M^-1 J^T (J M^-1 J^T)^-1 (how a force drives the arm). ``scene_cfg``:
+    another scene (default the shipped one)."""
     import mujoco  # noqa: PLC0415
     import numpy as np  # noqa: PLC0415
 
@@ -142,14 +145,18 @@ def cartesian_dynamics(shape: str, clearance: float | None = None,
     full = np.zeros((m.nv, m.nv))
     mujoco.mj_fullM(m, d, full)
     _, _, jac = sim.kin.forward(sim.backend.q_arm)
-    jv = jac[0, :3].cpu().numpy()
-    lam = np.linalg.inv(jv @ np.linalg.inv(full[:7, :7]) @ jv.T)
+    j6 = jac[0].cpu().numpy()  # (6, 7), base frame
+    m_inv = np.linalg.inv(full[:7, :7])
+    lam = np.linalg.inv(j6[:3] @ m_inv @ j6[:3].T)
+    j_sharp = m_inv @ j6.T @ np.linalg.inv(j6 @ m_inv @ j6.T)  # (7, 6)
+    tau_f = np.asarray(sim.cfg.robot.joint_friction, dtype=float)
     k, dmp = sim.cfg.controller.stiffness, sim.cfg.controller.damping
     rows = []
     for i, axis in enumerate("xyz"):
         mass = float(lam[i, i])
         rows.append({"axis": axis, "mass_kg": round(mass, 3), "natural_rad_s": round(math.sqrt(k[i] / mass), 2),
-                     "damping_ratio": round(dmp[i] / (2.0 * math.sqrt(k[i] * mass)), 3)})
+                     "damping_ratio": round(dmp[i] / (2.0 * math.sqrt(k[i] * mass)), 3),
+                     "joint_friction_n": round(float(tau_f @ np.abs(j_sharp[:, i])), 3)})
     return rows
 
 
@@ -189,7 +196,7 @@ def main(argv: list[str] | None = None) -> dict:
     if dyn:
         print("arm at the search start (Eq. 2's K, D): " + "; ".join(
             f"{r['axis']}: m {r['mass_kg']:g} kg, natural frequency {r['natural_rad_s']:g} rad/s, "
-            f"damping ratio {r['damping_ratio']:g}" for r in dyn))
+            f"damping ratio {r['damping_ratio']:g}, joint friction felt {r['joint_friction_n']:g} N" for r in dyn))
     res = run_trials(args.method, offsets, shape=args.shape, clearance=args.clearance, num_envs=args.num_envs,
                      task=task, seed=args.seed, device=args.device, progress=False, on_step=tracker,
                      scene_cfg=scene)

@@ -240,6 +240,13 @@ def test_probe_search_follows_the_search_trial_by_trial(tmp_path):
     light = _load("probe_search").cartesian_dynamics(
         "cuboid", None, override_scene(load_scene_config(), ["robot.armature=0.01"]))  # what --set passes
     assert light[0]["axis"] == "x" and light[0]["mass_kg"] < 0.6 * dyn["x"]["mass_kg"]  # the armature's share
+    # the joints' Coulomb friction at the TCP: the folded elbow makes sliding along x_B (away from the base)
+    # turn joints 2 and 4 fast, so x feels well over twice y's friction; none without joint friction
+    assert dyn["x"]["joint_friction_n"] > 2.0 * dyn["y"]["joint_friction_n"] > 2.0
+    free = _load("probe_search").cartesian_dynamics(
+        "cuboid", None, override_scene(load_scene_config(), ["robot.joint_friction=[0,0,0,0,0,0,0]"]))
+    assert all(r["joint_friction_n"] == 0.0 for r in free)
+    assert [r["mass_kg"] for r in free] == [dyn[a]["mass_kg"] for a in "xyz"]  # friction leaves the masses
 
 
 class _Parsed(Exception):

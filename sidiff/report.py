@@ -20,7 +20,8 @@ from pathlib import Path
 from sidiff.evaluation import wilson_interval
 from sidiff.paper import PAPER_TABLE_II, TABLE_I_ROWS, paper_row
 
-__all__ = ["PairedComparison", "paired_comparison", "per_distance", "table_i", "table_ii", "write_tables"]
+__all__ = ["PairedComparison", "Signatures", "distance_trend", "paired_comparison", "per_distance", "signatures",
+           "table_i", "table_ii", "write_tables"]
 
 _DISTANCE_DECIMALS = 4  # offsets are grouped by distance rounded to 0.1 mm
 
@@ -80,6 +81,86 @@ def per_distance(entry: dict) -> list[tuple[float, int, int]]:
         g[0] += int(bool(ok))
         g[1] += 1
     return [(d, s, n) for d, (s, n) in sorted(groups.items())]
+
+
+def distance_trend(failures: Sequence[int], trials: Sequence[int], distances: Sequence[float]) -> tuple[float, float]:
+    """Cochran-Armitage test for a trend of the failure rate with the distance: ``failures`` and ``trials``
+    per distance (scores ``distances``, any unit). Returns ``(z, p)``: z > 0 when failures grow with the
+    distance, p two-sided (normal approximation); ``(0.0, 1.0)`` when every trial failed or none did."""
+    if not (len(failures) == len(trials) == len(distances)) or not trials:
+        raise ValueError(f"failures, trials and distances must have one equal, non-zero length, got "
+                         f"{len(failures)}, {len(trials)}, {len(distances)}")
+    if any(not 0 <= f <= n for f, n in zip(failures, trials, strict=True)):
+        raise ValueError(f"failures {list(failures)} must lie within 0..trials {list(trials)}")
+    total = sum(trials)
+    rate = sum(failures) / total
+    stat = sum(x * (f - n * rate) for x, f, n in zip(distances, failures, trials, strict=True))
+    spread = sum(n * x * x for x, n in zip(distances, trials, strict=True)) - sum(
+        n * x for x, n in zip(distances, trials, strict=True)) ** 2 / total
+    var = rate * (1.0 - rate) * spread
+    if var <= 0.0:
+        return 0.0, 1.0
+    z = stat / math.sqrt(var)
+    return z, math.erfc(abs(z) / math.sqrt(2.0))
+
+
+@dataclass(frozen=True)
+class Signatures:
+    """How an evaluation's failures are spread, beyond its total (docs/evaluation.md, "Calibration
+    signatures"). ``distance``: ``(distance [m], failures, trials)`` per misalignment and the trend test
+    (:func:`distance_trend`, ``trend_z``, ``trend_p``); ``direction``: ``(successes, trials)`` for starts
+    offset along +-x_B (regions at 0 and 180 deg), along +-y_B (90 and 270 deg) and on the diagonals, with the
+    two-sided Fisher exact p of x_B against y_B; ``press``: for Teacher-R entries (``teacher_params``),
+    ``(successes, trials)`` per third of Algorithm 1's press range |c| in [5, 10] N, else None."""
+
+    distance: tuple[tuple[float, int, int], ...]
+    trend_z: float
+    trend_p: float
+    direction: dict[str, tuple[int, int]]
+    direction_p: float
+    press: tuple[tuple[int, int], ...] | None
+
+
+def _fisher_two_sided(a: int, b: int, c: int, d: int) -> float:
+    """Two-sided Fisher exact p of the 2 x 2 table [[a, b], [c, d]] (the tables at most as likely as it)."""
+    row1, col1, n = a + b, a + c, a + b + c + d
+
+    def prob(k: int) -> float:
+        return math.comb(col1, k) * math.comb(n - col1, row1 - k) / math.comb(n, row1)
+
+    observed = prob(a)
+    lo, hi = max(0, row1 + col1 - n), min(row1, col1)
+    return min(1.0, sum(q for q in (prob(k) for k in range(lo, hi + 1)) if q <= observed * (1.0 + 1e-9)))
+
+
+def signatures(entry: dict) -> Signatures:
+    """The failure spread of one evaluation entry (``results.json``'s ``offsets_m`` (T, 2) [m] in the hole
+    frame, whose axes are the base frame's, ``success`` (T,), optional ``teacher_params``)."""
+    dist = per_distance(entry)
+    if not dist:
+        raise ValueError(f"evaluation entry {entry.get('method')!r} on {entry.get('shape')!r} has no trials")
+    fails = [n - k for _, k, n in dist]
+    z, p = distance_trend(fails, [n for *_, n in dist], [d for d, *_ in dist])
+    groups = {"x": [0, 0], "y": [0, 0], "diagonal": [0, 0]}
+    for (x, y), ok in zip(entry["offsets_m"], entry["success"], strict=True):
+        sector = round(math.degrees(math.atan2(y, x)) / 45.0) % 8  # the protocol's regions, 45 deg apart
+        g = groups["x" if sector in (0, 4) else "y" if sector in (2, 6) else "diagonal"]
+        g[0] += int(bool(ok))
+        g[1] += 1
+    (sx, nx), (sy, ny) = groups["x"], groups["y"]
+    dp = _fisher_two_sided(sx, nx - sx, sy, ny - sy) if nx and ny else 1.0
+    press = None
+    params = entry.get("teacher_params")
+    if params and "c" in params and len(set(params["c"])) > 1:  # Teacher-R draws c; Teacher-D's is fixed
+        thirds = [[0, 0], [0, 0], [0, 0]]
+        for c, ok in zip(params["c"], entry["success"], strict=True):
+            k = min(2, max(0, int((abs(float(c)) - 5.0) / (5.0 / 3.0))))
+            thirds[k][0] += int(bool(ok))
+            thirds[k][1] += 1
+        press = tuple((a, b) for a, b in thirds)
+    return Signatures(distance=tuple((d, f, n) for (d, _, n), f in zip(dist, fails, strict=True)), trend_z=z,
+                      trend_p=p, direction={k: (a, b) for k, (a, b) in groups.items()}, direction_p=dp,
+                      press=press)
 
 
 def _summary(entry: dict) -> dict:

@@ -249,6 +249,29 @@ def test_probe_search_follows_the_search_trial_by_trial(tmp_path):
     assert [r["mass_kg"] for r in free] == [dyn[a]["mass_kg"] for a in "xyz"]  # friction leaves the masses
 
 
+def test_signatures_prints_each_entry_and_the_papers_profile(tmp_path, capsys):
+    offsets = [[0.001 * (2 + i % 4), 0.0] if i % 8 < 4 else [0.0, 0.001 * (2 + i % 4)] for i in range(32)]
+    success = [not (o[0] > 0.0045) for o in offsets]  # fails only at 5 mm along x_B
+    entries = {"teacher-r/cuboid": {"method": "teacher-r", "shape": "cuboid", "clearance_mm": 0.1, "seed": 0,
+                                    "offsets_m": offsets, "success": success,
+                                    "teacher_params": {"c": [-5.5, -7.5, -9.5, -6.0] * 8}},
+               "mine/cuboid": {"method": "mine", "shape": "cuboid", "clearance_mm": 0.1, "seed": 0,
+                               "offsets_m": offsets, "success": [True] * 32}}
+    (tmp_path / "results.json").write_text(json.dumps(entries))
+    rows = _load("signatures").main([str(tmp_path)])
+    out = capsys.readouterr().out
+    assert [r["key"] for r in rows] == ["teacher-r/cuboid", "mine/cuboid"]
+    assert rows[0]["direction"] == {"x": (12, 16), "y": (16, 16), "diagonal": (0, 0)}
+    assert [f for _, f, _ in rows[0]["distance"]] == [0, 0, 0, 4] and rows[0]["trend_z"] > 0
+    assert "| paper | teacher-r/cuboid | real robot | 2 / 2 / 3 / 4 (of 24) | +1.0, 0.32 |" in out
+    assert out.count("| paper |") == 1  # the paper has no row for a user's method
+    (tmp_path / "bad.json").write_text("{")
+    with pytest.raises(ValueError, match="bad.json: not a results file"):
+        _load("signatures").main([str(tmp_path / "bad.json")])
+    with pytest.raises(FileNotFoundError, match="no results.json"):
+        _load("signatures").main([str(tmp_path / "missing")])
+
+
 class _Parsed(Exception):
     """Raised in place of running a recipe once its flags have parsed."""
 

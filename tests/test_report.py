@@ -8,7 +8,7 @@ import math
 import pytest
 
 from sidiff.paper import PAPER_TABLE_I, PAPER_TABLE_II, TABLE_I_ROWS, paper_row
-from sidiff.report import paired_comparison, per_distance, table_i, table_ii, write_tables
+from sidiff.report import distance_trend, paired_comparison, per_distance, signatures, table_i, table_ii, write_tables
 
 
 def _entry(method: str, shape: str = "cuboid", clearance_mm: float = 0.1, fails_at: tuple[float, ...] = ()):
@@ -130,3 +130,38 @@ def test_paired_comparison_needs_equal_nonempty_lists():
         paired_comparison([True, False, True], [True, False])
     with pytest.raises(ValueError, match="0 and 0"):
         paired_comparison([], [])
+
+
+def test_distance_trend_matches_the_cochran_armitage_statistic():
+    # the paper's Teacher-R failures, 2 / 2 / 3 / 4 of 24 at 2-5 mm: no clear trend
+    z, p = distance_trend([2, 2, 3, 4], [24] * 4, [2, 3, 4, 5])
+    assert z == pytest.approx(1.0031, abs=1e-3) and p == pytest.approx(0.3158, abs=1e-3)
+    z, p = distance_trend([2, 9, 17, 29], [72] * 4, [2, 3, 4, 5])  # failures that grow with the distance
+    assert z > 5.0 and p < 1e-6
+    assert distance_trend([0, 0, 0], [5, 5, 5], [1, 2, 3]) == (0.0, 1.0)  # nothing failed: nothing to test
+    down = distance_trend([6, 4, 2, 0], [10] * 4, [2, 3, 4, 5])
+    assert down[0] < 0.0 and down == pytest.approx(distance_trend([6, 4, 2, 0], [10] * 4, [20, 30, 40, 50]))
+    with pytest.raises(ValueError, match="equal"):
+        distance_trend([1, 2], [3], [1, 2])
+    with pytest.raises(ValueError, match=r"failures \[5\]"):
+        distance_trend([5], [3], [1])
+
+
+def test_signatures_split_failures_by_distance_direction_and_press():
+    e = _entry("teacher-r", fails_at=(5,))  # region 1 (+x_B) also loses all of its 2 mm trials
+    for i, ((x, y), _) in enumerate(zip(e["offsets_m"], e["success"], strict=True)):
+        if x > 0 and abs(y) < 1e-9 and math.hypot(x, y) < 2.5e-3:
+            e["success"][i] = False
+    sig = signatures(e)
+    assert [(round(d * 1e3), f, n) for d, f, n in sig.distance] == [(2, 3, 24), (3, 0, 24), (4, 0, 24), (5, 8, 24)]
+    # 2 regions x 12 trials on each axis, 4 diagonal regions; region 1's 3 + 1 failures, region 5's 1
+    assert sig.direction == {"x": (19, 24), "y": (22, 24), "diagonal": (44, 48)}
+    assert 0.0 < sig.direction_p <= 1.0 and sig.press is None  # no draws recorded
+    from scipy.stats import fisher_exact
+
+    assert sig.direction_p == pytest.approx(fisher_exact([[19, 5], [22, 2]])[1])
+    e["teacher_params"] = {"c": [-5.0 - 5.0 * (i % 3) / 3.0 - 0.1 for i in range(96)]}  # one draw per third
+    thirds = signatures(e).press
+    assert [n for _, n in thirds] == [32, 32, 32] and sum(k for k, _ in thirds) == sum(e["success"])
+    e["teacher_params"] = {"c": [-7.0] * 96}  # Teacher-D: one fixed press, nothing to split
+    assert signatures(e).press is None

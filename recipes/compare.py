@@ -15,22 +15,13 @@ names both.
 from __future__ import annotations
 
 import argparse
-import json
-from pathlib import Path
 
 from sidiff.cli import run_recipe, scene_label
-from sidiff.report import paired_comparison
+from sidiff.report import load_results, paired_comparison
 
 
 def _entry(path: str, key: str | None) -> dict:
-    p = Path(path)
-    p = p / "results.json" if p.is_dir() else p
-    if not p.is_file():
-        raise FileNotFoundError(f"{path}: no results.json (an evaluation folder or its results.json)")
-    try:
-        res = json.loads(p.read_text())
-    except json.JSONDecodeError as exc:
-        raise ValueError(f"{p}: not a results file ({exc})") from exc
+    p, res = load_results(path)
     if key is None:
         if len(res) != 1:
             raise ValueError(f"{p} holds {len(res)} entries ({', '.join(res)}): pick one with --a-key/--b-key")

@@ -12,26 +12,10 @@ its press, so a scene that matches the totals with the wrong spread is not calib
 from __future__ import annotations
 
 import argparse
-import json
-from pathlib import Path
 
 from sidiff.cli import run_recipe, scene_label
 from sidiff.paper import paper_row
-from sidiff.report import distance_trend, signatures
-
-
-def _entries(path: str) -> dict[str, dict]:
-    p = Path(path)
-    p = p / "results.json" if p.is_dir() else p
-    if not p.is_file():
-        raise FileNotFoundError(f"{path}: no results.json (an evaluation folder or its results.json)")
-    try:
-        res = json.loads(p.read_text())
-    except json.JSONDecodeError as exc:
-        raise ValueError(f"{p}: not a results file ({exc})") from exc
-    if not isinstance(res, dict) or not res:
-        raise ValueError(f"{p}: holds no evaluation entries")
-    return res
+from sidiff.report import distance_trend, load_results, signatures
 
 
 def _frac(k: int, n: int) -> str:
@@ -47,7 +31,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
     print("|---|---|---|---|---|---|---|---|---|---|")
     rows: list[dict] = []
     for path in args.results:
-        for key, entry in _entries(path).items():
+        for key, entry in load_results(path)[1].items():
             sig = signatures(entry)
             fails = " / ".join(str(f) for _, f, _ in sig.distance)
             per = {n for *_, n in sig.distance}

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import csv
 import io
+import json
 import math
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
@@ -20,8 +21,8 @@ from pathlib import Path
 from sidiff.evaluation import wilson_interval
 from sidiff.paper import PAPER_TABLE_II, TABLE_I_ROWS, paper_row
 
-__all__ = ["PairedComparison", "Signatures", "distance_trend", "paired_comparison", "per_distance", "signatures",
-           "table_i", "table_ii", "write_tables"]
+__all__ = ["PairedComparison", "Signatures", "distance_trend", "load_results", "paired_comparison", "per_distance",
+           "signatures", "table_i", "table_ii", "write_tables"]
 
 _DISTANCE_DECIMALS = 4  # offsets are grouped by distance rounded to 0.1 mm
 
@@ -70,6 +71,23 @@ def paired_comparison(success_a: Sequence[bool], success_b: Sequence[bool]) -> P
     m, k = b + c, min(b, c)
     tail = sum(math.comb(m, i) for i in range(k + 1)) / 2.0**m if m else 1.0
     return PairedComparison(n, a, b, c, d, p1 - p2, (lo, hi), min(1.0, 2.0 * tail))
+
+
+def load_results(path: str | Path) -> tuple[Path, dict[str, dict]]:
+    """An evaluation's entries, keyed ``method/shape``, from its folder or its ``results.json`` (as
+    ``recipes/evaluate.py`` writes them). Returns the file read and the entries; a missing file, a file that is
+    not JSON or one that holds no entries raises an error naming it."""
+    p = Path(path)
+    p = p / "results.json" if p.is_dir() else p
+    if not p.is_file():
+        raise FileNotFoundError(f"{path}: no results.json (an evaluation folder or its results.json)")
+    try:
+        res = json.loads(p.read_text())
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"{p}: not a results file ({exc})") from exc
+    if not isinstance(res, dict) or not res:
+        raise ValueError(f"{p}: holds no evaluation entries")
+    return p, res
 
 
 def per_distance(entry: dict) -> list[tuple[float, int, int]]:

@@ -139,26 +139,15 @@ class Signatures:
     press: tuple[tuple[int, int], ...] | None
 
 
-def _fisher_two_sided(a: int, b: int, c: int, d: int) -> float:
-    """Two-sided Fisher exact p of the 2 x 2 table [[a, b], [c, d]] (the tables at most as likely as it)."""
-    row1, col1, n = a + b, a + c, a + b + c + d
-
-    def prob(k: int) -> float:
-        return math.comb(col1, k) * math.comb(n - col1, row1 - k) / math.comb(n, row1)
-
-    observed = prob(a)
-    lo, hi = max(0, row1 + col1 - n), min(row1, col1)
-    return min(1.0, sum(q for q in (prob(k) for k in range(lo, hi + 1)) if q <= observed * (1.0 + 1e-9)))
-
-
 def signatures(entry: dict) -> Signatures:
     """The failure spread of one evaluation entry (``results.json``'s ``offsets_m`` (T, 2) [m] in the hole
     frame, whose axes are the base frame's, ``success`` (T,), optional ``teacher_params``)."""
-    dist = per_distance(entry)
+    from scipy.stats import fisher_exact  # noqa: PLC0415
+
+    dist = tuple((d, n - k, n) for d, k, n in per_distance(entry))  # (distance, failures, trials)
     if not dist:
         raise ValueError(f"evaluation entry {entry.get('method')!r} on {entry.get('shape')!r} has no trials")
-    fails = [n - k for _, k, n in dist]
-    z, p = distance_trend(fails, [n for *_, n in dist], [d for d, *_ in dist])
+    z, p = distance_trend([f for _, f, _ in dist], [n for *_, n in dist], [d for d, *_ in dist])
     groups = {"x": [0, 0], "y": [0, 0], "diagonal": [0, 0]}
     for (x, y), ok in zip(entry["offsets_m"], entry["success"], strict=True):
         sector = round(math.degrees(math.atan2(y, x)) / 45.0) % 8  # the protocol's regions, 45 deg apart
@@ -166,7 +155,7 @@ def signatures(entry: dict) -> Signatures:
         g[0] += int(bool(ok))
         g[1] += 1
     (sx, nx), (sy, ny) = groups["x"], groups["y"]
-    dp = _fisher_two_sided(sx, nx - sx, sy, ny - sy) if nx and ny else 1.0
+    dp = float(fisher_exact([[sx, nx - sx], [sy, ny - sy]])[1]) if nx and ny else 1.0
     press = None
     params = entry.get("teacher_params")
     if params and "c" in params and len(set(params["c"])) > 1:  # Teacher-R draws c; Teacher-D's is fixed
@@ -176,7 +165,7 @@ def signatures(entry: dict) -> Signatures:
             thirds[k][0] += int(bool(ok))
             thirds[k][1] += 1
         press = tuple((a, b) for a, b in thirds)
-    return Signatures(distance=tuple((d, f, n) for (d, _, n), f in zip(dist, fails, strict=True)), trend_z=z,
+    return Signatures(distance=dist, trend_z=z,
                       trend_p=p, direction={k: (a, b) for k, (a, b) in groups.items()}, direction_p=dp,
                       press=press)
 

@@ -75,15 +75,23 @@ class RobotConfig:
     grasp_stiffness: float = 0.0
     grasp_damping: float = 0.05      # [N m s/rad]
     grasp_armature: float = 1.0e-4   # [kg m^2]: keeps the stiff tilt spring stable at the 1 ms step
+    #: Compliance of the grasp along the TCP's z axis [N/m] (the finger pads in shear); 0 = the peg does not
+    #: slide in the hand. Needs a compliant tilt (``grasp_stiffness > 0``).
+    grasp_slide_stiffness: float = 0.0
+    grasp_slide_damping: float = 20.0  # [N s/m]
     #: Torque limits of joints 1-7 [N m] (the Panda's datasheet); the controller clips its command to them.
     effort_limit: tuple[float, ...] = (87.0, 87.0, 87.0, 87.0, 12.0, 12.0, 12.0)
 
     def __post_init__(self) -> None:
         _positive("robot", armature=self.armature, finger_kp=self.finger_kp, finger_kd=self.finger_kd)
-        for name in ("grasp_stiffness", "grasp_damping", "grasp_armature"):
+        for name in ("grasp_stiffness", "grasp_damping", "grasp_armature", "grasp_slide_stiffness",
+                     "grasp_slide_damping"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
                 raise ValueError(f"robot.{name} must be a non-negative finite number, got {v!r}")
+        if self.grasp_slide_stiffness > 0 and self.grasp_stiffness <= 0:
+            raise ValueError(f"robot.grasp_slide_stiffness = {self.grasp_slide_stiffness} needs a compliant grasp "
+                             "tilt (robot.grasp_stiffness > 0)")
         _vector("robot", "effort_limit", self.effort_limit, 7)
         if len(self.home_q) != 7:
             raise ValueError(f"robot.home_q needs 7 joint angles, got {len(self.home_q)}")

@@ -175,7 +175,11 @@ def build_model(spec: ShapeSpec, cfg: SceneConfig, *, num_worlds: int = 1, devic
         tilt = [newton.ModelBuilder.JointDofConfig(axis=ax, stiffness=rc.grasp_stiffness, damping=rc.grasp_damping,
                                                    armature=rc.grasp_armature)
                 for ax in (newton.Axis.X, newton.Axis.Y)]
-        j = robot.add_joint_d6(tcp, holder, angular_axes=tilt, label="grasp", collision_filter_parent=True)
+        slide = ([newton.ModelBuilder.JointDofConfig(axis=newton.Axis.Z, stiffness=rc.grasp_slide_stiffness,
+                                                     damping=rc.grasp_slide_damping)]
+                 if rc.grasp_slide_stiffness > 0 else None)  # the peg slides along z_TCP in the finger pads
+        j = robot.add_joint_d6(tcp, holder, linear_axes=slide, angular_axes=tilt, label="grasp",
+                               collision_filter_parent=True)
         robot.joint_articulation[j] = robot.articulation_count - 1  # join the arm (its last joint is just before)
     if spec.kind == "box" and spec.tip_chamfer <= 0:
         hx, hy = spec.peg_half_widths()

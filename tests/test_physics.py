@@ -190,6 +190,10 @@ def test_joint_friction_is_felt_by_the_arm_but_not_by_the_wrist_sensor():
         RobotConfig(grasp_stiffness=float("nan"))
     with pytest.raises(ValueError, match="grasp_damping"):
         RobotConfig(grasp_damping=-0.1)
+    with pytest.raises(ValueError, match="grasp_slide_stiffness = 5000.0 needs a compliant grasp tilt"):
+        RobotConfig(grasp_stiffness=0.0, grasp_slide_stiffness=5000.0)
+    with pytest.raises(ValueError, match="grasp_slide_damping"):
+        RobotConfig(grasp_slide_damping=float("inf"))
 
 
 def test_joint_damping_slows_the_arm_and_is_not_an_external_wrench():

@@ -102,3 +102,37 @@ def test_joint_damping_reaches_both_backends():
     assert np.allclose(c_sim.backend.mj_model.dof_damping[:7], damping)
     w = w_sim.backend._solver.mjw_model.dof_damping.numpy()
     assert np.allclose(w.reshape(-1, w.shape[-1])[:, :7], damping)  # every world
+
+
+def test_grasp_slide_sags_and_presses_alike_on_both_backends():
+    """robot.grasp_slide_stiffness > 0: a third passive grasp dof, the peg sliding along z_TCP in the pads.
+    qpos() gives arm, fingers, slide, tilt on both backends; the peg hangs by m g / k before contact and is
+    pushed up into the hand when it presses on the rim."""
+    import dataclasses
+
+    from sidiff.config import load_scene_config
+    from sidiff.sim import PegInHoleSim
+
+    cfg = load_scene_config()
+    k = 5000.0
+    cfg = dataclasses.replace(cfg, robot=dataclasses.replace(cfg.robot, grasp_slide_stiffness=k))
+    off = torch.tensor([[0.0, 0.0], [0.003, 0.0]], dtype=torch.float64)
+    c_sim, w_sim = PegInHoleSim("cuboid", num_envs=2, scene_cfg=cfg), PegInHoleSimWarp(
+        "cuboid", num_envs=2, scene_cfg=cfg, device="cpu")
+    mass = float(c_sim.backend.mj_model.body_mass[-3])  # peg_body, before the two fingers
+    slides = []
+    for sim in (c_sim, w_sim):
+        sim.reset(off)
+        assert sim.qpos().shape == (2, 12)
+        for _ in range(40):
+            sim.policy_step(torch.zeros(2, 6, dtype=sim.p_des.dtype))
+        hang = sim.qpos()[:, 9].copy()
+        assert abs(hang[0] - mass * 9.81 / k) < 2e-6, hang   # over the hole: 0.28 mm of sag, +z_TCP (down)
+        assert hang[1] < hang[0]                                # on the rim it already rests on the surface
+        sim.shift_desired_along_z(-0.02)
+        for _ in range(60):
+            sim.policy_step(torch.zeros(2, 6, dtype=sim.p_des.dtype))
+        slides.append(sim.qpos()[:, 9])
+    sc, sw = slides
+    assert sc[1] < -1e-3                          # on the rim: the peg pushed more than 1 mm up into the pads
+    assert abs(sc - sw).max() < 2e-4, (sc, sw)     # MuJoCo C and MuJoCo Warp agree

@@ -20,12 +20,13 @@ Views: torch tensors of shape ``(num_envs, k)`` on :attr:`device` with :attr:`dt
 | ``contact_arm`` | 7 | joint torques of the contacts alone [N m] (``qfrc_constraint`` less the joints' friction) |
 | ``q_fingers``, ``qd_fingers``, ``bias_fingers`` | 2 | the two finger slides [m, m/s, N] |
 | ``tau_arm``, ``tau_fingers`` | 7, 2 | the core's joint torques for the step [N m, N] |
-| ``tau_grasp`` | 2 or 0 | torques on the grasp's tilt hinges [N m] (the preload of a grasp tilt, kept between steps) |
+| ``tau_grasp`` | 2 or 0 | torques on the grasp's tilt hinges [N m] (the preload of a grasp tilt; not the slide) |
 | ``q_raw``, ``qd_raw`` | nq | every coordinate in the backend's own order: for order-free checks only |
 
 The one documented coordinate layout of :meth:`qpos` (both backends): columns 0-6 the arm joints 1-7,
 7-8 the fingers, and with a compliant grasp (``robot.grasp_stiffness > 0``) 9-10 the peg's tilt about the
-TCP's x and y axes [rad]; ``nq`` is 9 or 11.
+TCP's x and y axes [rad]; with a grasp slide too (``robot.grasp_slide_stiffness > 0``) 9 is the peg's slide
+along z_TCP [m] and 10-11 the tilt. ``nq`` is 9, 11 or 12.
 """
 
 from __future__ import annotations
@@ -50,7 +51,7 @@ class PhysicsBackend(ABC):
 
     Attributes (set by every implementation): ``name`` (one of :data:`BACKENDS`), ``num_envs``, ``dt`` [s],
     ``device`` (torch device of the views), ``dtype`` (float64 on MuJoCo C, float32 on MuJoCo Warp),
-    ``nq`` (coordinates per world, 9 or 11), ``mj_model`` (the compiled host ``MjModel``, for inspection),
+    ``nq`` (coordinates per world, 9, 11 or 12), ``mj_model`` (the compiled host ``MjModel``, for inspection),
     the views of the module docstring, and ``graph_capable`` (True where :meth:`joined_capture` and
     :meth:`capture_physics` work: MuJoCo Warp on CUDA).
     """

@@ -587,7 +587,8 @@ class PegInHoleSim:
 
     def qpos(self) -> np.ndarray:
         """Coordinates of all worlds (num_envs, nq), a host copy, in the one layout of both backends: arm
-        joints 1-7 [rad], the two fingers [m], then (compliant grasp) the peg's tilt about x_TCP, y_TCP [rad]."""
+        joints 1-7 [rad], the two fingers [m], then (compliant grasp) the peg's slide along z_TCP [m] if it has
+        one and its tilt about x_TCP, y_TCP [rad]."""
         return self.backend.qpos()
 
 

@@ -59,14 +59,14 @@ class MujocoWarpBackend(PhysicsBackend):
         self._ctrl = self.model.control()
         nq = self.model.joint_coord_count // n
         nv = self.model.joint_dof_count // n
-        grasp = 2 if cfg.robot.grasp_stiffness > 0 else 0
+        grasp = (2 if cfg.robot.grasp_stiffness > 0 else 0) + (1 if cfg.robot.grasp_slide_stiffness > 0 else 0)
         if nq != 9 + grasp or nv != 9 + grasp:
             raise RuntimeError(f"expected {9 + grasp} coordinates per world (7 arm, 2 fingers, {grasp} grasp), "
                                f"got {nq}, {nv}")
         self.nq = nq
         to_t = wp.to_torch
         data = self._solver.mjw_data
-        # Newton's order (joint_q, joint_qd, joint_f: arm, fingers, grasp tilt) is the protocol's layout;
+        # Newton's order (joint_q, joint_qd, joint_f: arm, fingers, grasp slide, grasp tilt) is the protocol's layout;
         # MuJoCo's (qfrc_*: the tilt dofs under the hand, before the fingers) agrees on the arm only
         t_q = to_t(self._state.joint_q).view(n, nq)
         t_qd = to_t(self._state.joint_qd).view(n, nv)
@@ -92,7 +92,8 @@ class MujocoWarpBackend(PhysicsBackend):
         self.contact_arm, self.tau_arm = self._t_cons[:, :7], t_tau[:, :7]
         self.q_fingers, self.qd_fingers, self.bias_fingers = t_q[:, fs], t_qd[:, fs], t_bias[:, fbias]
         self.tau_fingers = t_tau[:, fs]
-        self.tau_grasp = t_tau[:, 9:11]  # Newton's order: the tilt hinges last (empty without a grasp)
+        # Newton's order: the tilt hinges last (empty without a grasp)
+        self.tau_grasp = t_tau[:, nq - 2:nq] if cfg.robot.grasp_stiffness > 0 else t_tau[:, 0:0]
         self._start_q = torch.zeros(n, nq, dtype=self.dtype, device=self.device)
         # the hole's geoms: MuJoCo Warp keeps geom poses per world, so a turned hole is a masked device write
         mjw = self._solver.mjw_model
@@ -140,8 +141,8 @@ class MujocoWarpBackend(PhysicsBackend):
         full = torch.zeros(n, self.nq, dtype=self.dtype, device=self.device)  # the grasp's tilt starts at 0
         full[:, :7] = q_arm.to(self.device, self.dtype)
         full[:, 7:9] = self.cfg.robot.finger_opening
-        if grasp_tilt is not None and self.nq == 11:
-            full[:, 9:11] = grasp_tilt.to(self.device, self.dtype)
+        if grasp_tilt is not None and self.tau_grasp.shape[1]:
+            full[:, self.nq - 2:] = grasp_tilt.to(self.device, self.dtype)
         m1 = mask.reshape(n, 1).to(self.device)
         self._start_q.copy_(torch.where(m1, full, self._start_q))
         self._t_q.copy_(torch.where(m1, full, self._t_q))

@@ -185,3 +185,29 @@ def test_a_staged_method_composes_two_methods_and_names_a_bad_half(tmp_path):
         td = env.step(td.set("action", a))["next"]
         modes |= set(td["mode"].reshape(-1).tolist())
     assert modes == {0, 1}                                              # the 60 ticks cross the switch
+
+
+def test_teacher_search_with_a_mode_free_checkpoints_insertion_is_the_papers_teacher_row(tmp_path):
+    """The paper's Teacher-R is Algorithm 1 followed by vanilla TacDiffusion (an insertion-only, mode-free
+    policy): ``teacher-r+CHECKPOINT`` runs Teacher-R's search, then the checkpoint in the insertion stage."""
+    from sidiff.checkpoint import save_checkpoint
+    from sidiff.diffusion import DiffusionConfig, ForceDiffusionPolicy
+    from sidiff.env import PegInHoleEnv
+    from sidiff.policies import make_policy, policy_schedule
+    from sidiff.teachers import SearchTeacher, StagedPolicy
+
+    ck = tmp_path / "tac"
+    save_checkpoint(ck, ForceDiffusionPolicy(DiffusionConfig(hidden_dim=16, use_mode=False)))
+    assert policy_schedule(ck) == "single_stage"                        # alone: TacDiffusion's one stage
+    assert policy_schedule(f"teacher-r+{ck}") == "two_stage"
+    env = PegInHoleEnv("cuboid", num_envs=1)
+    staged = make_policy(f"teacher-r+{ck}", env, seed=5)
+    assert isinstance(staged, StagedPolicy) and isinstance(staged.search.search, SearchTeacher)  # Teacher-R's
+    assert not isinstance(staged.insertion, StagedPolicy)               # the checkpoint's actor, not the wiggle
+    td = env.reset(TensorDict({"offset": torch.tensor([[0.0, 0.0]], dtype=torch.float64)}, [1]))
+    seen = []
+    for _ in range(40):
+        td = env.step(td.set("action", staged(td.copy())["action"]))["next"]
+        seen.append(int(td["mode"].reshape(-1)[0]))
+        assert bool(torch.isfinite(td["observation"]).all())
+    assert seen[0] == 0 and seen[-1] == 1                               # searched, then the checkpoint inserts

@@ -76,16 +76,15 @@ class MujocoCBackend(PhysicsBackend):
         self.contact_arm, self.tau_arm = t_cons[:, :7], t_tau[:, :7]
         self.q_fingers, self.qd_fingers, self.bias_fingers = t_q[:, fs], t_qd[:, fs], t_bias[:, fs]
         self.tau_fingers = t_tau[:, fs]
-        # the grasp's dofs under the hand, in the canonical layout's order: the slide along z_TCP (with a
-        # compliant slide, MuJoCo's dof 7), then the two tilt hinges (7, 8, or 8, 9 behind the slide)
-        rest = self._order[9:]
-        self._grasp_dof = [i for i in rest if m.jnt_type[m.dof_jntid[i]] == mujoco.mjtJoint.mjJNT_HINGE]
-        slide = [i for i in rest if m.jnt_type[m.dof_jntid[i]] == mujoco.mjtJoint.mjJNT_SLIDE]
-        first = 8 if slide else 7
-        if self._grasp_dof not in ([first, first + 1], []) or slide not in ([7], []) or (slide and not self._grasp_dof):
-            raise RuntimeError(f"expected the grasp's slide at dof 7 and its tilt at {first}, {first + 1}, got "
-                               f"slide {slide}, tilt {self._grasp_dof}")
-        self.tau_grasp = t_tau[:, first:first + 2] if self._grasp_dof else t_tau[:, 0:0]
+        # the grasp's dofs under the hand, in the canonical layout's order: the slide along z_TCP (MuJoCo's
+        # dof 7, with a grasp slide), then the two tilt hinges (7, 8, or 8, 9 behind the slide)
+        rc = cfg.robot
+        slide = [7] if rc.grasp_slide_stiffness > 0 else []
+        tilt = [7 + len(slide), 8 + len(slide)] if rc.grasp_stiffness > 0 else []
+        if self._order[9:] != slide + tilt:
+            raise RuntimeError(f"expected the grasp's dofs at {slide + tilt} (slide, tilt), got {self._order[9:]}")
+        self._grasp_dof = tilt
+        self.tau_grasp = t_tau[:, tilt[0]:tilt[-1] + 1] if tilt else t_tau[:, 0:0]
         # the hole: nominal geom poses, and per world the turned ones (written into the shared model before
         # each world's position stage while any world's hole is turned)
         self._hole = hole_geom_ids(m)

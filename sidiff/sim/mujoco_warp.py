@@ -67,7 +67,7 @@ class MujocoWarpBackend(PhysicsBackend):
         to_t = wp.to_torch
         data = self._solver.mjw_data
         # Newton's order (joint_q, joint_qd, joint_f: arm, fingers, grasp slide, grasp tilt) is the protocol's layout;
-        # MuJoCo's (qfrc_*: the tilt dofs under the hand, before the fingers) agrees on the arm only
+        # MuJoCo's (qfrc_*: the grasp's dofs under the hand, before the fingers) agrees on the arm only
         t_q = to_t(self._state.joint_q).view(n, nq)
         t_qd = to_t(self._state.joint_qd).view(n, nv)
         t_bias = to_t(data.qfrc_bias).view(n, nv)

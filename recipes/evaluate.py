@@ -43,7 +43,7 @@ from sidiff.env import SCHEDULES
 from sidiff.evaluation import run_trials
 from sidiff.figures import plot_heatmap
 from sidiff.placement import evaluation_grid
-from sidiff.policies import available_policies, is_checkpoint, split_staged
+from sidiff.policies import available_policies, checkpoint_sampling, is_checkpoint, split_staged
 from sidiff.report import write_tables
 from sidiff.shapes import load_shape
 
@@ -95,6 +95,9 @@ def main(argv: list[str] | None = None) -> dict:
                          "compile_ddpm; same draws, outputs equal to float rounding; about 20 s to compile per run)")
     ap.add_argument("--sampler-steps", type=positive_int, default=None,
                     help="steps of the ddim (default 10) or consistency (default 2) sampler")
+    ap.add_argument("--sampler-levels", type=non_negative_int, nargs="+", default=None, metavar="K",
+                    help="noise levels of the consistency sampler, instead of --sampler-steps: DDPM step indices "
+                         "decreasing from the top one, e.g. 49 6 (default: the checkpoint's own, docs/policy.md)")
     ap.add_argument("--eta", type=float, default=0.0,
                     help="ddim noise in [0, 1]: 0 deterministic, 1 the DDPM posterior's (default 0)")
     ap.add_argument("--out", default="outputs/eval", help="output folder (default outputs/eval)")
@@ -103,14 +106,17 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--no-progress", action="store_true", help="no progress bars")
     args = ap.parse_args(argv)
     try:
-        check_sampling(args.sampler, args.sampler_steps, args.eta)
+        check_sampling(args.sampler, args.sampler_steps, args.eta, levels=args.sampler_levels)
     except ValueError as exc:
-        ap.error(f"--sampler/--sampler-steps/--eta: {exc}")
+        ap.error(f"--sampler/--sampler-steps/--sampler-levels/--eta: {exc}")
     if args.sampler is None and args.eta != 0.0:  # the rest is check_sampling's
         ap.error("--eta applies to --sampler ddim")
     sampling = {"sampler": args.sampler, "steps": args.sampler_steps, "eta": args.eta}
+    if args.sampler_levels is not None:
+        sampling["levels"] = list(args.sampler_levels)
     if args.compile:
-        if args.sampler not in (None, "ddpm") or args.sampler_steps is not None or args.eta != 0.0:
+        if (args.sampler not in (None, "ddpm") or args.sampler_steps is not None or args.eta != 0.0
+                or args.sampler_levels is not None):
             ap.error("--compile runs the DDPM's own 50-step chain: leave --sampler/--sampler-steps/--eta unset")
         sampling["compile"] = True
     extra = {} if args.distances_mm is None else {"distances": tuple(d * 1e-3 for d in args.distances_mm)}
@@ -150,6 +156,9 @@ def main(argv: list[str] | None = None) -> dict:
                             "ci95": list(res.interval),
                             "reflex": res.reflex.tolist(), "blown_up": res.blown_up.tolist(),
                             "pose_error_rad": res.pose_error.tolist()}
+            run = checkpoint_sampling(method, sampling)
+            if run is not None:  # the sampler a diffusion checkpoint ran, its own settings resolved
+                results[key]["sampler_run"] = run
             if res.params is not None:  # a staged teacher's Algorithm 1 draws, trial by trial
                 results[key]["teacher_params"] = {k: v.tolist() for k, v in res.params.items()}
             succ_t = "-" if res.mean_success_time != res.mean_success_time else f"{res.mean_success_time:.2f}"

@@ -37,7 +37,8 @@ def main(argv: list[str] | None = None):
     ap.add_argument("--extend", action="store_true",
                     help="resume OUT/last with another --epochs: the cosine is re-planned over the new epochs")
     add_config_args(ap, TrainConfig, group="training")
-    add_config_args(ap, DiffusionConfig, group="policy", exclude=("num_modes",))
+    # sample_levels: a distilled policy's consistency levels; train.py makes a DDPM
+    add_config_args(ap, DiffusionConfig, group="policy", exclude=("num_modes", "sample_levels"))
     args = ap.parse_args(argv)
 
     pcfg = config_from_args(DiffusionConfig, args, **({"use_mode": False} if args.no_mode_embedding else {}))

@@ -96,7 +96,7 @@ def _meta(path: Path) -> tuple[dict, DiffusionConfig]:
     meta = read_meta(path)
     try:
         cfg = DiffusionConfig(**meta["policy"])
-    except (KeyError, TypeError) as exc:
+    except (KeyError, TypeError, ValueError) as exc:
         raise CheckpointError(f"{path}: bad policy config ({exc})") from exc
     return meta, cfg
 

@@ -73,6 +73,10 @@ class DiffusionConfig:
             search's large lateral forces and the insertion's small wiggle each fill the unit range; the
             observation keeps global statistics, since the history frame after a mode switch still holds
             the other mode's values; needs ``use_mode``).
+        sample_levels: a distilled policy's own consistency-sampler levels (DDPM step indices, strictly
+            decreasing from ``steps - 1``, e.g. ``(49, 6)``), used when it is sampled without ``steps`` or
+            ``levels``; ``None``: evenly spaced levels of a 2-step sampler, ``(49, 24)``
+            (:meth:`ForceDiffusionPolicy.consistency_steps`). Needs ``objective = "consistency"``.
     """
 
     arch: str = "fc"
@@ -87,6 +91,7 @@ class DiffusionConfig:
     heads: int = 4
     normalization: str = "global"
     objective: str = "ddpm"
+    sample_levels: tuple[int, ...] | None = None
 
     def __post_init__(self) -> None:
         if self.arch not in ("fc", "transformer"):
@@ -105,18 +110,58 @@ class DiffusionConfig:
             raise ValueError(f"objective must be 'ddpm' or 'consistency', got {self.objective!r}")
         if self.normalization == "per_mode" and not self.use_mode:
             raise ValueError("normalization='per_mode' needs use_mode=True (the mode picks the statistics)")
+        if self.sample_levels is not None:
+            if self.objective != "consistency":
+                raise ValueError(f"sample_levels={self.sample_levels!r} needs objective 'consistency', "
+                                 f"got {self.objective!r}")
+            object.__setattr__(self, "sample_levels", check_levels(self.sample_levels, self.steps, "sample_levels"))
 
     def to_dict(self) -> dict:
-        return asdict(self)
+        d = asdict(self)
+        if d["sample_levels"] is None:  # absent, as in the checkpoints written before the field
+            del d["sample_levels"]
+        else:
+            d["sample_levels"] = list(d["sample_levels"])
+        return d
+
+
+def check_levels(levels, n: int | None, name: str = "levels") -> tuple[int, ...]:
+    """The consistency sampler's ``levels`` as a tuple, checked: DDPM step indices, strictly decreasing to
+    a level >= 0, starting at ``n - 1`` for an ``n``-step schedule (the sampler starts from a_N ~ N(0, I),
+    read at the top level; not checked while ``n`` is None). Raises ``ValueError`` naming the bad value."""
+    try:
+        out = tuple(levels)
+    except TypeError:
+        raise ValueError(f"{name} must be a sequence of ints, got {levels!r}") from None
+    if not out or any(isinstance(k, bool) or not isinstance(k, int) for k in out):
+        raise ValueError(f"{name} must be a non-empty sequence of ints, got {levels!r}")
+    if n is not None and out[0] != n - 1:
+        raise ValueError(f"{name} must start at the top level {n - 1} of the {n}-step schedule (the sampler "
+                         f"starts from pure noise), got {list(out)}")
+    if any(b >= a for a, b in zip(out, out[1:], strict=False)) or out[-1] < 0:
+        raise ValueError(f"{name} must decrease strictly to a level >= 0, got {list(out)}")
+    return out
+
+
+def consistency_levels(cfg: DiffusionConfig, steps: int | None = None, levels=None) -> list[int]:
+    """The levels a consistency sampler of a policy with config ``cfg`` runs: ``levels`` if given (checked),
+    else ``steps`` evenly spaced ones, else the policy's own (``cfg.sample_levels``, or 2 evenly spaced)."""
+    if levels is not None:
+        return list(check_levels(levels, cfg.steps))
+    if steps is None and cfg.sample_levels is not None:
+        return list(cfg.sample_levels)
+    return ForceDiffusionPolicy.consistency_steps(steps or 2, cfg.steps)
 
 
 SAMPLERS = ("ddpm", "ddim", "consistency")
 
 
-def check_sampling(sampler: str | None, steps: int | None, eta: float, objective: str | None = None) -> str | None:
+def check_sampling(sampler: str | None, steps: int | None, eta: float, objective: str | None = None,
+                   levels=None, n: int | None = None) -> str | None:
     """Raise ``ValueError`` naming a bad sampler setting (those of :meth:`ForceDiffusionPolicy.sample`);
-    with ``objective`` (the policy's) also a sampler that does not fit the policy. Returns the sampler that
-    runs: ``sampler``, or for ``None`` the policy's own (``None`` while ``objective`` is not given)."""
+    with ``objective`` (the policy's) also a sampler that does not fit the policy, and with ``n`` (its DDPM
+    steps) consistency ``levels`` outside its schedule. Returns the sampler that runs: ``sampler``, or for
+    ``None`` the policy's own (``None`` while ``objective`` is not given)."""
     if sampler is not None and sampler not in SAMPLERS:
         raise ValueError(f"sampler must be one of {SAMPLERS} (or None: the policy's own), got {sampler!r}")
     if objective == "consistency" and sampler not in (None, "consistency"):
@@ -134,6 +179,12 @@ def check_sampling(sampler: str | None, steps: int | None, eta: float, objective
         raise ValueError(f"steps must be a positive int, got {steps!r}")
     if not 0.0 <= eta <= 1.0:
         raise ValueError(f"eta must lie in [0, 1], got {eta!r}")
+    if levels is not None:
+        if sampler not in (None, "consistency") or own not in (None, "consistency"):
+            raise ValueError(f"levels={levels!r} apply to the consistency sampler, got sampler {own or sampler!r}")
+        if steps is not None:
+            raise ValueError(f"give steps or levels, not both (steps={steps!r}, levels={levels!r})")
+        check_levels(levels, n)
     return own
 
 
@@ -375,14 +426,18 @@ class ForceDiffusionPolicy(nn.Module):
 
     @staticmethod
     def consistency_steps(steps: int, n: int) -> list[int]:
-        """The noise levels (DDPM step indices, decreasing from ``n - 1``) of a ``steps``-step consistency
-        sampler: ``steps`` = 1 [49], 2 [49, 24], 4 [49, 37, 24, 12] for ``n`` = 50."""
+        """The evenly spaced noise levels (DDPM step indices, decreasing from ``n - 1``) of a ``steps``-step
+        consistency sampler: ``steps`` = 1 [49], 2 [49, 24], 4 [49, 37, 24, 12] for ``n`` = 50."""
         return [round((n - 1) * (1 - i / steps)) for i in range(steps)]
+
+    def sampling_levels(self, steps: int | None = None, levels=None) -> list[int]:
+        """The levels the consistency sampler runs (:func:`consistency_levels` of this policy's config)."""
+        return consistency_levels(self.cfg, steps, levels)
 
     @torch.no_grad()
     def sample(self, obs: torch.Tensor, mode: torch.Tensor | None = None, *, sampler: str | None = None,
                steps: int | None = None, generator: torch.Generator | RowGenerators | None = None,
-               validate: bool = True, eta: float = 0.0, clip: bool = True) -> torch.Tensor:
+               validate: bool = True, eta: float = 0.0, clip: bool = True, levels=None) -> torch.Tensor:
         """Denoise a_N ~ N(0, I) to a_0 (Eq. 8) and return F_ff (B, 6), clipped to the demonstrated range
         of each row's mode unless ``clip`` is off (:meth:`to_action`).
 
@@ -392,6 +447,8 @@ class ForceDiffusionPolicy(nn.Module):
                 ``steps``-step sampler, default 2: a_0 = f(a_N); then per level k, a_k = q(a_k | a_0) with
                 fresh noise and a_0 = f(a_k)). ``None``: the policy's own (``"consistency"`` for a distilled
                 policy, else ``"ddpm"``).
+            levels: the consistency sampler's levels k (instead of ``steps``; :meth:`sampling_levels`):
+                strictly decreasing from ``cfg.steps - 1``, e.g. ``(49, 6)``. Default: the policy's own.
             eta: the DDIM chain's noise: 0 deterministic (the probability-flow chain), 1 the DDPM
                 posterior's noise on the respaced steps (with ``steps`` = 50: the DDPM chain with the
                 posterior variance beta~ instead of ``"ddpm"``'s beta).
@@ -399,7 +456,7 @@ class ForceDiffusionPolicy(nn.Module):
                 :class:`RowGenerators` (row i's noise from its own generator).
             validate: check shapes and mode values (a host sync; off inside CUDA-graph capture).
         """
-        sampler = check_sampling(sampler, steps, eta, self.cfg.objective)
+        sampler = check_sampling(sampler, steps, eta, self.cfg.objective, levels, self.cfg.steps)
         obs_n, mode = self._inputs(obs, mode, validate)
         prepared = self.net.prepare(self.net.condition(obs_n, mode))
         b = obs_n.shape[0]
@@ -417,8 +474,7 @@ class ForceDiffusionPolicy(nn.Module):
                 return self.net.step(prepared, a_k, torch.full((b,), k, device=a_k.device, dtype=torch.long))
         if sampler == "consistency":  # a <- f(a, k) of a0_estimate(), on the fused FC steps
             sa, s1 = sch.host["sqrt_abar"], sch.host["sqrt_1m_abar"]
-            levels = self.consistency_steps(steps or 2, self.cfg.steps)
-            for i, k in enumerate(levels):
+            for i, k in enumerate(self.sampling_levels(steps, levels)):
                 if i > 0:
                     a = sa[k] * a + s1[k] * _randn(tuple(a.shape), a.device, generator)
                 a = (a - s1[k] * eps_at(a, k)) / sa[k]
@@ -475,9 +531,10 @@ class ForceDiffusionPolicy(nn.Module):
 class _Sampling(nn.Module):
     """``policy.sample`` with fixed sampler settings as a ``forward`` (observation, mode) -> F_ff."""
 
-    def __init__(self, policy: ForceDiffusionPolicy, sampler: str | None, steps: int | None, eta: float) -> None:
+    def __init__(self, policy: ForceDiffusionPolicy, sampler: str | None, steps: int | None, eta: float,
+                 levels=None) -> None:
         super().__init__()
-        self.policy, self.kwargs = policy, {"sampler": sampler, "steps": steps, "eta": eta}
+        self.policy, self.kwargs = policy, {"sampler": sampler, "steps": steps, "eta": eta, "levels": levels}
 
     def forward(self, observation: torch.Tensor, mode: torch.Tensor | None = None) -> torch.Tensor:
         return self.policy.sample(observation, mode, **self.kwargs).to(observation.dtype)
@@ -530,21 +587,22 @@ def trial_sampling_seed(seed: int, trial: int) -> int:
 
 
 def make_actor(policy: ForceDiffusionPolicy, *, sampler: str | None = None, steps: int | None = None,
-               eta: float = 0.0, compile: bool = False, per_trial: tuple[int, float] | None = None):
+               eta: float = 0.0, compile: bool = False, per_trial: tuple[int, float] | None = None, levels=None):
     """Wrap the policy as a ``TensorDictModule``: in_keys (``observation``, ``mode``) -> ``action``,
-    usable as the policy of a ``torchrl.collectors.Collector``. ``sampler``, ``steps`` and ``eta`` are
-    those of :meth:`ForceDiffusionPolicy.sample` (default: the policy's own, for a DDPM the paper's 50-step
-    chain). ``compile``: run that 50-step chain through :func:`compile_ddpm` (FC DDPM only; the same draws
-    from torch's RNG, outputs equal to float rounding; the first tick compiles). ``per_trial``:
+    usable as the policy of a ``torchrl.collectors.Collector``. ``sampler``, ``steps``, ``eta`` and
+    ``levels`` are those of :meth:`ForceDiffusionPolicy.sample` (default: the policy's own, for a DDPM the
+    paper's 50-step chain). ``compile``: run that 50-step chain through :func:`compile_ddpm` (FC DDPM only;
+    the same draws from torch's RNG, outputs equal to float rounding; the first tick compiles). ``per_trial``:
     ``(seed, tick_dt)``: draw each trial's noise from its own generator (:class:`PerTrialSampling`; CPU
     only; in_keys then add ``trial`` and ``time``) instead of torch's RNG."""
     from tensordict.nn import TensorDictModule  # noqa: PLC0415
 
-    check_sampling(sampler, steps, eta, policy.cfg.objective)  # at construction, not at the first tick
+    check_sampling(sampler, steps, eta, policy.cfg.objective, levels, policy.cfg.steps)  # now, not at a tick
     in_keys = ["observation", "mode"] if policy.cfg.use_mode else ["observation"]
     own = sampler is None or (sampler == "ddpm" and policy.cfg.objective == "ddpm")
     if compile:
-        if not (own and (steps, eta) == (None, 0.0) and policy.cfg.objective == "ddpm" and policy.cfg.arch == "fc"):
+        if not (own and (steps, eta, levels) == (None, 0.0, None) and policy.cfg.objective == "ddpm"
+                and policy.cfg.arch == "fc"):
             raise ValueError(f"compile=True runs the FC DDPM's own 50-step chain; got arch={policy.cfg.arch!r}, "
                              f"objective={policy.cfg.objective!r}, sampler={sampler!r}, steps={steps!r}, eta={eta!r}")
     if per_trial is not None:
@@ -555,7 +613,8 @@ def make_actor(policy: ForceDiffusionPolicy, *, sampler: str | None = None, step
                 return chain(obs, mode, generator=generator)
         else:
             def sample(obs, mode, generator):
-                return policy.sample(obs, mode, generator=generator, sampler=sampler, steps=steps, eta=eta)
+                return policy.sample(obs, mode, generator=generator, sampler=sampler, steps=steps, eta=eta,
+                                     levels=levels)
         seed, tick_dt = per_trial
         module = PerTrialSampling(policy, seed, tick_dt, sample)
         if not policy.cfg.use_mode:
@@ -563,7 +622,8 @@ def make_actor(policy: ForceDiffusionPolicy, *, sampler: str | None = None, step
         return TensorDictModule(module, in_keys=in_keys + ["trial", "time"], out_keys=["action"])
     if compile:
         return TensorDictModule(_Compiled(policy), in_keys=in_keys, out_keys=["action"])
-    module = policy if own and (steps, eta) == (None, 0.0) else _Sampling(policy, sampler, steps, eta)
+    plain = own and (steps, eta, levels) == (None, 0.0, None)
+    module = policy if plain else _Sampling(policy, sampler, steps, eta, levels)
     return TensorDictModule(module, in_keys=in_keys, out_keys=["action"])
 
 

@@ -36,7 +36,7 @@ from typing import Any
 from sidiff.env import SCHEDULES
 
 __all__ = ["PolicyEntry", "register_policy", "available_policies", "policy_schedule", "make_policy",
-           "is_checkpoint", "is_onnx", "split_staged"]
+           "is_checkpoint", "is_onnx", "split_staged", "checkpoint_sampling"]
 
 
 @dataclass(frozen=True)
@@ -137,6 +137,36 @@ def _checkpoint_schedule(path: Path) -> str:
 
 
 _COMPILED: dict[tuple, object] = {}
+
+
+def checkpoint_sampling(name: str | Path, sampling: dict | None = None) -> dict | None:
+    """The sampler a diffusion checkpoint ``name`` runs under the settings ``sampling`` (those of
+    :func:`make_policy`), resolved: ``{"sampler": ..., "steps": ...}`` for the DDPM and DDIM chains,
+    ``{"sampler": "consistency", "levels": [...]}`` for a distilled one (its own levels included). ``None``
+    for any other method; a staged method ``SEARCH+INSERTION`` gives ``{"search": ..., "insertion": ...}``
+    when either half is a diffusion checkpoint."""
+    name = _canonical(name)
+    staged = split_staged(name)
+    if staged is not None:
+        halves = [checkpoint_sampling(half, sampling) for half in staged]
+        return None if halves == [None, None] else dict(zip(("search", "insertion"), halves, strict=True))
+    if not is_checkpoint(name):
+        return None
+    from sidiff.checkpoint import read_config  # noqa: PLC0415
+    from sidiff.diffusion import check_sampling, consistency_levels  # noqa: PLC0415
+    from sidiff.forge import is_forge_checkpoint  # noqa: PLC0415
+
+    if is_forge_checkpoint(name):
+        return None
+    s = dict(sampling or {})
+    cfg = read_config(name)
+    steps, eta, levels = s.get("steps"), s.get("eta", 0.0), s.get("levels")
+    sampler = check_sampling(s.get("sampler"), steps, eta, cfg.objective, levels, cfg.steps)
+    if sampler == "consistency":
+        return {"sampler": sampler, "levels": consistency_levels(cfg, steps, levels)}
+    if sampler == "ddim":
+        return {"sampler": sampler, "steps": steps or 10, "eta": eta}
+    return {"sampler": sampler, "steps": cfg.steps}
 
 
 def make_policy(name: str | Path, env, *, seed: int = 0, sampling: dict | None = None,

@@ -60,12 +60,13 @@ def test_distillation_resumes_exactly_and_keeps_its_settings(tmp_path):
     assert any(not torch.equal(a, b) for a, b in zip(student.state_dict().values(), teacher.state_dict().values(),
                                                      strict=True))
     obs, mode = synthetic_two_mode(8, seed=3)["observation"], torch.zeros(8, dtype=torch.long)
-    for k in (1, 2, 4):  # the sampler's fused FC steps are the textbook chain of consistency()
-        fast = student.sample(obs, mode, steps=k, generator=torch.Generator().manual_seed(k), clip=False)
+    runs = [({"steps": k}, student.consistency_steps(k, student.cfg.steps)) for k in (1, 2, 4)]
+    runs += [({"levels": (49, 6)}, [49, 6]), ({"levels": [49, 30, 3]}, [49, 30, 3])]
+    for k, (kwargs, levels) in enumerate(runs):  # the sampler's fused FC steps are the textbook chain
+        fast = student.sample(obs, mode, **kwargs, generator=torch.Generator().manual_seed(k), clip=False)
         g = torch.Generator().manual_seed(k)
         obs_n, m = student._inputs(obs, mode)
         host = student.schedule.host
-        levels = student.consistency_steps(k, student.cfg.steps)
 
         def f(a_k, lv, o=obs_n, md=m):
             return student.a0_estimate(o, md, a_k, torch.full((8,), lv, dtype=torch.long))
@@ -75,12 +76,55 @@ def test_distillation_resumes_exactly_and_keeps_its_settings(tmp_path):
             for lv in levels[1:]:
                 a0 = f(host["sqrt_abar"][lv] * a0 + host["sqrt_1m_abar"][lv] * torch.randn(8, 6, generator=g), lv)
         mean, std = student._act_stats(m)
-        assert torch.allclose(fast, a0 * std + mean, atol=1e-4), k
+        assert torch.allclose(fast, a0 * std + mean, atol=1e-4), kwargs
     actor = make_actor(student)  # its own sampler by default
     from tensordict import TensorDict
 
     out = actor(TensorDict({"observation": obs, "mode": mode[:, None]}, [8]))
     assert out["action"].shape == (8, 6) and bool(torch.isfinite(out["action"]).all())
+
+
+def test_consistency_levels_are_checked_and_a_checkpoint_keeps_its_own(tmp_path):
+    from sidiff.checkpoint import CheckpointError, save_checkpoint
+    from sidiff.diffusion import check_levels
+
+    assert check_levels([49, 6], 50) == (49, 6)
+    for bad, match in (([48, 6], "start at the top level 49"), ([49, 49], "decrease strictly"),
+                       ([49, -2], "decrease strictly"), ([], "non-empty"), ([49, 6.0], "non-empty"),
+                       (7, "sequence of ints")):
+        with pytest.raises(ValueError, match=match):
+            check_levels(bad, 50)
+    with pytest.raises(ValueError, match="not both"):
+        check_sampling(None, 2, 0.0, "consistency", levels=[49, 6])
+    with pytest.raises(ValueError, match="apply to the consistency sampler, got sampler 'ddpm'"):
+        check_sampling(None, None, 0.0, "ddpm", levels=[49, 6])
+    with pytest.raises(ValueError, match="apply to the consistency sampler, got sampler 'ddim'"):
+        check_sampling("ddim", None, 0.0, levels=[49, 6])
+    with pytest.raises(ValueError, match="needs objective 'consistency'"):
+        DiffusionConfig(sample_levels=(49, 6))
+    with pytest.raises(ValueError, match="sample_levels must start at the top level 9"):
+        DiffusionConfig(steps=10, objective="consistency", sample_levels=(49, 6))
+    assert "sample_levels" not in DiffusionConfig().to_dict()  # the older checkpoints' config, unchanged
+
+    cfg = DiffusionConfig(hidden_dim=32, objective="consistency", sample_levels=[49, 6])
+    assert cfg.sample_levels == (49, 6) and cfg.to_dict()["sample_levels"] == [49, 6]
+    torch.manual_seed(0)
+    student = ForceDiffusionPolicy(cfg)
+    save_checkpoint(tmp_path / "s", student)
+    loaded, _ = load_checkpoint(tmp_path / "s")
+    assert loaded.cfg.sample_levels == (49, 6) and loaded.sampling_levels() == [49, 6]
+    assert loaded.sampling_levels(steps=2) == [49, 24] and loaded.sampling_levels(levels=[49, 3]) == [49, 3]
+    obs, mode = synthetic_two_mode(8, seed=3)["observation"], torch.zeros(8, dtype=torch.long)
+
+    def draw(**kw):
+        return loaded.sample(obs, mode, generator=torch.Generator().manual_seed(1), **kw)
+
+    assert torch.equal(draw(), draw(levels=[49, 6])) and not torch.equal(draw(), draw(steps=2))
+    meta = json.loads((tmp_path / "s" / "config.json").read_text())
+    meta["policy"]["sample_levels"] = [40, 6]
+    (tmp_path / "s" / "config.json").write_text(json.dumps(meta))
+    with pytest.raises(CheckpointError, match=r"s: bad policy config .*top level 49.*\[40, 6\]"):
+        load_checkpoint(tmp_path / "s")
 
 
 @pytest.mark.slow

@@ -333,7 +333,10 @@ def test_the_shipped_distilled_checkpoint_is_its_teachers_network_with_its_own_s
     assert pol.cfg.objective == "consistency" and meta["provenance"]["teacher"] == f"checkpoints/{teacher_name}"
     assert meta["provenance"]["data"] == teacher_meta["provenance"]["data"]
     assert meta["train"]["mode_counts"] == teacher_meta["train"]["mode_counts"]
-    assert {**pol.cfg.to_dict(), "objective": "ddpm"} == teacher.cfg.to_dict()
+    student = pol.cfg.to_dict()
+    own = student.pop("sample_levels", None)  # the student's own consistency levels, where chosen
+    assert {**student, "objective": "ddpm"} == teacher.cfg.to_dict()
+    assert own == ([49, 6] if teacher_name == "sidiff-cuboid-offaxis" else None)
     assert torch.equal(pol.act_mean, teacher.act_mean) and torch.equal(pol.obs_std, teacher.obs_std)
     assert policy_schedule(CHECKPOINTS / name) == "two_stage"
     td = TensorDict({"observation": torch.randn(2, 36), "mode": torch.tensor([[0], [1]])}, [2])

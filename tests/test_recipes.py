@@ -95,6 +95,8 @@ def test_main_job_evaluates_the_shipped_checkpoint(tmp_path):
                                   "--max-time", "0.3", "--num-envs", "1", "--record", "1", "--out", str(tmp_path),
                                   "--no-progress"])
     assert res["ours/cuboid"]["trials"] == 1 and res["ours/cuboid"]["source"] == str(ckpt)
+    # its own sampler: two consistency steps at levels 49 and 6 (its config's sample_levels)
+    assert res["ours/cuboid"]["sampler_run"] == {"sampler": "consistency", "levels": [49, 6]}
     paper_row = "| cuboid | 0.1 | ours | paper | 24/24 | 23/24 | 23/24 | 22/24 | 95.8 |"
     assert paper_row in (tmp_path / "table1.md").read_text()
     assert (tmp_path / "heatmap_ours_cuboid.png").stat().st_size > 1000
@@ -119,6 +121,7 @@ def test_evaluate_recipe_sampler_flags(tmp_path, monkeypatch):
                                   "--sampler", "ddim", "--sampler-steps", "4", "--eta", "1"])
     assert seen and set(seen) == {("ddim", 4, 1.0)}
     assert res["ddim/cuboid"]["sampling"] == {"sampler": "ddim", "steps": 4, "eta": 1.0}
+    assert res["ddim/cuboid"]["sampler_run"] == {"sampler": "ddim", "steps": 4, "eta": 1.0}
     for bad in (["--eta", "2", "--sampler", "ddim"], ["--eta", "0.5"], ["--sampler", "ddpm", "--sampler-steps", "2"],
                 ["--sampler", "consistency", "--eta", "1"]):
         with pytest.raises(SystemExit) as e:
@@ -157,15 +160,28 @@ def test_evaluate_recipe_runs_a_distilled_checkpoint_with_its_own_sampler(tmp_pa
     real = diffusion.ForceDiffusionPolicy.sample
 
     def spy(self, obs, mode=None, **kw):
-        seen.append((self.cfg.objective, kw.get("sampler"), kw.get("steps")))
+        seen.append((self.cfg.objective, kw.get("sampler"), kw.get("steps"), tuple(kw.get("levels") or ())))
         return real(self, obs, mode, **kw)
 
     monkeypatch.setattr(diffusion.ForceDiffusionPolicy, "sample", spy)
     common = ["--trials", "1", "--regions", "1", "--distances-mm", "2", "--max-time", "0.05", "--num-envs", "1",
               "--out", str(tmp_path / "ev"), "--no-progress"]
     res = _load("evaluate").main(["--method", f"cm={tmp_path / 'cm' / 'last'}", *common, "--sampler-steps", "4"])
-    assert seen and set(seen) == {("consistency", None, 4)}
+    assert seen and set(seen) == {("consistency", None, 4, ())}
     assert res["cm/cuboid"]["sampling"]["steps"] == 4
+    assert res["cm/cuboid"]["sampler_run"] == {"sampler": "consistency", "levels": [49, 37, 24, 12]}
+    seen.clear()
+    res = _load("evaluate").main(["--method", f"cm={tmp_path / 'cm' / 'last'}", *common, "--sampler-levels", "49", "6"])
+    assert seen and set(seen) == {("consistency", None, None, (49, 6))}
+    assert res["cm/cuboid"]["sampling"]["levels"] == [49, 6]
+    assert res["cm/cuboid"]["sampler_run"] == {"sampler": "consistency", "levels": [49, 6]}
+    for bad in (["--sampler-levels", "49", "6", "--sampler-steps", "2"], ["--sampler-levels", "6", "49"],
+                ["--sampler-levels", "49", "6", "--sampler", "ddim"], ["--sampler-levels", "49", "-1"]):
+        with pytest.raises(SystemExit) as e:
+            _load("evaluate").main(["--method", f"cm={tmp_path / 'cm' / 'last'}", *common, *bad])
+        assert e.value.code == 2
+    with pytest.raises(ValueError, match=r"top level 49 .*\[48, 6\]"):  # the checkpoint's schedule, named
+        _load("evaluate").main(["--method", f"cm={tmp_path / 'cm' / 'last'}", *common, "--sampler-levels", "48", "6"])
     with pytest.raises(ValueError, match="consistency"):
         _load("evaluate").main(["--method", f"cm={tmp_path / 'cm' / 'last'}", *common, "--sampler", "ddim"])
 

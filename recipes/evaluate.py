@@ -117,7 +117,8 @@ def main(argv: list[str] | None = None) -> dict:
     if args.compile:
         if (args.sampler not in (None, "ddpm") or args.sampler_steps is not None or args.eta != 0.0
                 or args.sampler_levels is not None):
-            ap.error("--compile runs the DDPM's own 50-step chain: leave --sampler/--sampler-steps/--eta unset")
+            ap.error("--compile runs the DDPM's own 50-step chain: leave --sampler/--sampler-steps/--sampler-levels/"
+                     "--eta unset")
         sampling["compile"] = True
     extra = {} if args.distances_mm is None else {"distances": tuple(d * 1e-3 for d in args.distances_mm)}
     protocol = config_from_args(ProtocolConfig, args, base=load_protocol_config(), **extra)

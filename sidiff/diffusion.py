@@ -144,16 +144,18 @@ def check_levels(levels, n: int | None, name: str = "levels") -> tuple[int, ...]
 
 
 def consistency_levels(cfg: DiffusionConfig, steps: int | None = None, levels=None) -> list[int]:
-    """The levels a consistency sampler of a policy with config ``cfg`` runs: ``levels`` if given (checked),
-    else ``steps`` evenly spaced ones, else the policy's own (``cfg.sample_levels``, or 2 evenly spaced)."""
+    """The levels a consistency sampler of a policy with config ``cfg`` runs: ``levels`` if given (as
+    :func:`check_sampling` has checked them), else ``steps`` evenly spaced ones, else the policy's own
+    (``cfg.sample_levels``, or 2 evenly spaced)."""
     if levels is not None:
-        return list(check_levels(levels, cfg.steps))
+        return list(levels)
     if steps is None and cfg.sample_levels is not None:
         return list(cfg.sample_levels)
     return ForceDiffusionPolicy.consistency_steps(steps or 2, cfg.steps)
 
 
 SAMPLERS = ("ddpm", "ddim", "consistency")
+DDIM_STEPS = 10  #: the ddim sampler's steps when none are given
 
 
 def check_sampling(sampler: str | None, steps: int | None, eta: float, objective: str | None = None,
@@ -180,8 +182,8 @@ def check_sampling(sampler: str | None, steps: int | None, eta: float, objective
     if not 0.0 <= eta <= 1.0:
         raise ValueError(f"eta must lie in [0, 1], got {eta!r}")
     if levels is not None:
-        if sampler not in (None, "consistency") or own not in (None, "consistency"):
-            raise ValueError(f"levels={levels!r} apply to the consistency sampler, got sampler {own or sampler!r}")
+        if own not in (None, "consistency"):
+            raise ValueError(f"levels={levels!r} apply to the consistency sampler, got sampler {own!r}")
         if steps is not None:
             raise ValueError(f"give steps or levels, not both (steps={steps!r}, levels={levels!r})")
         check_levels(levels, n)
@@ -431,7 +433,9 @@ class ForceDiffusionPolicy(nn.Module):
         return [round((n - 1) * (1 - i / steps)) for i in range(steps)]
 
     def sampling_levels(self, steps: int | None = None, levels=None) -> list[int]:
-        """The levels the consistency sampler runs (:func:`consistency_levels` of this policy's config)."""
+        """The levels the consistency sampler runs (:func:`consistency_levels` of this policy's config),
+        ``levels`` checked against its schedule."""
+        check_sampling("consistency", steps, 0.0, levels=levels, n=self.cfg.steps)
         return consistency_levels(self.cfg, steps, levels)
 
     @torch.no_grad()
@@ -474,7 +478,7 @@ class ForceDiffusionPolicy(nn.Module):
                 return self.net.step(prepared, a_k, torch.full((b,), k, device=a_k.device, dtype=torch.long))
         if sampler == "consistency":  # a <- f(a, k) of a0_estimate(), on the fused FC steps
             sa, s1 = sch.host["sqrt_abar"], sch.host["sqrt_1m_abar"]
-            for i, k in enumerate(self.sampling_levels(steps, levels)):
+            for i, k in enumerate(consistency_levels(self.cfg, steps, levels)):  # checked above
                 if i > 0:
                     a = sa[k] * a + s1[k] * _randn(tuple(a.shape), a.device, generator)
                 a = (a - s1[k] * eps_at(a, k)) / sa[k]
@@ -491,7 +495,7 @@ class ForceDiffusionPolicy(nn.Module):
                 if k > 0:
                     a.add_(z[k], alpha=sigma[k])
         else:  # ddim
-            ks = torch.linspace(self.cfg.steps - 1, 0, steps or 10).round().long().tolist()
+            ks = torch.linspace(self.cfg.steps - 1, 0, steps or DDIM_STEPS).round().long().tolist()
             abar, sa, s1 = sch.host["alpha_bar"], sch.host["sqrt_abar"], sch.host["sqrt_1m_abar"]
             for i, k in enumerate(ks):
                 eps = eps_at(a, k)

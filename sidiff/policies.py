@@ -153,7 +153,7 @@ def checkpoint_sampling(name: str | Path, sampling: dict | None = None) -> dict 
     if not is_checkpoint(name):
         return None
     from sidiff.checkpoint import read_config  # noqa: PLC0415
-    from sidiff.diffusion import check_sampling, consistency_levels  # noqa: PLC0415
+    from sidiff.diffusion import DDIM_STEPS, check_sampling, consistency_levels  # noqa: PLC0415
     from sidiff.forge import is_forge_checkpoint  # noqa: PLC0415
 
     if is_forge_checkpoint(name):
@@ -165,7 +165,7 @@ def checkpoint_sampling(name: str | Path, sampling: dict | None = None) -> dict 
     if sampler == "consistency":
         return {"sampler": sampler, "levels": consistency_levels(cfg, steps, levels)}
     if sampler == "ddim":
-        return {"sampler": sampler, "steps": steps or 10, "eta": eta}
+        return {"sampler": sampler, "steps": steps or DDIM_STEPS, "eta": eta}
     return {"sampler": sampler, "steps": cfg.steps}
 
 

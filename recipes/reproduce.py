@@ -15,7 +15,9 @@ resumable: run the same command again after a kill (or split a long run into job
 The FORGE baseline (``forge``: recipes/train_rl.py, docs/forge.md) is a method of the ``paper`` preset and
 joins any preset with ``--forge``. ``--distill`` adds ``ours-distilled`` (not in the paper): ``ours`` distilled
 into the 2-step consistency sampler (recipes/distill.py, docs/policy.md) in the train stage and evaluated as a
-method of Table I. The ``quick`` preset's counts are small (stated in its table's header):
+method of Table I; ``--tune-levels`` then chooses its sampler's second level on validation trials (seed
+SEED + 1000, the preset's trial count; recipes/tune_levels.py, OUT/levels/) and writes it into the checkpoint
+before the evaluation. The ``quick`` preset's counts are small (stated in its table's header):
 it shows the pipeline, not the paper's figures.
 """
 
@@ -115,8 +117,13 @@ def main(argv: list[str] | None = None) -> dict:
                          "(not in the paper)")
     ap.add_argument("--distill-epochs", type=positive_int, default=None,
                     help="override the preset's distillation epochs")
+    ap.add_argument("--tune-levels", action="store_true",
+                    help="with --distill: choose the distilled sampler's second level on validation trials "
+                         "(recipes/tune_levels.py, seed SEED + 1000) and write it into its checkpoint")
     ap.add_argument("--no-progress", action="store_true", help="no progress bars in any stage")
     args = ap.parse_args(argv)
+    if args.tune_levels and not args.distill:
+        ap.error("--tune-levels chooses the levels of the distilled policy: add --distill")
     p = PRESETS[args.preset]
     over = {k: getattr(args, k) for k in ("epochs", "search_trials", "insertion_trials", "trials")
             if getattr(args, k) is not None}
@@ -158,6 +165,14 @@ def main(argv: list[str] | None = None) -> dict:
                       str(out / "demos_r"), "--out", str(out / "runs" / DISTILLED), "--epochs", str(p.distill_epochs),
                       "--batch-size", str(p.batch_size), "--seed", str(args.seed), "--device", args.device,
                       *quiet], log)
+                if args.tune_levels:
+                    dist = ["--distances-mm", *map(str, args.distances_mm)] if args.distances_mm else []
+                    if args.max_time is not None:
+                        dist += ["--max-time", str(args.max_time)]
+                    _run([str(HERE / "tune_levels.py"), "--checkpoint", str(out / "runs" / DISTILLED / "last"),
+                          "--seed", str(args.seed + 1000), "--trials", str(p.trials), "--regions", str(args.regions),
+                          "--num-envs", str(p.eval_envs), "--device", args.device, "--out", str(out / "levels"),
+                          "--write", *quiet, *dist], log)
             if "forge" in p.methods:
                 envs, horizon, iters = p.rl
                 _run([str(HERE / "train_rl.py"), "--out", str(out / "runs" / "forge"), "--num-envs", str(envs),

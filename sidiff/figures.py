@@ -10,7 +10,7 @@ from pathlib import Path
 
 import torch
 
-__all__ = ["plot_heatmap", "plot_insertion_signals", "plot_trace", "plot_training_curve"]
+__all__ = ["plot_heatmap", "plot_insertion_signals", "plot_level_scan", "plot_trace", "plot_training_curve"]
 
 
 def _plt():
@@ -171,4 +171,28 @@ def plot_training_curve(rows: list[dict], path: str | Path, curriculum=(), title
     axes[1].set_xlabel("environment frames (actions x worlds)")
     for ax in axes:
         ax.grid(alpha=0.3)
+    return _save(plt, fig, title, path)
+
+
+def plot_level_scan(rates: dict[int, tuple[int, int]], chosen: int, plateau: list[int], path: str | Path,
+                    title: str = "consistency sampler: second level") -> Path:
+    """Success rate against the consistency sampler's second level K with 95 % Wilson intervals, the plateau
+    (:func:`sidiff.levels.plateau`) shaded and the chosen K marked. ``rates``: {K: (successes, trials)}."""
+    from sidiff.evaluation import wilson_interval  # noqa: PLC0415
+
+    plt = _plt()
+    ks = sorted(rates)
+    rate = [100.0 * rates[k][0] / rates[k][1] for k in ks]
+    ci = [wilson_interval(*rates[k]) for k in ks]
+    lo = [r - 100.0 * c[0] for r, c in zip(rate, ci, strict=True)]
+    hi = [100.0 * c[1] - r for r, c in zip(rate, ci, strict=True)]
+    fig, ax = plt.subplots(figsize=(5.5, 3.2))
+    if plateau:
+        ax.axvspan(min(plateau) - 0.5, max(plateau) + 0.5, color="tab:green", alpha=0.12, label="plateau")
+    ax.errorbar(ks, rate, yerr=[lo, hi], fmt="o-", color="tab:blue", capsize=3, label="success (95 % interval)")
+    ax.axvline(chosen, color="tab:red", ls="--", lw=1, label=f"chosen K = {chosen}")
+    ax.set_xlabel("second level K (DDPM step index)")
+    ax.set_ylabel("success rate [%]")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7, loc="lower left")
     return _save(plt, fig, title, path)

@@ -65,7 +65,7 @@ def test_evaluate_recipe(tmp_path):
 def test_reproduce_recipe_chains_and_resumes(tmp_path, capfd):
     argv = ["--preset", "quick", "--out", str(tmp_path), "--search-trials", "4", "--insertion-trials", "2",
             "--epochs", "1", "--trials", "1", "--regions", "1", "--distances-mm", "2", "--max-time", "2.0",
-            "--forge", "--rl-iterations", "2", "--distill", "--distill-epochs", "1", "--no-progress"]
+            "--forge", "--rl-iterations", "2", "--distill", "--distill-epochs", "1", "--tune-levels", "--no-progress"]
     written = _load("reproduce").main(argv)
     err = capfd.readouterr().err
     assert "%|" not in err  # --no-progress reached every stage: no tqdm bar anywhere
@@ -73,6 +73,10 @@ def test_reproduce_recipe_chains_and_resumes(tmp_path, capfd):
     assert "| cuboid | 0.1 | ours-distilled | sim |" in table  # distilled from "ours" and evaluated
     distilled = json.loads((tmp_path / "runs" / "ours-distilled" / "last" / "config.json").read_text())
     assert distilled["policy"]["objective"] == "consistency" and distilled["train"]["distill"]["epochs"] == 1
+    chosen = json.loads((tmp_path / "levels" / "choice.json").read_text())  # --tune-levels, on seed 1000
+    assert chosen["seed"] == 1000 and distilled["policy"]["sample_levels"] == chosen["levels"]
+    ev = json.loads((tmp_path / "eval" / "ours-distilled_cuboid_0.1" / "results.json").read_text())
+    assert ev["ours-distilled/cuboid"]["sampler_run"]["levels"] == chosen["levels"]  # evaluated at its levels
     assert "| cuboid | 0.1 | forge | sim |" in table  # the FORGE baseline trained (PPO) and evaluated
     assert "| cuboid | 0.1 | forge | paper | 23/24 | 23/24 | 23/24 | 19/24 | 91.7 |" in table
     assert json.loads((tmp_path / "runs" / "forge" / "last" / "config.json").read_text())["train"]["iteration"] == 2

@@ -1,0 +1,169 @@
+"""Choosing a distilled policy's consistency-sampler levels by evaluation (docs/policy.md, "Choosing the levels").
+
+A distilled (consistency) policy's 2-step sampler runs ``a_0 = f(a_top)``, re-noises that estimate to a
+second level ``K`` and returns ``f(a_K)`` (:meth:`sidiff.diffusion.ForceDiffusionPolicy.sample`). How well
+the policy does depends on ``K`` and not monotonically, and differently for every checkpoint, so ``K`` is a
+checkpoint's setting (``DiffusionConfig.sample_levels``), chosen here by running the evaluation protocol at
+each candidate and keeping the middle of the plateau around the best:
+
+1. :func:`scan_levels` evaluates the candidates (one :func:`sidiff.evaluation.run_trials` each, on a seed
+   the final evaluation does not use) and keeps each candidate's outcome in ``out/level_<K>.json``, so that
+   a killed scan resumes;
+2. :func:`plateau` takes the best candidate (most successes) and widens it to the contiguous run of
+   candidates, in order of ``K``, whose success rate lies at or above the lower end of the best one's 95 %
+   Wilson interval; :func:`choose_level` returns that run's middle (the lower of two middles), a choice
+   that does not hang on the noise of one best point;
+3. :func:`write_sample_levels` records the choice in the checkpoint's ``config.json`` (the weights are not
+   touched; the scan that chose it goes under ``provenance.sample_levels_scan``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+
+import torch
+
+from sidiff.checkpoint import CheckpointError, read_meta, verify_weights
+from sidiff.diffusion import DiffusionConfig, check_levels
+from sidiff.evaluation import wilson_interval
+
+__all__ = ["DEFAULT_FRACTIONS", "default_candidates", "plateau", "choose_level", "scan_levels",
+           "write_sample_levels"]
+
+#: The default candidates' second levels as fractions of the DDPM steps N (3, 6, 9, 12, 18, 24, 36 for N = 50).
+DEFAULT_FRACTIONS = (0.06, 0.12, 0.18, 0.24, 0.36, 0.48, 0.72)
+
+
+def default_candidates(steps: int) -> list[int]:
+    """The default second levels for an ``steps``-step DDPM schedule: :data:`DEFAULT_FRACTIONS` of it,
+    rounded, distinct, each in [1, steps - 2]."""
+    if steps < 3:
+        raise ValueError(f"a 2-level consistency sampler needs a schedule of >= 3 steps, got {steps}")
+    return sorted({min(steps - 2, max(1, round(f * steps))) for f in DEFAULT_FRACTIONS})
+
+
+def _check_rates(rates: Mapping[int, tuple[int, int]]) -> None:
+    if not rates:
+        raise ValueError("no candidate levels were evaluated")
+    for k, (s, n) in rates.items():
+        if n <= 0 or not 0 <= s <= n:
+            raise ValueError(f"level {k}: {s} successes of {n} trials is not a rate")
+
+
+def plateau(rates: Mapping[int, tuple[int, int]]) -> list[int]:
+    """The candidates around the best, as ``rates`` ({K: (successes, trials)}) give them: the best one (most
+    successes per trial; on a tie the lowest K) and its neighbours in order of K, as far as their success
+    rates stay at or above the lower end of the best's 95 % Wilson interval. Sorted ascending."""
+    _check_rates(rates)
+    levels = sorted(rates)
+    rate = {k: rates[k][0] / rates[k][1] for k in levels}
+    best = max(levels, key=lambda k: (rate[k], -k))
+    lo, _ = wilson_interval(*rates[best])
+    i = j = levels.index(best)
+    while i > 0 and rate[levels[i - 1]] >= lo:
+        i -= 1
+    while j + 1 < len(levels) and rate[levels[j + 1]] >= lo:
+        j += 1
+    return levels[i:j + 1]
+
+
+def choose_level(rates: Mapping[int, tuple[int, int]]) -> int:
+    """The middle of :func:`plateau` (of an even count, the lower middle)."""
+    run = plateau(rates)
+    return run[(len(run) - 1) // 2]
+
+
+def _sha(path: Path) -> str:
+    meta = read_meta(path)
+    verify_weights(path, meta)
+    return meta.get("sha256", {}).get("model.safetensors", "unknown")
+
+
+def scan_levels(checkpoint: str | Path, candidates: Sequence[int], offsets: torch.Tensor, *, out: str | Path,
+                seed: int, shape: str = "cuboid", clearance: float | None = None, num_envs: int = 16,
+                progress: bool = True, **env_kwargs) -> dict[int, dict]:
+    """Evaluate the consistency checkpoint ``checkpoint`` with the levels ``[top, K]`` for each ``K`` of
+    ``candidates`` on the trials ``offsets`` (T, 2) [m] (:func:`sidiff.evaluation.run_trials`, seeded with
+    ``seed``). Each candidate's outcome is written to ``out/level_<K>.json`` as it finishes and read back
+    instead of re-run when it is there (a scan of the same checkpoint weights, seed, trials and env settings
+    ``env_kwargs``, :class:`~sidiff.env.PegInHoleEnv`'s ``device``, ``task``, ...: anything else raises
+    ``ValueError``). Returns {K: that record}: ``successes``, ``trials``, ``success_rate``, ``ci95``,
+    ``mean_time`` [s], ``outcomes``, ``success`` (per trial), ``levels``."""
+    from sidiff.checkpoint import read_config  # noqa: PLC0415
+    from sidiff.evaluation import run_trials  # noqa: PLC0415
+
+    path = Path(checkpoint)
+    cfg: DiffusionConfig = read_config(path)
+    if cfg.objective != "consistency":
+        raise ValueError(f"{path}: levels are a distilled policy's setting; this checkpoint's objective is "
+                         f"{cfg.objective!r} (distil it first: recipes/distill.py)")
+    top = cfg.steps - 1
+    cands = [int(k) for k in candidates]
+    if not cands:
+        raise ValueError("no candidate levels given")
+    for k in cands:
+        check_levels([top, k], cfg.steps, "candidate levels")
+    if len(set(cands)) != len(cands):
+        raise ValueError(f"candidate levels repeat: {cands}")
+    sha = _sha(path)
+    offsets = torch.as_tensor(offsets, dtype=torch.float64).reshape(-1, 2)
+    env = {k: (dataclasses.asdict(v) if dataclasses.is_dataclass(v) else v) for k, v in env_kwargs.items()}
+    env.setdefault("device", "cpu")
+    ident = json.loads(json.dumps({"checkpoint_sha256": sha, "seed": int(seed), "shape": shape,
+                                   "clearance": clearance, "env": env, "offsets_m": offsets.tolist()}, default=str))
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    found: dict[int, dict] = {}
+    for k in cands:
+        f = out / f"level_{k}.json"
+        if f.is_file():
+            try:
+                rec = json.loads(f.read_text())
+            except json.JSONDecodeError as exc:
+                raise ValueError(f"{f}: not valid JSON ({exc}); move it away to re-run level {k}") from exc
+            differ = [name for name, v in ident.items() if rec.get(name) != v]
+            if differ:
+                raise ValueError(f"{f} is from another scan (these differ: {', '.join(differ)}); give another out "
+                                 "folder or move it away")
+            found[k] = rec
+            continue
+        with torch.no_grad():
+            res = run_trials(str(path), offsets, shape=shape, clearance=clearance, num_envs=num_envs, seed=seed,
+                             progress=progress, sampling={"levels": [top, k]}, **env_kwargs)
+        rec = {**ident, "levels": [top, k], "successes": int(res.success.sum()), "trials": len(res.success),
+               "success_rate": res.success_rate, "ci95": list(res.interval), "mean_time": res.mean_time,
+               "outcomes": res.outcomes, "success": res.success.tolist()}
+        tmp = f.with_suffix(".json.tmp")
+        tmp.write_text(json.dumps(rec))
+        tmp.replace(f)
+        found[k] = rec
+    return found
+
+
+def write_sample_levels(checkpoint: str | Path, levels: Sequence[int], scan: dict | None = None) -> Path:
+    """Set the consistency checkpoint ``checkpoint``'s own levels (``policy.sample_levels`` in its
+    ``config.json``, written atomically; the weights and their checksum stay as they are) and record ``scan``
+    (what chose them) under ``provenance.sample_levels_scan``; the levels it had before go under that
+    record's ``previous``. Returns the config file."""
+    path = Path(checkpoint)
+    meta = read_meta(path)
+    verify_weights(path, meta)
+    policy = dict(meta.get("policy", {}))
+    if policy.get("objective") != "consistency":
+        raise CheckpointError(f"{path}: levels are a distilled policy's setting; this checkpoint's objective is "
+                              f"{policy.get('objective')!r}")
+    checked = check_levels([int(k) for k in levels], int(policy.get("steps", 0)), "sample_levels")
+    previous = policy.get("sample_levels")
+    policy["sample_levels"] = list(checked)
+    DiffusionConfig(**policy)  # the whole config still parses
+    prov = dict(meta.get("provenance", {}))
+    prov["sample_levels_scan"] = {**(scan or {}), "previous": previous}
+    meta = {**meta, "policy": policy, "provenance": prov}
+    cfg_file = path / "config.json"
+    tmp = path / "config.json.tmp"
+    tmp.write_text(json.dumps(meta, indent=2))
+    tmp.replace(cfg_file)
+    return cfg_file

@@ -303,7 +303,7 @@ def test_gpu_rows_steps_name_flags_their_recipes_accept_and_resume_by_step(tmp_p
     data = tmp_path / "demos"
     data.mkdir()
     plan = rows.steps(tmp_path / "out", data)
-    assert len({s.name for s in plan}) == len(plan) == 14
+    assert len({s.name for s in plan}) == len(plan) == 15
     real = argparse.ArgumentParser.parse_args
 
     def parse_only(self, args=None, namespace=None):
@@ -317,11 +317,12 @@ def test_gpu_rows_steps_name_flags_their_recipes_accept_and_resume_by_step(tmp_p
                 _load(Path(s.argv[0]).stem).main(list(s.argv[1:]))
             checked.append((s.name, got.value.args[0]))
     monkeypatch.setattr(argparse.ArgumentParser, "parse_args", real)
-    assert len(checked) == 12
+    assert len(checked) == 13
     ns = dict(checked)
     assert ns["train-2000"].epochs == 2000 and ns["train-2000"].device == "cuda"
     assert ns["train-2000"].data == str(data)  # --data feeds both training steps
     assert ns["distill-2000"].teacher.endswith("ours2000/last")
+    assert ns["levels-2000"].checkpoint == ns["distill-2000"].out + "/last" and ns["levels-2000"].write
     kept = [m.split("=", 1)[1] for m in ns["epochs-eval"].method]  # the snapshots train-2000 keeps, in order
     assert kept[:-1] == [str(tmp_path / "out" / "runs" / "ours2000" / f"epoch_{e:05d}") for e in range(250, 2001, 250)]
     assert kept[-1] == ns["distill-2000"].out + "/last"

@@ -146,6 +146,9 @@ def main(argv: list[str] | None = None) -> dict:
                                                  **dataclasses.asdict(p)}, indent=1))
     learned = [m for m in (*p.methods, *p.ablations) if m in _TRAINING]
     buffers = {_TRAINING[m][0] for m in learned}
+    dist = ["--distances-mm", *map(str, args.distances_mm)] if args.distances_mm else []  # the trials run
+    if args.max_time is not None:
+        dist += ["--max-time", str(args.max_time)]
     with (out / "commands.jsonl").open("a") as log:
         if "collect" in args.stages:
             for buf in sorted(buffers):
@@ -166,9 +169,6 @@ def main(argv: list[str] | None = None) -> dict:
                       "--batch-size", str(p.batch_size), "--seed", str(args.seed), "--device", args.device,
                       *quiet], log)
                 if args.tune_levels:
-                    dist = ["--distances-mm", *map(str, args.distances_mm)] if args.distances_mm else []
-                    if args.max_time is not None:
-                        dist += ["--max-time", str(args.max_time)]
                     _run([str(HERE / "tune_levels.py"), "--checkpoint", str(out / "runs" / DISTILLED / "last"),
                           "--seed", str(args.seed + 1000), "--trials", str(p.trials), "--regions", str(args.regions),
                           "--num-envs", str(p.eval_envs), "--device", args.device, "--out", str(out / "levels"),
@@ -179,9 +179,6 @@ def main(argv: list[str] | None = None) -> dict:
                       "--horizon", str(horizon), "--iterations", str(iters), "--seed", str(args.seed),
                       "--device", args.device, *quiet], log)
         if "evaluate" in args.stages:
-            dist = ["--distances-mm", *map(str, args.distances_mm)] if args.distances_mm else []
-            if args.max_time is not None:
-                dist += ["--max-time", str(args.max_time)]
             jobs = [(m, shape, mm) for shape, mm in p.rows for m in p.methods]
             jobs += [(m, "cuboid", 0.1) for m in p.ablations]
             for m, shape, mm in jobs:

@@ -37,7 +37,7 @@ def write_checkpoint(path: str | Path, tensors: dict[str, torch.Tensor], meta: d
     ``config.json`` (``meta`` plus the weights' SHA-256) and, given ``state``, ``trainer.pt``."""
     from safetensors.torch import save_file  # noqa: PLC0415
 
-    from sidiff.data import file_sha256  # noqa: PLC0415
+    from sidiff.data import file_sha256, write_json_atomic  # noqa: PLC0415
 
     path = Path(path)
     path.mkdir(parents=True, exist_ok=True)
@@ -45,9 +45,7 @@ def write_checkpoint(path: str | Path, tensors: dict[str, torch.Tensor], meta: d
     save_file({k: v.detach().cpu().contiguous() for k, v in tensors.items()}, str(tmp))
     tmp.replace(path / "model.safetensors")
     meta = {**meta, "sha256": {"model.safetensors": file_sha256(path / "model.safetensors")}}
-    tmp_cfg = path / "config.json.tmp"
-    tmp_cfg.write_text(json.dumps(meta, indent=2))
-    tmp_cfg.replace(path / "config.json")
+    write_json_atomic(path / "config.json", meta, indent=2)
     if state is not None:
         torch.save(state, path / "trainer.pt.tmp")
         (path / "trainer.pt.tmp").replace(path / "trainer.pt")

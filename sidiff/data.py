@@ -15,7 +15,7 @@ from tensordict import TensorDict
 from sidiff.layout import ACT_DIM, OBS_DIM
 
 __all__ = ["SCHEMA", "DatasetError", "make_buffer", "save_buffer", "load_buffer", "synthetic_two_mode", "file_sha256",
-           "select_modes"]
+           "write_json_atomic", "select_modes"]
 
 FORMAT_VERSION = 1
 
@@ -67,11 +67,21 @@ def file_sha256(path: Path) -> str:
     return h.hexdigest()
 
 
+def write_json_atomic(path: str | Path, obj, indent: int | None = None) -> Path:
+    """Write ``obj`` as JSON to ``path`` through ``path.tmp`` and a rename: a kill leaves the old file or the
+    new one, never a cut one."""
+    import json  # noqa: PLC0415
+
+    path = Path(path)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(obj, indent=indent))
+    tmp.replace(path)
+    return path
+
+
 def save_buffer(rb, path: str | Path, **extra) -> Path:
     """Dump ``rb`` to ``path`` (``rb.dumps``) with a ``sidiff_buffer.json`` sidecar: format version,
     capacity, item count, schema and ``extra`` (e.g. per-episode bookkeeping)."""
-    import json  # noqa: PLC0415
-
     path = Path(path)
     path.mkdir(parents=True, exist_ok=True)
     if len(rb):  # an empty buffer is only its sidecar (nothing was kept yet)
@@ -80,9 +90,7 @@ def save_buffer(rb, path: str | Path, **extra) -> Path:
     sums = {key: file_sha256(path / "storage" / f"{key}.memmap") for key in SCHEMA} if len(rb) else {}
     meta = {"format_version": FORMAT_VERSION, "max_size": int(rb.storage.max_size), "len": len(rb),
             "schema": {k: list(v[0]) for k, v in SCHEMA.items()}, "sha256": sums, **extra}
-    tmp = path / "sidiff_buffer.json.tmp"
-    tmp.write_text(json.dumps(meta, indent=2))
-    tmp.replace(path / "sidiff_buffer.json")
+    write_json_atomic(path / "sidiff_buffer.json", meta, indent=2)
     return path
 
 

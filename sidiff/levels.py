@@ -26,7 +26,8 @@ from pathlib import Path
 
 import torch
 
-from sidiff.checkpoint import CheckpointError, read_meta, verify_weights
+from sidiff.checkpoint import CheckpointError, read_config, read_meta, verify_weights
+from sidiff.data import write_json_atomic
 from sidiff.diffusion import DiffusionConfig, check_levels
 from sidiff.evaluation import wilson_interval
 
@@ -76,10 +77,11 @@ def choose_level(rates: Mapping[int, tuple[int, int]]) -> int:
     return run[(len(run) - 1) // 2]
 
 
-def _sha(path: Path) -> str:
+def _verified_meta(path: Path) -> dict:
+    """``config.json`` of the checkpoint folder ``path``, its weights checked against their checksum."""
     meta = read_meta(path)
     verify_weights(path, meta)
-    return meta.get("sha256", {}).get("model.safetensors", "unknown")
+    return meta
 
 
 def scan_levels(checkpoint: str | Path, candidates: Sequence[int], offsets: torch.Tensor, *, out: str | Path,
@@ -92,8 +94,7 @@ def scan_levels(checkpoint: str | Path, candidates: Sequence[int], offsets: torc
     ``env_kwargs``, :class:`~sidiff.env.PegInHoleEnv`'s ``device``, ``task``, ...: anything else raises
     ``ValueError``). Returns {K: that record}: ``successes``, ``trials``, ``success_rate``, ``ci95``,
     ``mean_time`` [s], ``outcomes``, ``success`` (per trial), ``levels``."""
-    from sidiff.checkpoint import read_config  # noqa: PLC0415
-    from sidiff.evaluation import run_trials  # noqa: PLC0415
+    from sidiff.evaluation import run_trials  # noqa: PLC0415  (looked up per call: tests stand it in)
 
     path = Path(checkpoint)
     cfg: DiffusionConfig = read_config(path)
@@ -108,7 +109,7 @@ def scan_levels(checkpoint: str | Path, candidates: Sequence[int], offsets: torc
         check_levels([top, k], cfg.steps, "candidate levels")
     if len(set(cands)) != len(cands):
         raise ValueError(f"candidate levels repeat: {cands}")
-    sha = _sha(path)
+    sha = _verified_meta(path).get("sha256", {}).get("model.safetensors", "unknown")
     offsets = torch.as_tensor(offsets, dtype=torch.float64).reshape(-1, 2)
     env = {k: (dataclasses.asdict(v) if dataclasses.is_dataclass(v) else v) for k, v in env_kwargs.items()}
     env.setdefault("device", "cpu")
@@ -136,10 +137,8 @@ def scan_levels(checkpoint: str | Path, candidates: Sequence[int], offsets: torc
         rec = {**ident, "levels": [top, k], "successes": int(res.success.sum()), "trials": len(res.success),
                "success_rate": res.success_rate, "ci95": list(res.interval), "mean_time": res.mean_time,
                "outcomes": res.outcomes, "success": res.success.tolist()}
-        tmp = f.with_suffix(".json.tmp")
-        tmp.write_text(json.dumps(rec))
-        tmp.replace(f)
         found[k] = rec
+        write_json_atomic(f, rec)
     return found
 
 
@@ -149,8 +148,7 @@ def write_sample_levels(checkpoint: str | Path, levels: Sequence[int], scan: dic
     (what chose them) under ``provenance.sample_levels_scan``; the levels it had before go under that
     record's ``previous``. Returns the config file."""
     path = Path(checkpoint)
-    meta = read_meta(path)
-    verify_weights(path, meta)
+    meta = _verified_meta(path)
     policy = dict(meta.get("policy", {}))
     if policy.get("objective") != "consistency":
         raise CheckpointError(f"{path}: levels are a distilled policy's setting; this checkpoint's objective is "
@@ -161,9 +159,4 @@ def write_sample_levels(checkpoint: str | Path, levels: Sequence[int], scan: dic
     DiffusionConfig(**policy)  # the whole config still parses
     prov = dict(meta.get("provenance", {}))
     prov["sample_levels_scan"] = {**(scan or {}), "previous": previous}
-    meta = {**meta, "policy": policy, "provenance": prov}
-    cfg_file = path / "config.json"
-    tmp = path / "config.json.tmp"
-    tmp.write_text(json.dumps(meta, indent=2))
-    tmp.replace(cfg_file)
-    return cfg_file
+    return write_json_atomic(path / "config.json", {**meta, "policy": policy, "provenance": prov}, indent=2)

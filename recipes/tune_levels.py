@@ -25,6 +25,12 @@ from sidiff.placement import evaluation_grid
 VALIDATION_SEED = 1000
 
 
+def _on_disk(out: Path) -> list[int]:
+    """The levels K of the ``level_<K>.json`` files in ``out``."""
+    names = (p.stem.removeprefix("level_") for p in out.glob("level_*.json"))
+    return [int(n) for n in names if n.isdigit()]
+
+
 def main(argv: list[str] | None = None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--checkpoint", required=True, help="a distilled (consistency) checkpoint folder")
@@ -65,9 +71,14 @@ def main(argv: list[str] | None = None) -> dict:
     out = Path(args.out)
     print(f"scanning {len(cands)} second levels {cands} of {args.checkpoint} on {len(offsets)} trials "
           f"(seed {args.seed}, {args.shape})", flush=True)
-    found = scan_levels(args.checkpoint, cands, offsets, out=out, seed=args.seed, shape=args.shape,
-                        clearance=args.clearance, num_envs=args.num_envs, progress=not args.no_progress,
-                        device=args.device, task=task)
+    scan = dict(out=out, seed=args.seed, shape=args.shape, clearance=args.clearance, num_envs=args.num_envs,
+                progress=not args.no_progress, device=args.device, task=task)
+    scan_levels(args.checkpoint, cands, offsets, **scan)
+    # the report covers every candidate of this scan in OUT, also those another process (other --levels) wrote
+    found = scan_levels(args.checkpoint, sorted(set(cands) | set(_on_disk(out))), offsets, **scan)
+    missing = [k for k in default_candidates(cfg.steps) if k not in found]
+    if missing:
+        print(f"not scanned yet (default candidates): {missing}", flush=True)
     rates = {k: (r["successes"], r["trials"]) for k, r in found.items()}
     run, chosen = plateau(rates), choose_level(rates)
     top = cfg.steps - 1

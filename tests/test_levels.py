@@ -112,5 +112,10 @@ def test_tune_levels_recipe_scans_resumes_and_writes_the_choice(tmp_path, monkey
     assert again["levels"] == choice["levels"]
     assert read_meta(ckpt)["policy"]["sample_levels"] == choice["levels"]
     assert "wrote sample_levels" in capsys.readouterr().out
+    # a run over one candidate reports every candidate of the scan in the folder (as a parallel process would)
+    one = _recipe("tune_levels").main([*common[:2], "--levels", "6", *common[5:]])
+    assert one["rates"].keys() == {"6", "24"} and one["levels"] == choice["levels"]
+    assert "| 49, 24 |" in (tmp_path / "scan" / "levels.md").read_text()
+    assert "not scanned yet (default candidates): [3, 9, 12, 18, 36]" in capsys.readouterr().out
     with pytest.raises(ValueError, match=r"level_6.json is from another scan \(these differ: seed\)"):
         _recipe("tune_levels").main([*common, "--seed", "7"])

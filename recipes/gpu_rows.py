@@ -1,6 +1,6 @@
 """The GPU rows of docs/benchmarks.md in one command (benchmarks, not tests), resumable step by step.
 
-    python recipes/gpu_rows.py --out outputs/gpu_rows --data outputs/demos_off2         # every step
+    python recipes/gpu_rows.py --out outputs/gpu_rows --data outputs/demos_off2 --data-d outputs/demos_d_off2  # all
     python recipes/gpu_rows.py --out outputs/gpu_rows --only policy-bench triton-tests  # some steps
     python recipes/gpu_rows.py --out outputs/gpu_rows --dry-run                         # the commands
 
@@ -10,7 +10,8 @@ limit is started again with the same command and goes on with the first unfinish
 resumes its own checkpoint). ``--budget-s`` starts no step after that many seconds, for jobs of a fixed
 length. Needs a CUDA device; the env steps also need Warp, Newton and MuJoCo Warp, the training steps only
 torch, tensordict and torchrl. ``--data`` is a demonstration buffer (``recipes/collect.py``); without it the
-training steps train on the buffer the ``collect`` step writes with the CUDA env.
+training steps train on the buffer the ``collect`` step writes with the CUDA env. ``--data-d`` is Teacher-D's
+buffer for Table II's teacher-d variant (default: the ``collect-d`` step's).
 """
 
 from __future__ import annotations
@@ -53,10 +54,41 @@ class Step:
     what: str
 
 
-def steps(out: Path, data: Path | None) -> list[Step]:
-    """The GPU rows in the order they run (the cheap, self-contained ones first)."""
+#: Table II's variants: (name, buffer, train.py flags, distill.py flags), trained and distilled as the shipped pair.
+_TABLE2 = (("full", "r", (), ()), ("no-bbs", "r", ("--no-bbs",), ("--no-balanced",)),
+           ("no-mode", "r", ("--no-mode-embedding",), ()), ("teacher-d-data", "d", (), ()))
+
+
+def _table2(out: Path, demos: Path, demos_d: Path) -> list[Step]:
+    """Table II on one card: each variant's DDPM (300 epochs, the shipped recipe), its 2-step student, and
+    both evaluated on the cuboid (288 trials each; the students at the shipped student's levels 49, 6)."""
+    runs, plan = out / "runs", []
+    for name, src, train_flags, distill_flags in _TABLE2:
+        data = str(demos if src == "r" else demos_d)
+        plan.append(Step(f"t2-train-{name}", ("recipes/train.py", "--data", data, "--out", str(runs / f"t2_{name}"),
+                                              "--epochs", "300", "--save-every", "50", *train_flags, "--device",
+                                              "cuda", "--no-progress"),
+                         f"Table II, {name}: the DDPM-50, 300 epochs as the shipped checkpoint"))
+        plan.append(Step(f"t2-distill-{name}", ("recipes/distill.py", "--teacher", str(runs / f"t2_{name}" / "last"),
+                                                "--data", data, "--out", str(runs / f"t2_{name}_cm"), "--epochs",
+                                                "60", "--seed", "2", *distill_flags, "--device", "cuda",
+                                                "--no-progress"),
+                         f"Table II, {name}: its 2-step student, distilled as the shipped one"))
+    for kind, suffix, extra in (("ddpm", "", ()), ("student", "_cm", ("--sampler-levels", "49", "6"))):
+        methods = [a for name, *_ in _TABLE2 for a in ("--method", f"{name}={runs / f't2_{name}{suffix}' / 'last'}")]
+        plan.append(Step(f"t2-eval-{kind}", ("recipes/evaluate.py", "--device", "cuda", "--num-envs", "288",
+                                             "--trials", "9", *methods, *extra, "--out", str(out / f"eval_t2_{kind}"),
+                                             "--no-progress"),
+                         f"Table II: the four {kind} variants on the cuboid, 288 trials each"))
+    return plan
+
+
+def steps(out: Path, data: Path | None, data_d: Path | None = None) -> list[Step]:
+    """The GPU rows in the order they run (the cheap, self-contained ones first). ``data`` and ``data_d``:
+    Teacher-R and Teacher-D demonstration buffers (default: those the ``collect`` steps write)."""
     runs = out / "runs"
     demos = data if data is not None else out / "demos_gpu"
+    demos_d = data_d if data_d is not None else out / "demos_gpu_d"
     ddpm, student = "checkpoints/sidiff-cuboid-offaxis", "checkpoints/sidiff-cuboid-offaxis-consistency"
     rows = [a for s in SHAPES for a in ("--shape", s)]  # the six shapes at their 0.1 mm clearance
     prisms = [a for s in SHAPES[3:] for a in ("--shape", s)]
@@ -105,6 +137,10 @@ def steps(out: Path, data: Path | None) -> list[Step]:
         Step("soak", ("recipes/soak_env.py", "--device", "cuda", "--num-envs", "4096", "--ticks", "2000",
                       "--policy", "teacher-r", "--reports", "5"),
              "8.2 M world-ticks of Teacher-R under a collector: NaNs, blow-ups, memory drift"),
+        Step("collect-d", ("recipes/collect.py", "--device", "cuda", "--teacher", "D", "--out", str(demos_d),
+                           "--num-envs", "512", "--no-progress"),
+             "Teacher-D's demonstrations for Table II (used when --data-d is not given)"),
+        *_table2(out, demos, demos_d),
         Step("blowups-01", ("recipes/evaluate.py", "--method", "teacher-r", "--device", "cuda", "--num-envs", "1152",
                             "--trials", "36", *rows, "--out", str(out / "eval_01"), "--no-progress"),
              "Teacher-R, 1,152 trials on each 0.1 mm row of Table I: the blow-up count"),
@@ -119,6 +155,8 @@ def main(argv: list[str] | None = None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--out", default="outputs/gpu_rows", help="output folder (default outputs/gpu_rows)")
     ap.add_argument("--data", default=None, help="demonstration buffer for the training steps (default: collect's)")
+    ap.add_argument("--data-d", default=None,
+                    help="Teacher-D demonstration buffer for Table II's teacher-d variant (default: collect-d's)")
     ap.add_argument("--only", nargs="+", default=None, metavar="STEP", help="run these steps (default: all)")
     ap.add_argument("--budget-s", type=positive_int, default=None,
                     help="start no step after this many seconds (the step in flight finishes)")
@@ -126,15 +164,16 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--dry-run", action="store_true", help="print the commands and exit")
     args = ap.parse_args(argv)
     out = Path(args.out).resolve()  # the steps run in the repository root
-    plan = steps(out, Path(args.data).resolve() if args.data else None)
+    plan = steps(out, *(Path(d).resolve() if d else None for d in (args.data, args.data_d)))
     names = [s.name for s in plan]
     if args.only:
         unknown = [n for n in args.only if n not in names]
         if unknown:
             ap.error(f"--only: unknown step(s) {unknown} (one of {names})")
         plan = [s for s in plan if s.name in args.only]
-    if args.data is not None and not Path(args.data).is_dir():
-        ap.error(f"--data {args.data!r}: no such buffer folder")
+    for flag, d in (("--data", args.data), ("--data-d", args.data_d)):
+        if d is not None and not Path(d).is_dir():
+            ap.error(f"{flag} {d!r}: no such buffer folder")
     if not args.dry_run and not torch.cuda.is_available():  # on a CPU the GPU tests would pass by skipping
         ap.error("needs a CUDA device, and torch sees none (--dry-run prints the commands)")
     if args.dry_run:

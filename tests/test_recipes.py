@@ -300,10 +300,10 @@ def test_gpu_rows_steps_name_flags_their_recipes_accept_and_resume_by_step(tmp_p
     import argparse
 
     rows = _load("gpu_rows")
-    data = tmp_path / "demos"
+    data, data_d = tmp_path / "demos", tmp_path / "demos_d"
     data.mkdir()
-    plan = rows.steps(tmp_path / "out", data)
-    assert len({s.name for s in plan}) == len(plan) == 15
+    plan = rows.steps(tmp_path / "out", data, data_d)
+    assert len({s.name for s in plan}) == len(plan) == 26
     real = argparse.ArgumentParser.parse_args
 
     def parse_only(self, args=None, namespace=None):
@@ -317,7 +317,7 @@ def test_gpu_rows_steps_name_flags_their_recipes_accept_and_resume_by_step(tmp_p
                 _load(Path(s.argv[0]).stem).main(list(s.argv[1:]))
             checked.append((s.name, got.value.args[0]))
     monkeypatch.setattr(argparse.ArgumentParser, "parse_args", real)
-    assert len(checked) == 13
+    assert len(checked) == 24
     ns = dict(checked)
     assert ns["train-2000"].epochs == 2000 and ns["train-2000"].device == "cuda"
     assert ns["train-2000"].data == str(data)  # --data feeds both training steps
@@ -330,6 +330,14 @@ def test_gpu_rows_steps_name_flags_their_recipes_accept_and_resume_by_step(tmp_p
     assert ns["blowups-01"].shape == ["cuboid", "cylinder", "usb_a", "hexagonal_prism", "pentagonal_prism",
                                       "triangular_prism"]
     assert ns["blowups-02"].clearance == 0.0002 and len(ns["blowups-02"].shape) == 3
+    # Table II: the variants train as the shipped DDPM and distil as its student, Teacher-D's from --data-d
+    assert ns["t2-train-no-bbs"].no_bbs and ns["t2-train-no-mode"].no_mode_embedding
+    assert ns["t2-train-teacher-d-data"].data == str(data_d) and ns["t2-train-full"].data == str(data)
+    assert {ns[f"t2-train-{v}"].epochs for v in ("full", "no-bbs", "no-mode", "teacher-d-data")} == {300}
+    assert ns["t2-distill-no-bbs"].teacher == ns["t2-train-no-bbs"].out + "/last"
+    students = [m.split("=", 1)[1] for m in ns["t2-eval-student"].method]
+    assert students == [ns[f"t2-distill-{v}"].out + "/last" for v in ("full", "no-bbs", "no-mode", "teacher-d-data")]
+    assert ns["t2-eval-student"].sampler_levels == [49, 6] and ns["t2-eval-ddpm"].sampler_levels is None
     assert rows.steps(tmp_path / "out", None)[3].argv[2] == str(tmp_path / "out" / "demos_gpu")  # collect's buffer
 
     assert rows.main(["--out", str(tmp_path / "out"), "--dry-run"])["steps"][0] == "policy-bench"
@@ -345,7 +353,7 @@ def test_gpu_rows_steps_name_flags_their_recipes_accept_and_resume_by_step(tmp_p
     marker = tmp_path / "ran.txt"  # a run cut short goes on with the first unfinished step
     fake = [rows.Step("one", ("-c", f"open({str(marker)!r}, 'a').write('1')"), "first"),
             rows.Step("two", ("-c", "raise SystemExit(3)"), "fails")]
-    monkeypatch.setattr(rows, "steps", lambda out, data: fake)
+    monkeypatch.setattr(rows, "steps", lambda *a: fake)
     first = rows.main(["--out", str(tmp_path / "o2")])
     assert first["one"].startswith("rc 0") and first["two"].startswith("rc 3")
     again = rows.main(["--out", str(tmp_path / "o2")])

@@ -15,11 +15,11 @@ candidates are read back), OUT/levels.md|csv and OUT/levels.png; ``--write`` set
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
 
 from sidiff.cli import add_common_args, add_config_args, config_from_args, non_negative_int, positive_int, run_recipe
 from sidiff.config import ProtocolConfig, TaskConfig, load_protocol_config, load_task_config
+from sidiff.data import write_json_atomic
 from sidiff.placement import evaluation_grid
 
 VALIDATION_SEED = 1000
@@ -73,9 +73,10 @@ def main(argv: list[str] | None = None) -> dict:
           f"(seed {args.seed}, {args.shape})", flush=True)
     scan = dict(out=out, seed=args.seed, shape=args.shape, clearance=args.clearance, num_envs=args.num_envs,
                 progress=not args.no_progress, device=args.device, task=task)
-    scan_levels(args.checkpoint, cands, offsets, **scan)
-    # the report covers every candidate of this scan in OUT, also those another process (other --levels) wrote
-    found = scan_levels(args.checkpoint, sorted(set(cands) | set(_on_disk(out))), offsets, **scan)
+    found = scan_levels(args.checkpoint, cands, offsets, **scan)
+    others = sorted(set(_on_disk(out)) - set(found))  # written by another process (other --levels): read back
+    if others:
+        found.update(scan_levels(args.checkpoint, others, offsets, **scan))
     missing = [k for k in default_candidates(cfg.steps) if k not in found]
     if missing:
         print(f"not scanned yet (default candidates): {missing}", flush=True)
@@ -99,7 +100,7 @@ def main(argv: list[str] | None = None) -> dict:
     png = plot_level_scan(rates, chosen, run, out / "levels.png", f"{args.checkpoint}: second level, seed {args.seed}")
     choice = {"levels": [top, chosen], "plateau": run, "seed": args.seed, "shape": args.shape,
               "trials": len(offsets), "rates": {str(k): list(v) for k, v in sorted(rates.items())}}
-    (out / "choice.json").write_text(json.dumps(choice, indent=1))
+    write_json_atomic(out / "choice.json", choice, indent=1)  # parallel processes may finish together
     print(table)
     print(f"plateau {run}, chosen levels {[top, chosen]}")
     print(f"table: {out / 'levels.md'}\nplot: {png}\nchoice: {out / 'choice.json'}")

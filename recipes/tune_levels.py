@@ -19,7 +19,7 @@ from pathlib import Path
 
 from sidiff.cli import add_common_args, add_config_args, config_from_args, non_negative_int, positive_int, run_recipe
 from sidiff.config import ProtocolConfig, TaskConfig, load_protocol_config, load_task_config
-from sidiff.data import write_json_atomic
+from sidiff.data import write_json_atomic, write_text_atomic
 from sidiff.placement import evaluation_grid
 
 VALIDATION_SEED = 1000
@@ -95,8 +95,8 @@ def main(argv: list[str] | None = None) -> dict:
         csv.append(f"{k},{r['successes']},{r['trials']},{r['success_rate']:.6f},{lo:.6f},{hi:.6f},"
                    f"{r['mean_time']:.4f},{r['outcomes'].get('reflex', 0)},{int(k in run)},{int(k == chosen)}")
     table = "\n".join(lines) + "\n"
-    (out / "levels.md").write_text(table)
-    (out / "levels.csv").write_text("\n".join(csv) + "\n")
+    write_text_atomic(out / "levels.md", table)  # parallel processes may finish together
+    write_text_atomic(out / "levels.csv", "\n".join(csv) + "\n")
     png = plot_level_scan(rates, chosen, run, out / "levels.png", f"{args.checkpoint}: second level, seed {args.seed}")
     choice = {"levels": [top, chosen], "plateau": run, "seed": args.seed, "shape": args.shape,
               "trials": len(offsets), "rates": {str(k): list(v) for k, v in sorted(rates.items())}}

@@ -67,16 +67,24 @@ def file_sha256(path: Path) -> str:
     return h.hexdigest()
 
 
-def write_json_atomic(path: str | Path, obj, indent: int | None = None) -> Path:
-    """Write ``obj`` as JSON to ``path`` through ``path.tmp`` and a rename: a kill leaves the old file or the
-    new one, never a cut one."""
-    import json  # noqa: PLC0415
+def write_text_atomic(path: str | Path, text: str) -> Path:
+    """Write ``text`` to ``path`` through a temporary file named after this process and a rename: a kill
+    leaves the old file or the new one, never a cut one, and two processes writing the same file at once
+    leave one whole version (not an interleaving of the two)."""
+    import os  # noqa: PLC0415
 
     path = Path(path)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(obj, indent=indent))
+    tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
+    tmp.write_text(text)
     tmp.replace(path)
     return path
+
+
+def write_json_atomic(path: str | Path, obj, indent: int | None = None) -> Path:
+    """Write ``obj`` as JSON to ``path`` atomically (``write_text_atomic``)."""
+    import json  # noqa: PLC0415
+
+    return write_text_atomic(path, json.dumps(obj, indent=indent))
 
 
 def save_buffer(rb, path: str | Path, **extra) -> Path:

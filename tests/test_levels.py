@@ -119,3 +119,17 @@ def test_tune_levels_recipe_scans_resumes_and_writes_the_choice(tmp_path, monkey
     assert "not scanned yet (default candidates): [3, 9, 12, 18, 36]" in capsys.readouterr().out
     with pytest.raises(ValueError, match=r"level_6.json is from another scan \(these differ: seed\)"):
         _recipe("tune_levels").main([*common, "--seed", "7"])
+
+
+def test_atomic_writes_leave_the_old_file_or_the_new_one(tmp_path):
+    from sidiff.data import write_json_atomic, write_text_atomic
+
+    f = write_text_atomic(tmp_path / "levels.md", "| a |\n")
+    assert f.read_text() == "| a |\n"
+    write_text_atomic(f, "| b |\n")
+    assert f.read_text() == "| b |\n"
+    j = write_json_atomic(tmp_path / "choice.json", {"levels": [49, 6]})
+    with pytest.raises(TypeError):  # not serialisable: fails before anything is written
+        write_json_atomic(j, {"levels": object()})
+    assert json.loads(j.read_text()) == {"levels": [49, 6]}
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["choice.json", "levels.md"]  # no temporary left

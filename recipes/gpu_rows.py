@@ -94,8 +94,9 @@ def steps(out: Path, data: Path | None, data_d: Path | None = None) -> list[Step
     prisms = [a for s in SHAPES[3:] for a in ("--shape", s)]
     return [
         Step("policy-bench", ("recipes/bench_policy.py", "--device", "cuda", "--batch", "1", "4096", "--tf32", "--bf16",
-                              "--triton-cols", "8", "16"),
-             "batch-1 and batch-4096 actions/s: the 50-step chain eager, CUDA graph, one Triton kernel; few-step"),
+                              "--triton-cols", "8", "16", "--compile"),
+             "batch-1 and batch-4096 actions/s: the 50-step chain eager, CUDA graph, one Triton kernel, "
+             "TorchInductor; few-step"),
         Step("triton-tests", ("-m", "pytest", "-q", "-m", "gpu", "tests/test_triton_chain.py",
                               "-p", "no:cacheprovider"),
              "the one-kernel chain against the eager chain with 64 programs, eager and replayed"),

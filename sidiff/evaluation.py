@@ -192,7 +192,7 @@ def _run_trials(policy, offsets: torch.Tensor, named: bool, *, shape, clearance,
                         params[k][start:start + n] = v.reshape(-1)[:n].to(torch.float64)
             if bool(done.any()):  # a finished trial's world holds still (F_ff = 0) until the batch is done:
                 # pushed on after a reflex stop it could blow up, which would cost time and count nothing
-                td.set("action", td["action"].masked_fill(done.to(td.device)[:, None], 0.0))
+                td.set("action", td["action"].masked_fill(done.to(td["action"].device)[:, None], 0.0))
             stepped = env.step(td)
             if on_step is not None:
                 on_step(stepped, first_trial + start)

@@ -130,3 +130,44 @@ def test_trajectories_agree_across_backends():
     assert float((depths[0] - depths[1]).abs().max()) < 5e-4          # [m]
     assert float((depths[0][-1] - depths[1][-1]).abs().max()) < 2e-4
     assert float((forces[0][-5:, 1] - forces[1][-5:, 1]).abs().max()) < 1.0   # [N], world 1 on the surface
+
+
+def test_warp_capacities_sized_from_the_hole():
+    from sidiff.sim.backend import warp_capacities
+
+    assert warp_capacities(5) == (None, None)  # the cuboid keeps MuJoCo Warp's defaults (48, 64)
+    assert warp_capacities(129) == (532, 1660)  # the cylinder's wall segments
+    assert warp_capacities(5, nconmax=100) == (100, 364)
+    assert warp_capacities(129, nconmax=48, njmax=64) == (48, 64)  # [contact] values are kept
+
+
+def _cylinder_on_the_rim(**contact) -> tuple[bool, int, PegInHoleSim]:
+    """The cylinder pushed down with 7 N onto the hole's rim 3 mm off (MuJoCo C counts up to 116 contact
+    points there) for 0.3 s on MuJoCo Warp: (reflexed, MuJoCo Warp's contact count, sim)."""
+    from sidiff.config import load_scene_config, override_scene
+
+    cfg = load_scene_config()
+    if contact:
+        cfg = override_scene(cfg, [f"contact.{k}={v}" for k, v in contact.items()])
+    sim = make_sim("cylinder", backend="warp", num_envs=1, scene_cfg=cfg)
+    sim.reset(torch.tensor([[0.003, 0.0]]))
+    f = torch.zeros(1, 6, dtype=sim.dtype)
+    f[:, 2] = -7.0
+    for _ in range(30):
+        sim.policy_step(f)
+    return bool(sim.reflexed[0]), int(sim.backend._solver.mjw_data.nacon.numpy()[0]), sim
+
+
+def test_warp_holds_every_contact_of_the_cylinder_rim():
+    """At MuJoCo Warp's default capacities the rim's contacts overflow and are dropped, the peg sinks into
+    the rim and the sensed wrench trips the reflex (1,146 of 1,152 Teacher-R trials on an H200); sized from
+    the hole, every contact is kept and the peg rests on the rim as on MuJoCo C."""
+    reflexed, _, sim = _cylinder_on_the_rim(nconmax=48, njmax=64)
+    print("default capacities: reflexed", reflexed, "depth", float(sim.depth()[0]))
+    assert reflexed
+    reflexed, ncon, sim = _cylinder_on_the_rim()
+    print("sized: reflexed", reflexed, "depth", float(sim.depth()[0]), "ncon", ncon)
+    assert (sim.backend.nconmax, sim.backend.njmax) == (532, 1660)
+    assert not reflexed and 0 < ncon <= sim.backend.nconmax, (reflexed, ncon)
+    assert abs(float(sim.depth()[0])) < 2e-4  # resting on the rim, as on MuJoCo C (0.4 um)
+    assert float(sim.signals.f_ext[0, :3].abs().max()) < 40.0

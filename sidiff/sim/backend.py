@@ -40,7 +40,8 @@ import numpy as np
 import torch
 
 __all__ = ["PhysicsBackend", "BACKENDS", "make_mujoco_solver", "mj_dof_indices", "finger_slice",
-           "canonical_dof_order", "quat_multiply", "quat_rotate", "hole_geom_poses", "hole_geom_ids"]
+           "canonical_dof_order", "quat_multiply", "quat_rotate", "hole_geom_poses", "hole_geom_ids",
+           "warp_capacities"]
 
 #: Names of the implemented backends.
 BACKENDS = ("mujoco", "warp")
@@ -163,6 +164,23 @@ def hole_geom_ids(mj_model) -> list[int]:
     """The colliding geoms of the world body (the hole's walls and floor) in a compiled ``MjModel``."""
     return [g for g in range(mj_model.ngeom) if mj_model.geom_bodyid[g] == 0
             and (mj_model.geom_contype[g] or mj_model.geom_conaffinity[g])]
+
+
+#: MuJoCo Warp's default capacities per world for this scene (contact points, constraint rows), which it
+#: keeps fixed: contacts and rows beyond them are dropped, not grown as MuJoCo C grows its buffers.
+WARP_DEFAULT_CAPACITIES = (48, 64)
+
+
+def warp_capacities(hole_geoms: int, nconmax: int = 0, njmax: int = 0) -> tuple[int | None, int | None]:
+    """MuJoCo Warp's ``(nconmax, njmax)`` per world for a hole of ``hole_geoms`` colliding geoms; ``None``
+    keeps MuJoCo Warp's default. Non-zero ``nconmax``/``njmax`` (``[contact]``) are taken as given; 0 sizes
+    them: 4 contact points per hole geom + 16 (the peg's face on every wall segment's rim, 4 points each
+    under multi-CCD) and 3 rows per contact (the elliptic cone's condim 3) + 64, where that exceeds the
+    defaults. The cuboid's 5 hole geoms keep the defaults; the cylinder's 129 get 532 and 1,660."""
+    con = nconmax or 4 * hole_geoms + 16
+    rows = njmax or 3 * con + 64
+    return (con if nconmax or con > WARP_DEFAULT_CAPACITIES[0] else None,
+            rows if njmax or rows > 3 * WARP_DEFAULT_CAPACITIES[0] + 64 else None)
 
 
 def make_mujoco_solver(model, **kwargs):

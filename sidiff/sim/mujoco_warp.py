@@ -26,6 +26,7 @@ from sidiff.sim.backend import (
     hole_geom_poses,
     make_mujoco_solver,
     mj_dof_indices,
+    warp_capacities,
 )
 
 __all__ = ["MujocoWarpBackend"]
@@ -50,9 +51,10 @@ class MujocoWarpBackend(PhysicsBackend):
         wp_device = str(self.device) if self.device.type == "cuda" else "cpu"
         self.model, self.info = build_model(spec, cfg, num_worlds=n, device=wp_device, separate_worlds=True)
         c = cfg.contact
+        self.nconmax, self.njmax = warp_capacities(len(self.info.hole_shapes), c.nconmax, c.njmax)
         self._solver = make_mujoco_solver(self.model, use_mujoco_cpu=False, separate_worlds=True, cone=c.cone,
                                           iterations=c.iterations, ls_iterations=c.ls_iterations,
-                                          enable_multiccd=True)
+                                          enable_multiccd=True, nconmax=self.nconmax, njmax=self.njmax)
         self.mj_model = self._solver.mj_model
         self._patch_contacts()
         self._state, self._state_next = self.model.state(), self.model.state()

@@ -10,7 +10,10 @@ A method may carry a label, ``LABEL=METHOD``: the label names it in the results 
 paper uses (ours, tacdiffusion, teacher-d, teacher-r, ours-no-mode, ours-no-bbs, ours-teacher-d-data) puts
 the paper's figures beside it. Writes OUT/results.json, OUT/table.md, the paper-layout tables
 OUT/table1.md|csv (and OUT/table2.md|csv for the ablations), and OUT/heatmap_<method>_<shape>.png (and,
-with --record K, OUT/episodes_<method>_<shape>.rrd of the first K trials).
+with --record K, OUT/episodes_<method>_<shape>.rrd of the first K trials). results.json and table.md are
+rewritten (atomically) after every method and shape, so a run cut short keeps what it finished; ``--resume``
+then runs only the rest, keeping each entry of OUT/results.json run with the same method, shape, clearance,
+seed, sampling, scene, trials, num-envs and device.
 
 ``--scene PATH`` and ``--set SECTION.KEY=VALUE`` (repeatable) run the protocol on another scene: a
 calibration scan without code (docs/evaluation.md, "Another scene"); results.json records both.
@@ -38,6 +41,7 @@ from sidiff.cli import (
     scene_label,
 )
 from sidiff.config import ProtocolConfig, TaskConfig, load_protocol_config, load_task_config
+from sidiff.data import write_json_atomic, write_text_atomic
 from sidiff.diffusion import SAMPLERS, check_sampling
 from sidiff.env import SCHEDULES
 from sidiff.evaluation import run_trials
@@ -67,6 +71,42 @@ def split_label(spec: str) -> tuple[str, str]:
     if not label or not method:
         raise SystemExit(f"evaluate.py: --method {spec!r}: expected LABEL=METHOD")
     return label, method
+
+
+def _previous_results(path: Path) -> dict:
+    """OUT/results.json of an earlier run for ``--resume`` (none: an empty dict); a cut or foreign file is
+    named in the error."""
+    if not path.is_file():
+        return {}
+    try:
+        old = json.loads(path.read_text())
+    except json.JSONDecodeError as exc:
+        raise SystemExit(f"evaluate.py: --resume: {path} is not valid JSON ({exc}); move it away to start "
+                         "over") from None
+    if not isinstance(old, dict) or not all(isinstance(v, dict) for v in old.values()):
+        raise SystemExit(f"evaluate.py: --resume: {path} is not an evaluate.py results file")
+    return old
+
+
+def _table_row(key: str, r: dict) -> str:
+    """One row of table.md from a results.json entry."""
+    label, _, shape = key.rpartition("/")
+    t = r["mean_success_time"]
+    succ_t = "-" if t is None or t != t else f"{t:.2f}"
+    lo, hi = r["ci95"]
+    o = r["outcomes"]
+    return (f"| {label} | {shape} | {100 * r['success_rate']:.1f} % | [{100 * lo:.1f}, {100 * hi:.1f}] % | "
+            f"{r['mean_time']:.2f} | {succ_t} | {o['timeout']} | {o['reflex']} | {o['blow_up']} |")
+
+
+def _write_results(results: dict, out: Path) -> str:
+    """OUT/results.json and OUT/table.md of the entries so far, each written atomically; the table."""
+    lines = ["| method | shape | success rate | 95 % interval | avg time, all [s] | avg time, successes [s] | "
+             "timeouts | reflexes | blow-ups |", "|---|---|---:|---|---:|---:|---:|---:|---:|"]
+    table = "\n".join(lines + [_table_row(k, r) for k, r in results.items()]) + "\n"
+    write_json_atomic(out / "results.json", results, indent=1)
+    write_text_atomic(out / "table.md", table)
+    return table
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -103,6 +143,8 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--out", default="outputs/eval", help="output folder (default outputs/eval)")
     ap.add_argument("--record", type=non_negative_int, default=0, metavar="K",
                     help="save a Rerun recording of the first K trials per method and shape")
+    ap.add_argument("--resume", action="store_true",
+                    help="keep the entries of OUT/results.json run with the same settings and run the rest")
     ap.add_argument("--no-progress", action="store_true", help="no progress bars")
     args = ap.parse_args(argv)
     try:
@@ -132,25 +174,32 @@ def main(argv: list[str] | None = None) -> dict:
     offsets = evaluation_grid(protocol=protocol)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
+    previous = _previous_results(out / "results.json") if args.resume else {}
     results = {}
-    lines = ["| method | shape | success rate | 95 % interval | avg time, all [s] | avg time, successes [s] | "
-             "timeouts | reflexes | blow-ups |", "|---|---|---:|---|---:|---:|---:|---:|---:|"]
     for spec in methods:
         label, method = split_label(spec)
         for shape in shapes:
             key = f"{label}/{shape}"
             if key in results:
                 raise SystemExit(f"evaluate.py: {method!r} on {shape!r} is given twice")
+            clearance_mm = 1e3 * (args.clearance if args.clearance is not None else min(load_shape(shape).clearance))
+            settings = {"method": label, "source": method, "shape": shape, "clearance_mm": clearance_mm,
+                        "seed": args.seed, "sampling": sampling, "scene": scene_info,
+                        "num_envs": args.num_envs, "device": args.device}
+            old = previous.get(key)
+            if old is not None and all(old.get(k) == v for k, v in settings.items()) \
+                    and old.get("offsets_m") == offsets.tolist():
+                print(f"{key}: kept from {out / 'results.json'} (--resume)")
+                results[key] = old
+                _write_results(results, out)
+                continue
             rrd = str(out / f"episodes_{key.replace('/', '_')}.rrd") if args.record else None
             with torch.no_grad():
                 res = run_trials(method, offsets, shape=shape, clearance=args.clearance, num_envs=args.num_envs,
                                  task=task, device=args.device, record=rrd, record_worlds=args.record,
                                  seed=args.seed, progress=not args.no_progress, schedule=args.schedule,
                                  sampling=sampling, scene_cfg=scene)
-            clearance_mm = 1e3 * (args.clearance if args.clearance is not None else min(load_shape(shape).clearance))
-            results[key] = {"method": label, "source": method, "shape": shape, "clearance_mm": clearance_mm,
-                            "seed": args.seed, "sampling": sampling, "scene": scene_info,
-                            "success_rate": res.success_rate,
+            results[key] = {**settings, "success_rate": res.success_rate,
                             "mean_time": res.mean_time, "mean_success_time": res.mean_success_time,
                             "trials": len(res.success), "success": res.success.tolist(), "time": res.time.tolist(),
                             "offsets_m": res.offsets.tolist(), "outcomes": res.outcomes,
@@ -162,16 +211,10 @@ def main(argv: list[str] | None = None) -> dict:
                 results[key]["sampler_run"] = run
             if res.params is not None:  # a staged teacher's Algorithm 1 draws, trial by trial
                 results[key]["teacher_params"] = {k: v.tolist() for k, v in res.params.items()}
-            succ_t = "-" if res.mean_success_time != res.mean_success_time else f"{res.mean_success_time:.2f}"
-            o, (lo, hi) = res.outcomes, res.interval
-            ci = f"[{100 * lo:.1f}, {100 * hi:.1f}] %"
-            lines.append(f"| {label} | {shape} | {100 * res.success_rate:.1f} % | {ci} | {res.mean_time:.2f} | "
-                         f"{succ_t} | {o['timeout']} | {o['reflex']} | {o['blow_up']} |")
             plot_heatmap(res.success, res.time, protocol.distances, protocol.trials,
                          out / f"heatmap_{key.replace('/', '_')}.png", f"{label} on {shape}")
-    (out / "results.json").write_text(json.dumps(results, indent=1))
-    table = "\n".join(lines) + "\n"
-    (out / "table.md").write_text(table)
+            table = _write_results(results, out)
+    table = _write_results(results, out)
     written = write_tables(results.values(), out)
     print(table)
     print(f"results: {out / 'results.json'}")

@@ -62,6 +62,40 @@ def test_evaluate_recipe(tmp_path):
 
 
 @pytest.mark.slow
+def test_evaluate_recipe_keeps_what_a_cut_run_finished_and_resumes(tmp_path):
+    """A run killed in its second method keeps the first in results.json; --resume runs only the rest, and
+    an entry run with other settings (here the seed) is run again."""
+    ev = _load("evaluate")
+    real, calls = ev.run_trials, []
+
+    def cut_in_the_second(method, *a, **kw):
+        calls.append(method)
+        if len(calls) == 2:
+            raise KeyboardInterrupt
+        return real(method, *a, **kw)
+
+    ev.run_trials = cut_in_the_second
+    argv = ["--method", "push-down", "--method", "insertion-teacher", "--trials", "1", "--regions", "1",
+            "--distances-mm", "0", "--max-time", "0.2", "--num-envs", "2", "--out", str(tmp_path), "--no-progress"]
+    with pytest.raises(KeyboardInterrupt):
+        ev.main(argv)
+    kept = json.loads((tmp_path / "results.json").read_text())
+    assert list(kept) == ["push-down/cuboid"] and kept["push-down/cuboid"]["trials"] == 1
+    assert "push-down" in (tmp_path / "table.md").read_text()
+    ev.run_trials = lambda method, *a, **kw: (calls.append(method), real(method, *a, **kw))[1]
+    calls.clear()
+    res = ev.main([*argv, "--resume"])
+    assert calls == ["insertion-teacher"] and list(res) == ["push-down/cuboid", "insertion-teacher/cuboid"]
+    assert res["push-down/cuboid"] == kept["push-down/cuboid"]
+    calls.clear()
+    ev.main([*argv, "--resume", "--seed", "1"])
+    assert calls == ["push-down", "insertion-teacher"]
+    (tmp_path / "results.json").write_text('{"push-down/cuboid": {"tri')
+    with pytest.raises(SystemExit, match="results.json is not valid JSON"):
+        ev.main([*argv, "--resume"])
+
+
+@pytest.mark.slow
 def test_reproduce_recipe_chains_and_resumes(tmp_path, capfd):
     argv = ["--preset", "quick", "--out", str(tmp_path), "--search-trials", "4", "--insertion-trials", "2",
             "--epochs", "1", "--trials", "1", "--regions", "1", "--distances-mm", "2", "--max-time", "2.0",

@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import math
 from pathlib import Path
 
@@ -39,6 +38,7 @@ from sidiff.config import (
     load_scene_config,
     load_task_config,
 )
+from sidiff.data import write_json_atomic
 from sidiff.machine import machine_name
 
 
@@ -245,7 +245,7 @@ def main(argv: list[str] | None = None) -> dict:
         out[what] = rows
         print(f"\n## {what}\n" + _table(rows), flush=True)
     args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "probe_insertion.json").write_text(json.dumps(out, indent=1))
+    write_json_atomic(args.out / "probe_insertion.json", out, indent=1)
     return out
 
 

@@ -21,7 +21,6 @@ trial's row in probe_search.json also holds a teacher's Algorithm 1 draws (``tea
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import statistics
 from pathlib import Path
@@ -38,6 +37,7 @@ from sidiff.cli import (
     scene_from_args,
 )
 from sidiff.config import ProtocolConfig, SceneConfig, TaskConfig, load_protocol_config, load_task_config
+from sidiff.data import write_json_atomic
 from sidiff.evaluation import run_trials
 from sidiff.machine import machine_name
 from sidiff.placement import evaluation_grid
@@ -251,7 +251,7 @@ def main(argv: list[str] | None = None) -> dict:
     if args.out:
         out = Path(args.out)
         out.mkdir(parents=True, exist_ok=True)
-        (out / "probe_search.json").write_text(json.dumps(result, indent=1))
+        write_json_atomic(out / "probe_search.json", result, indent=1)
         print(f"per-trial results: {out / 'probe_search.json'}")
     return result
 

@@ -33,6 +33,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from sidiff.cli import positive_int, run_recipe
+from sidiff.data import write_json_atomic, write_text_atomic
 
 HERE = Path(__file__).resolve().parent
 
@@ -141,9 +142,9 @@ def main(argv: list[str] | None = None) -> dict:
     quiet = ["--no-progress"] if args.no_progress else []
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    (out / "preset.json").write_text(json.dumps({"preset": args.preset, "seed": args.seed, "device": args.device,
+    write_json_atomic(out / "preset.json", {"preset": args.preset, "seed": args.seed, "device": args.device,
                                                  "regions": args.regions, "distances_mm": args.distances_mm,
-                                                 **dataclasses.asdict(p)}, indent=1))
+                                                 **dataclasses.asdict(p)}, indent=1)
     learned = [m for m in (*p.methods, *p.ablations) if m in _TRAINING]
     buffers = {_TRAINING[m][0] for m in learned}
     dist = ["--distances-mm", *map(str, args.distances_mm)] if args.distances_mm else []  # the trials run
@@ -215,7 +216,7 @@ def _report(out: Path, p: Preset, args) -> dict:
             f"seed {args.seed} -->\n")
     for name in ("table1.md", "table2.md"):
         if name in paths:
-            paths[name].write_text(note + paths[name].read_text())
+            write_text_atomic(paths[name], note + paths[name].read_text())
     for e in entries:  # the F_ff trace of the first successful trial of each learned method on the cuboid
         if e["shape"] != "cuboid" or e["method"] not in _TRAINING or not any(e["success"]):
             continue

@@ -18,6 +18,7 @@ from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
+from sidiff.data import write_text_atomic
 from sidiff.evaluation import wilson_interval
 from sidiff.paper import PAPER_TABLE_II, TABLE_I_ROWS, paper_row
 
@@ -273,13 +274,13 @@ def write_tables(entries: Iterable[dict], out: str | Path) -> dict[str, Path]:
     out.mkdir(parents=True, exist_ok=True)
     md, rec = table_i(entries)
     paths = {"table1.md": out / "table1.md", "table1.csv": out / "table1.csv"}
-    paths["table1.md"].write_text(md)
-    paths["table1.csv"].write_text(_csv(rec))
+    write_text_atomic(paths["table1.md"], md)
+    write_text_atomic(paths["table1.csv"], _csv(rec))
     md2, rec2 = table_ii(entries)
     if rec2:
         paths["table2.md"] = out / "table2.md"
         paths["table2.csv"] = out / "table2.csv"
-        paths["table2.md"].write_text(md2)
-        paths["table2.csv"].write_text(_csv(rec2))
+        write_text_atomic(paths["table2.md"], md2)
+        write_text_atomic(paths["table2.csv"], _csv(rec2))
     return paths
 

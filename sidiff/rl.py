@@ -22,6 +22,7 @@ import torch
 from tensordict.nn import TensorDictModule
 from tqdm import tqdm
 
+from sidiff.data import write_text_atomic
 from sidiff.forge import FORGE_OBS, ForgeConfig, ForgeNet, ValueNet, load_forge, make_forge_env, save_forge
 
 __all__ = ["PPOConfig", "train_forge", "build_actor_critic", "success_labels"]
@@ -208,7 +209,7 @@ def train_forge(out: str | Path, cfg: ForgeConfig | None = None, ppo: PPOConfig 
     log_path = out / "train_log.jsonl"
     out.mkdir(parents=True, exist_ok=True)
     rows = _read_log(log_path, it)
-    log_path.write_text("".join(json.dumps(r) + "\n" for r in rows))
+    write_text_atomic(log_path, "".join(json.dumps(r) + "\n" for r in rows))
     frames = int(rows[-1]["frames"]) if rows else 0
     t0 = time.monotonic()
     bar = tqdm(total=ppo.iterations, initial=it, desc="ppo", unit="it", disable=not progress)

@@ -10,6 +10,7 @@ from typing import Any
 import torch
 from torchrl.data.replay_buffers.samplers import Sampler
 
+from sidiff.data import write_json_atomic
 from sidiff.layout import MODE, NUM_MODES
 
 __all__ = ["BalancedModeSampler"]
@@ -103,7 +104,7 @@ class BalancedModeSampler(Sampler):
     def dumps(self, path) -> None:
         path = Path(path)
         path.mkdir(parents=True, exist_ok=True)
-        (path / self._file_name()).write_text(json.dumps(self.state_dict()))
+        write_json_atomic(path / self._file_name(), self.state_dict())
 
     def loads(self, path) -> None:
         self.load_state_dict(json.loads((Path(path) / self._file_name()).read_text()))

@@ -33,6 +33,7 @@ import torch.distributed as dist
 from tqdm import tqdm
 
 from sidiff.checkpoint import code_revision, load_checkpoint, save_checkpoint
+from sidiff.data import write_text_atomic
 from sidiff.diffusion import DiffusionConfig, ForceDiffusionPolicy
 
 __all__ = ["TrainConfig", "train", "distributed_context", "lr_at", "restart_log"]
@@ -57,7 +58,7 @@ def restart_log(path: Path, start_epoch: int) -> None:
         path.unlink()
         return
     kept = [ln for ln in path.read_text().splitlines() if ln.strip() and json.loads(ln)["epoch"] <= start_epoch]
-    path.write_text("".join(ln + "\n" for ln in kept))
+    write_text_atomic(path, "".join(ln + "\n" for ln in kept))
 
 
 class _Loss(torch.nn.Module):

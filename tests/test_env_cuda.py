@@ -100,3 +100,16 @@ def test_teachers_follow_the_cuda_env_and_match_the_cpu_ones():
         assert torch.allclose(td["action"].cpu(), a_cpu, atol=1e-5)
         td = env.step(td)["next"]
     assert gpu.search.theta.device.type == "cuda" and gpu.insertion.active.device.type == "cuda"
+
+
+def test_run_trials_on_cuda_holds_finished_worlds_and_keeps_the_cylinder_on_its_rim():
+    """The protocol on CUDA: a batch whose worlds finish at different ticks (the finished ones get F_ff = 0
+    on the action's device; a CPU mask failed here on 2026-12-21), and the cylinder resting on its rim
+    3 mm off without a reflex (MuJoCo Warp's contact capacity sized from the hole)."""
+    from sidiff.evaluation import run_trials
+
+    offsets = torch.tensor([[0.0, 0.0], [0.003, 0.0]], dtype=torch.float64)
+    res = run_trials("push-down", offsets, shape="cuboid", num_envs=2, device="cuda", max_time=1.0)
+    assert bool(res.success[0]) and not bool(res.success[1])
+    res = run_trials("push-down", offsets, shape="cylinder", num_envs=2, device="cuda", max_time=0.5)
+    assert not bool(res.reflex.any()), res.labels

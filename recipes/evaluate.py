@@ -13,7 +13,7 @@ OUT/table1.md|csv (and OUT/table2.md|csv for the ablations), and OUT/heatmap_<me
 with --record K, OUT/episodes_<method>_<shape>.rrd of the first K trials). results.json and table.md are
 rewritten (atomically) after every method and shape, so a run cut short keeps what it finished; ``--resume``
 then runs only the rest, keeping each entry of OUT/results.json run with the same method, shape, clearance,
-seed, sampling, scene, trials, num-envs and device.
+seed, sampling, scene, trials, num-envs, device and code revision (git HEAD).
 
 ``--scene PATH`` and ``--set SECTION.KEY=VALUE`` (repeatable) run the protocol on another scene: a
 calibration scan without code (docs/evaluation.md, "Another scene"); results.json records both.
@@ -29,6 +29,7 @@ from pathlib import Path
 
 import torch
 
+from sidiff.checkpoint import code_revision
 from sidiff.cli import (
     add_common_args,
     add_config_args,
@@ -175,6 +176,7 @@ def main(argv: list[str] | None = None) -> dict:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     previous = _previous_results(out / "results.json") if args.resume else {}
+    revision = code_revision()
     results = {}
     for spec in methods:
         label, method = split_label(spec)
@@ -185,7 +187,7 @@ def main(argv: list[str] | None = None) -> dict:
             clearance_mm = 1e3 * (args.clearance if args.clearance is not None else min(load_shape(shape).clearance))
             settings = {"method": label, "source": method, "shape": shape, "clearance_mm": clearance_mm,
                         "seed": args.seed, "sampling": sampling, "scene": scene_info,
-                        "num_envs": args.num_envs, "device": args.device}
+                        "num_envs": args.num_envs, "device": args.device, "code_revision": revision}
             old = previous.get(key)
             if old is not None and all(old.get(k) == v for k, v in settings.items()) \
                     and old.get("offsets_m") == offsets.tolist():

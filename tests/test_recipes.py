@@ -337,7 +337,7 @@ def test_gpu_rows_steps_name_flags_their_recipes_accept_and_resume_by_step(tmp_p
     data, data_d = tmp_path / "demos", tmp_path / "demos_d"
     data.mkdir()
     plan = rows.steps(tmp_path / "out", data, data_d)
-    assert len({s.name for s in plan}) == len(plan) == 26
+    assert len({s.name for s in plan}) == len(plan) == 29
     real = argparse.ArgumentParser.parse_args
 
     def parse_only(self, args=None, namespace=None):
@@ -351,7 +351,7 @@ def test_gpu_rows_steps_name_flags_their_recipes_accept_and_resume_by_step(tmp_p
                 _load(Path(s.argv[0]).stem).main(list(s.argv[1:]))
             checked.append((s.name, got.value.args[0]))
     monkeypatch.setattr(argparse.ArgumentParser, "parse_args", real)
-    assert len(checked) == 24
+    assert len(checked) == 27
     ns = dict(checked)
     assert ns["train-2000"].epochs == 2000 and ns["train-2000"].device == "cuda"
     assert ns["train-2000"].data == str(data)  # --data feeds both training steps
@@ -364,6 +364,9 @@ def test_gpu_rows_steps_name_flags_their_recipes_accept_and_resume_by_step(tmp_p
     assert ns["blowups-01"].shape == ["cuboid", "cylinder", "usb_a", "hexagonal_prism", "pentagonal_prism",
                                       "triangular_prism"]
     assert ns["blowups-02"].clearance == 0.0002 and len(ns["blowups-02"].shape) == 3
+    assert ns["teacher-d-01"].shape == ns["blowups-01"].shape and ns["teacher-d-02"].shape == ns["blowups-02"].shape
+    assert all(ns[k].resume for k in ("blowups-01", "blowups-02", "teacher-d-01", "teacher-d-02"))
+    assert ns["soak-random"].policy == "random" and ns["soak"].policy == "teacher-r"
     # Table II: the variants train as the shipped DDPM and distil as its student, Teacher-D's from --data-d
     assert ns["t2-train-no-bbs"].no_bbs and ns["t2-train-no-mode"].no_mode_embedding
     assert ns["t2-train-teacher-d-data"].data == str(data_d) and ns["t2-train-full"].data == str(data)

@@ -193,7 +193,7 @@ def main(argv: list[str] | None = None) -> dict:
                     and old.get("offsets_m") == offsets.tolist():
                 print(f"{key}: kept from {out / 'results.json'} (--resume)")
                 results[key] = old
-                _write_results(results, out)
+                table = _write_results(results, out)
                 continue
             rrd = str(out / f"episodes_{key.replace('/', '_')}.rrd") if args.record else None
             with torch.no_grad():
@@ -216,7 +216,6 @@ def main(argv: list[str] | None = None) -> dict:
             plot_heatmap(res.success, res.time, protocol.distances, protocol.trials,
                          out / f"heatmap_{key.replace('/', '_')}.png", f"{label} on {shape}")
             table = _write_results(results, out)
-    table = _write_results(results, out)
     written = write_tables(results.values(), out)
     print(table)
     print(f"results: {out / 'results.json'}")

@@ -166,21 +166,22 @@ def hole_geom_ids(mj_model) -> list[int]:
             and (mj_model.geom_contype[g] or mj_model.geom_conaffinity[g])]
 
 
-#: MuJoCo Warp's default capacities per world for this scene (contact points, constraint rows), which it
-#: keeps fixed: contacts and rows beyond them are dropped, not grown as MuJoCo C grows its buffers.
-WARP_DEFAULT_CAPACITIES = (48, 64)
+#: MuJoCo Warp's default contact points per world for this scene, which it keeps fixed: contacts beyond
+#: it are dropped, not grown as MuJoCo C grows its buffers (its default constraint rows here: 64).
+WARP_DEFAULT_NCONMAX = 48
 
 
 def warp_capacities(hole_geoms: int, nconmax: int = 0, njmax: int = 0) -> tuple[int | None, int | None]:
     """MuJoCo Warp's ``(nconmax, njmax)`` per world for a hole of ``hole_geoms`` colliding geoms; ``None``
     keeps MuJoCo Warp's default. Non-zero ``nconmax``/``njmax`` (``[contact]``) are taken as given; 0 sizes
     them: 4 contact points per hole geom + 16 (the peg's face on every wall segment's rim, 4 points each
-    under multi-CCD) and 3 rows per contact (the elliptic cone's condim 3) + 64, where that exceeds the
-    defaults. The cuboid's 5 hole geoms keep the defaults; the cylinder's 129 get 532 and 1,660."""
+    under multi-CCD) and 3 rows per contact (the elliptic cone's condim 3) + 64, where the contacts exceed
+    the default. The cuboid's 5 hole geoms keep the defaults; the cylinder's 129 get 532 and 1,660."""
     con = nconmax or 4 * hole_geoms + 16
-    rows = njmax or 3 * con + 64
-    return (con if nconmax or con > WARP_DEFAULT_CAPACITIES[0] else None,
-            rows if njmax or rows > 3 * WARP_DEFAULT_CAPACITIES[0] + 64 else None)
+    if not nconmax and con <= WARP_DEFAULT_NCONMAX:
+        con = None
+    rows = njmax or (None if con is None else 3 * con + 64)
+    return con, rows
 
 
 def make_mujoco_solver(model, **kwargs):

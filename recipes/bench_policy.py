@@ -6,6 +6,7 @@ in docs/benchmarks.md).
     python recipes/bench_policy.py --device cuda --batch 1 4096
     python recipes/bench_policy.py --device cpu --batch 1 --threads 2 --compile   # + the compiled chain
     python recipes/bench_policy.py --device cuda --batch 1 --compile --triton-cols 4 8 16   # + one-kernel chain
+    python recipes/bench_policy.py --device cuda --batch 4096 --triton-rows   # + one-kernel chain for a batch
 """
 
 from __future__ import annotations
@@ -87,6 +88,38 @@ def _triton_rows(policy, obs, mode, cols_list, sync) -> None:
                 print(f"| 1 | DDPM-50 | fused Triton, cols {cols}, {warps} warps: failed ({why}) | | |")
 
 
+#: the one-kernel batch chain's configurations timed by --triton-rows: (rows a program, tile n, tile k, warps, dtype)
+_ROWS_CONFIGS = [(bm, bn, bk, w, torch.bfloat16) for bm in (16, 32, 64) for bn, bk in ((64, 64), (128, 64), (64, 128))
+                 for w in (4, 8)] + [(32, 64, 64, 4, torch.float32), (32, 128, 32, 8, torch.float32)]
+
+
+def _triton_batch_rows(policy, obs, mode, sync) -> None:
+    """The one-kernel chain for a batch (sidiff.triton_rows) in each configuration of ``_ROWS_CONFIGS``,
+    eager and in a CUDA graph, with its largest and mean deviation from the float32 eager chain under the
+    same draws [N, N m]."""
+    from sidiff.triton_rows import fused_ddpm_rows  # noqa: PLC0415
+
+    b = obs.shape[0]
+    with torch.no_grad():
+        ref = policy.sample(obs, mode, sampler="ddpm", generator=torch.Generator(obs.device).manual_seed(1))
+    for bm, bn, bk, warps, dtype in _ROWS_CONFIGS:
+        name = "bf16" if dtype == torch.bfloat16 else "TF32"
+        try:
+            fused = fused_ddpm_rows(policy, block_rows=bm, block_n=bn, block_k=bk, dtype=dtype, num_warps=warps)
+            with torch.no_grad():
+                got = fused(obs, mode, generator=torch.Generator(obs.device).manual_seed(1))
+            err = (got - ref).abs()
+            label = (f"one Triton kernel, {name}, {bm} rows x {bn}/{bk} tiles, {warps} warps "
+                     f"(max dev {float(err.max()):.1e}, mean {float(err.mean()):.1e} N)")
+            rate = _time(lambda o=obs, m=mode, f=fused: f(o, m), sync)
+            print(f"| {b} | DDPM-50 | {label} | {rate:,.1f} | {rate * b:,.0f} |")
+            rate = _time(_graph(lambda o=obs, m=mode, f=fused: f(o, m, validate=False)), sync)
+            print(f"| {b} | DDPM-50 | {label}, CUDA graph | {rate:,.1f} | {rate * b:,.0f} |")
+        except Exception as exc:  # a benchmark row, not the run: report and go on
+            print(f"| {b} | DDPM-50 | one Triton kernel {name} {bm}/{bn}/{bk}/{warps}: failed "
+                  f"({type(exc).__name__}: {str(exc)[:200]}) | | |")
+
+
 def _bf16_row(policy, obs, mode, sampler, steps, label, sync, eta: float = 0.0) -> None:
     """CUDA graph of the chain under bf16 autocast; prints its rate and the mean |F_ff| deviation
     from the fp32 chain with the same noise draws [N, N m]."""
@@ -136,6 +169,9 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--triton-cols", type=int, nargs="*", default=[],
                     help="CUDA, batch 1: also time the one-kernel Triton chain (sidiff.triton_chain) with each "
                          "program owning this many trunk outputs (grid = hidden / cols)")
+    ap.add_argument("--triton-rows", action="store_true",
+                    help="CUDA, batch > 1: also time the one-kernel Triton chain for a batch (sidiff.triton_rows) "
+                         "in a sweep of tile configurations")
     args = ap.parse_args(argv)
     if args.tf32:
         torch.backends.cuda.matmul.allow_tf32 = True
@@ -172,6 +208,8 @@ def main(argv: list[str] | None = None) -> None:
                 _compiled_rows(policy, obs, mode, label, sync)
             if args.triton_cols and sampler == "ddpm" and args.arch == "fc" and b == 1 and dev.type == "cuda":
                 _triton_rows(policy, obs, mode, args.triton_cols, sync)
+            if args.triton_rows and sampler == "ddpm" and args.arch == "fc" and b > 1 and dev.type == "cuda":
+                _triton_batch_rows(policy, obs, mode, sync)
             if dev.type == "cuda":
                 graph = torch.cuda.CUDAGraph()
                 s_obs, s_mode = obs.clone(), mode.clone()

@@ -43,7 +43,7 @@ from sidiff.cli import (
 )
 from sidiff.config import ProtocolConfig, TaskConfig, load_protocol_config, load_task_config
 from sidiff.data import write_json_atomic, write_text_atomic
-from sidiff.diffusion import SAMPLERS, check_sampling
+from sidiff.diffusion import SAMPLERS, TRITON_PRECISIONS, check_sampling
 from sidiff.env import SCHEDULES
 from sidiff.evaluation import run_trials
 from sidiff.figures import plot_heatmap
@@ -134,6 +134,9 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--compile", action="store_true",
                     help="run the FC DDPM checkpoints' 50-step chain compiled by TorchInductor (sidiff.diffusion."
                          "compile_ddpm; same draws, outputs equal to float rounding; about 20 s to compile per run)")
+    ap.add_argument("--triton", choices=TRITON_PRECISIONS, default=None,
+                    help="CUDA: run the FC DDPM checkpoints' 50-step chain as one Triton kernel for the batch "
+                         "(sidiff.triton_rows; same draws) with bf16, TF32 or IEEE float32 trunk products")
     ap.add_argument("--sampler-steps", type=positive_int, default=None,
                     help="steps of the ddim (default 10) or consistency (default 2) sampler")
     ap.add_argument("--sampler-levels", type=non_negative_int, nargs="+", default=None, metavar="K",
@@ -163,6 +166,14 @@ def main(argv: list[str] | None = None) -> dict:
             ap.error("--compile runs the DDPM's own 50-step chain: leave --sampler/--sampler-steps/--sampler-levels/"
                      "--eta unset")
         sampling["compile"] = True
+    if args.triton is not None:
+        if (args.compile or args.sampler not in (None, "ddpm") or args.sampler_steps is not None or args.eta != 0.0
+                or args.sampler_levels is not None):
+            ap.error("--triton runs the DDPM's own 50-step chain: leave --compile/--sampler/--sampler-steps/"
+                     "--sampler-levels/--eta unset")
+        if not str(args.device).startswith("cuda"):
+            ap.error(f"--triton runs on CUDA, got --device {args.device}")
+        sampling["triton"] = args.triton
     extra = {} if args.distances_mm is None else {"distances": tuple(d * 1e-3 for d in args.distances_mm)}
     protocol = config_from_args(ProtocolConfig, args, base=load_protocol_config(), **extra)
     task = config_from_args(TaskConfig, args, base=load_task_config())

@@ -94,12 +94,15 @@ def steps(out: Path, data: Path | None, data_d: Path | None = None) -> list[Step
     prisms = [a for s in SHAPES[3:] for a in ("--shape", s)]
     return [
         Step("policy-bench", ("recipes/bench_policy.py", "--device", "cuda", "--batch", "1", "4096", "--tf32", "--bf16",
-                              "--triton-cols", "8", "16", "--compile"),
+                              "--triton-cols", "8", "16", "--compile", "--triton-rows"),
              "batch-1 and batch-4096 actions/s: the 50-step chain eager, CUDA graph, one Triton kernel, "
              "TorchInductor; few-step"),
         Step("triton-tests", ("-m", "pytest", "-q", "-m", "gpu", "tests/test_triton_chain.py",
-                              "-p", "no:cacheprovider"),
-             "the one-kernel chain against the eager chain with 64 programs, eager and replayed"),
+                              "tests/test_triton_rows.py", "-p", "no:cacheprovider"),
+             "the one-kernel chains (batch 1 with 64 programs, and a batch) against the eager chain, eager and "
+             "replayed"),
+        Step("cuda-env-tests", ("-m", "pytest", "-q", "-m", "gpu", "tests/test_env_cuda.py", "-p", "no:cacheprovider"),
+             "the CUDA env's tests: graphs against eager, collectors, teachers, run_trials with worlds ending apart"),
         Step("collect", ("recipes/collect.py", "--device", "cuda", "--out", str(out / "demos_gpu"),
                          "--num-envs", "512", "--no-progress"),
              "the paper-sized collection (300 search + 1,500 insertion trials) on the CUDA env, timed"),
@@ -157,6 +160,14 @@ def steps(out: Path, data: Path | None, data_d: Path | None = None) -> list[Step
                               "1152", "--trials", "36", "--clearance", "0.0002", *prisms, "--out",
                               str(out / "eval_d_02"), "--resume", "--no-progress"),
              "the same on the three prisms at 0.2 mm"),
+        Step("ddpm-eval", ("recipes/evaluate.py", "--device", "cuda", "--num-envs", "288", "--trials", "9",
+                           "--method", f"ddpm={ddpm}", "--shape", "cuboid", "--shape", "usb_a",
+                           "--out", str(out / "eval_ddpm"), "--resume", "--no-progress"),
+             "the shipped DDPM-50 on the cuboid and USB-A, 288 trials each: the baseline of triton-eval"),
+        Step("triton-eval", ("recipes/evaluate.py", "--device", "cuda", "--num-envs", "288", "--trials", "9",
+                             "--method", f"ddpm={ddpm}", "--shape", "cuboid", "--shape", "usb_a", "--triton",
+                             "bf16", "--out", str(out / "eval_triton"), "--resume", "--no-progress"),
+             "the same trials and draws with the chain as one Triton kernel in bf16: protocol success unchanged?"),
         Step("soak-random", ("recipes/soak_env.py", "--device", "cuda", "--num-envs", "4096", "--ticks", "2000",
                              "--policy", "random", "--reports", "5"),
              "8.2 M world-ticks of uniform random F_ff under a collector: NaNs, blow-ups, memory drift"),

@@ -555,6 +555,26 @@ class _Compiled(nn.Module):
         return self.chain(observation, mode).to(observation.dtype)
 
 
+class _TritonRows(nn.Module):
+    """The DDPM chain of :func:`sidiff.triton_rows.fused_ddpm_rows` (one Triton kernel, CUDA) as a ``forward``
+    (observation, mode) -> F_ff."""
+
+    def __init__(self, policy: ForceDiffusionPolicy, precision: str) -> None:
+        super().__init__()
+        from sidiff.triton_rows import fused_ddpm_rows  # noqa: PLC0415
+
+        dtype = torch.bfloat16 if precision == "bf16" else torch.float32
+        self.policy = policy
+        self.chain = fused_ddpm_rows(policy, dtype=dtype, precision="tf32" if precision == "bf16" else precision)
+
+    def forward(self, observation: torch.Tensor, mode: torch.Tensor | None = None) -> torch.Tensor:
+        return self.chain(observation, mode).to(observation.dtype)
+
+
+#: ``make_actor(triton=...)``'s operand precisions of the one-kernel batch chain
+TRITON_PRECISIONS = ("bf16", "tf32", "ieee")
+
+
 class PerTrialSampling(nn.Module):
     """A policy's sampler with every trial's noise from its own generator (CPU): in_keys ``observation``
     (``mode``), ``trial`` and ``time`` -> ``action``. A world whose ``time`` is below half a tick starts a
@@ -591,14 +611,18 @@ def trial_sampling_seed(seed: int, trial: int) -> int:
 
 
 def make_actor(policy: ForceDiffusionPolicy, *, sampler: str | None = None, steps: int | None = None,
-               eta: float = 0.0, compile: bool = False, per_trial: tuple[int, float] | None = None, levels=None):
+               eta: float = 0.0, compile: bool = False, per_trial: tuple[int, float] | None = None, levels=None,
+               triton: str | None = None):
     """Wrap the policy as a ``TensorDictModule``: in_keys (``observation``, ``mode``) -> ``action``,
     usable as the policy of a ``torchrl.collectors.Collector``. ``sampler``, ``steps``, ``eta`` and
     ``levels`` are those of :meth:`ForceDiffusionPolicy.sample` (default: the policy's own, for a DDPM the
     paper's 50-step chain). ``compile``: run that 50-step chain through :func:`compile_ddpm` (FC DDPM only;
     the same draws from torch's RNG, outputs equal to float rounding; the first tick compiles). ``per_trial``:
     ``(seed, tick_dt)``: draw each trial's noise from its own generator (:class:`PerTrialSampling`; CPU
-    only; in_keys then add ``trial`` and ``time``) instead of torch's RNG."""
+    only; in_keys then add ``trial`` and ``time``) instead of torch's RNG. ``triton``: run that 50-step chain
+    as one Triton kernel for the whole batch (:func:`sidiff.triton_rows.fused_ddpm_rows`; FC DDPM on CUDA
+    only; the same draws from torch's RNG) with the trunk operands in ``"bf16"``, ``"tf32"`` or ``"ieee"``
+    float32 (outputs equal to float rounding)."""
     from tensordict.nn import TensorDictModule  # noqa: PLC0415
 
     check_sampling(sampler, steps, eta, policy.cfg.objective, levels, policy.cfg.steps)  # now, not at a tick
@@ -609,6 +633,18 @@ def make_actor(policy: ForceDiffusionPolicy, *, sampler: str | None = None, step
                 and policy.cfg.arch == "fc"):
             raise ValueError(f"compile=True runs the FC DDPM's own 50-step chain; got arch={policy.cfg.arch!r}, "
                              f"objective={policy.cfg.objective!r}, sampler={sampler!r}, steps={steps!r}, eta={eta!r}")
+    if triton is not None:
+        if triton not in TRITON_PRECISIONS:
+            raise ValueError(f"triton must be one of {TRITON_PRECISIONS}, got {triton!r}")
+        if compile or per_trial is not None:
+            raise ValueError("triton runs the chain on CUDA from torch's RNG: not with compile or per_trial")
+        if not (own and (steps, eta, levels) == (None, 0.0, None) and policy.cfg.objective == "ddpm"
+                and policy.cfg.arch == "fc"):
+            raise ValueError(f"triton runs the FC DDPM's own 50-step chain; got arch={policy.cfg.arch!r}, "
+                             f"objective={policy.cfg.objective!r}, sampler={sampler!r}, steps={steps!r}, eta={eta!r}")
+        if policy.obs_mean.device.type != "cuda":
+            raise ValueError(f"triton runs on CUDA, got a policy on {policy.obs_mean.device}")
+        return TensorDictModule(_TritonRows(policy, triton), in_keys=in_keys, out_keys=["action"])
     if per_trial is not None:
         if compile:
             chain = compile_ddpm(policy)

@@ -177,7 +177,7 @@ def make_policy(name: str | Path, env, *, seed: int = 0, sampling: dict | None =
     policy's sampling noise. ``per_trial``: a diffusion checkpoint draws each trial's sampling noise from its
     own generator, seeded by ``(seed, trial)`` (:class:`sidiff.diffusion.PerTrialSampling`; on the CPU, for
     an env that numbers its trials), instead of from torch's RNG. ``sampling``: the DDPM
-    checkpoints' sampler settings (``sampler``, ``steps``, ``eta``, ``compile`` of
+    checkpoints' sampler settings (``sampler``, ``steps``, ``eta``, ``compile``, ``triton`` of
     :func:`sidiff.diffusion.make_actor`; ignored by the other methods). A compiled chain is built once per
     checkpoint and device in a process and handed out again (the DDPM actor keeps no state)."""
     name = _canonical(name)
@@ -204,10 +204,10 @@ def make_policy(name: str | Path, env, *, seed: int = 0, sampling: dict | None =
         if per_trial and str(env.device).split(":")[0] != "cpu":
             raise ValueError(f"per_trial sampling runs on the CPU, got an env on {env.device}")
         per = (seed, env.tick_dt) if per_trial else None
-        if sampling.get("compile"):  # one compiled chain per checkpoint and device, reused by every chunk
+        if sampling.get("compile") or sampling.get("triton"):  # one built chain per checkpoint and device, reused
             # (a per-trial actor too: its generators restart at every numbered trial's first tick)
             key = (str(Path(name).resolve()), str(env.device), (Path(name) / "model.safetensors").stat().st_mtime_ns,
-                   per)
+                   per, repr(sorted(sampling.items())))
             if key not in _COMPILED:
                 policy, _ = load_checkpoint(name, device=env.device)
                 _COMPILED[key] = make_actor(policy.eval(), per_trial=per, **sampling)

@@ -375,7 +375,11 @@ def test_gpu_rows_steps_name_flags_their_recipes_accept_and_resume_by_step(tmp_p
     students = [m.split("=", 1)[1] for m in ns["t2-eval-student"].method]
     assert students == [ns[f"t2-distill-{v}"].out + "/last" for v in ("full", "no-bbs", "no-mode", "teacher-d-data")]
     assert ns["t2-eval-student"].sampler_levels == [49, 6] and ns["t2-eval-ddpm"].sampler_levels is None
-    assert rows.steps(tmp_path / "out", None)[3].argv[2] == str(tmp_path / "out" / "demos_gpu")  # collect's buffer
+    collect = next(s for s in rows.steps(tmp_path / "out", None) if s.name == "collect")
+    assert collect.argv[collect.argv.index("--out") + 1] == str(tmp_path / "out" / "demos_gpu")  # collect's buffer
+    # the Triton chain's protocol check runs the eager chain's trials and draws
+    assert ns["triton-eval"].triton == "bf16" and ns["ddpm-eval"].triton is None
+    assert (ns["triton-eval"].method, ns["triton-eval"].shape) == (ns["ddpm-eval"].method, ns["ddpm-eval"].shape)
 
     assert rows.main(["--out", str(tmp_path / "out"), "--dry-run"])["steps"][0] == "policy-bench"
     with pytest.raises(SystemExit):

@@ -6,6 +6,8 @@ loop rate, resets included, with the memory the card holds per world.
     python recipes/bench_env.py --num-envs 1 8 32 --ticks 100
     python recipes/bench_env.py --device cuda --num-envs 1 1024 4096 --ticks 50
     python recipes/bench_env.py --device cuda --num-envs 4096 --ticks 50 --policy checkpoints/sidiff-cuboid
+    python recipes/bench_env.py --device cuda --num-envs 4096 --ticks 50 \
+        --policy checkpoints/sidiff-cuboid --triton bf16
 """
 
 from __future__ import annotations
@@ -17,6 +19,7 @@ import torch
 from tensordict import TensorDict
 
 from sidiff.cli import run_recipe
+from sidiff.diffusion import TRITON_PRECISIONS
 from sidiff.env import PegInHoleEnv
 from sidiff.machine import machine_name
 from sidiff.policies import make_policy, policy_schedule
@@ -30,12 +33,18 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--device", default="cpu", help="cpu (MuJoCo C) or cuda[:k] (MuJoCo Warp)")
     ap.add_argument("--policy", default=None,
                     help="a method acting on every tick (checkpoint folder, teacher-r, ...); default: zero actions")
+    ap.add_argument("--triton", choices=TRITON_PRECISIONS, default=None,
+                    help="with a DDPM checkpoint as --policy on CUDA: its 50-step chain as one Triton kernel for "
+                         "the batch (sidiff.triton_rows) with bf16, TF32 or IEEE float32 trunk products")
     args = ap.parse_args(argv)
+    if args.triton is not None and (args.policy is None or not args.device.startswith("cuda")):
+        ap.error(f"--triton {args.triton} needs a checkpoint as --policy and a cuda --device, got --policy "
+                 f"{args.policy} --device {args.device}")
     torch.set_num_threads(1)
     cuda = args.device.startswith("cuda")
     sync = torch.cuda.synchronize if cuda else (lambda: None)
     print(f"machine: {machine_name(args.device)}, torch {torch.__version__}, device {args.device}")
-    print(f"policy: {args.policy or 'zero actions'}")
+    print(f"policy: {args.policy or 'zero actions'}" + (f", one Triton kernel ({args.triton})" if args.triton else ""))
     print("| worlds | policy ticks/s | env-steps/s (1 ms) | CUDA graph | peak CUDA memory per world [kB] |")
     print("|---:|---:|---:|---|---:|")
     schedule = "two_stage" if args.policy is None else policy_schedule(args.policy)
@@ -51,7 +60,7 @@ def main(argv: list[str] | None = None) -> None:
                 e.step(a)
                 return _td
         else:
-            policy = make_policy(args.policy, env)
+            policy = make_policy(args.policy, env, sampling={"triton": args.triton} if args.triton else None)
 
             def tick(_td, p=policy, e=env):
                 return e.step_and_maybe_reset(p(_td))[1]

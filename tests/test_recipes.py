@@ -337,7 +337,7 @@ def test_gpu_rows_steps_name_flags_their_recipes_accept_and_resume_by_step(tmp_p
     data, data_d = tmp_path / "demos", tmp_path / "demos_d"
     data.mkdir()
     plan = rows.steps(tmp_path / "out", data, data_d)
-    assert len({s.name for s in plan}) == len(plan) == 32
+    assert len({s.name for s in plan}) == len(plan) == 33
     real = argparse.ArgumentParser.parse_args
 
     def parse_only(self, args=None, namespace=None):
@@ -351,7 +351,7 @@ def test_gpu_rows_steps_name_flags_their_recipes_accept_and_resume_by_step(tmp_p
                 _load(Path(s.argv[0]).stem).main(list(s.argv[1:]))
             checked.append((s.name, got.value.args[0]))
     monkeypatch.setattr(argparse.ArgumentParser, "parse_args", real)
-    assert len(checked) == 29
+    assert len(checked) == 30
     ns = dict(checked)
     assert ns["train-2000"].epochs == 2000 and ns["train-2000"].device == "cuda"
     assert ns["train-2000"].data == str(data)  # --data feeds both training steps
@@ -379,6 +379,7 @@ def test_gpu_rows_steps_name_flags_their_recipes_accept_and_resume_by_step(tmp_p
     assert collect.argv[collect.argv.index("--out") + 1] == str(tmp_path / "out" / "demos_gpu")  # collect's buffer
     # the Triton chain's protocol check runs the eager chain's trials and draws
     assert ns["triton-eval"].triton == "bf16" and ns["ddpm-eval"].triton is None
+    assert ns["env-ddpm-triton"].triton == "bf16" and ns["env-ddpm-triton"].policy == ns["env-ddpm"].policy
     assert (ns["triton-eval"].method, ns["triton-eval"].shape) == (ns["ddpm-eval"].method, ns["ddpm-eval"].shape)
 
     assert rows.main(["--out", str(tmp_path / "out"), "--dry-run"])["steps"][0] == "policy-bench"

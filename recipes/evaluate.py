@@ -218,6 +218,7 @@ def main(argv: list[str] | None = None) -> dict:
                             "offsets_m": res.offsets.tolist(), "outcomes": res.outcomes,
                             "ci95": list(res.interval),
                             "reflex": res.reflex.tolist(), "blown_up": res.blown_up.tolist(),
+                            "overflowed_trials": int((res.overflow != 0).sum()), "overflow": res.overflow.tolist(),
                             "pose_error_rad": res.pose_error.tolist()}
             run = checkpoint_sampling(method, sampling)
             if run is not None:  # the sampler a diffusion checkpoint ran, its own settings resolved

@@ -36,7 +36,10 @@ def wilson_interval(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
 class TrialResults:
     """Per-trial outcome: ``offsets`` (T, 2) [m], ``success`` (T,) bool, ``time`` (T,) [s] (6 s for a
     failure), ``reflex`` (T,) bool (a reflex stopped the trial), ``blown_up`` (T,) bool (a numerical blow-up
-    ended it: a bug, counted apart), ``pose_error`` (T, 5) [rad] (the trial's pose errors). A failure that is
+    ended it: a bug, counted apart), ``pose_error`` (T, 5) [rad] (the trial's pose errors), ``overflow`` (T,)
+    int32 (the engine's capacity overflows during the trial, bits of
+    :meth:`sidiff.sim.backend.PhysicsBackend.overflow`; non-zero: the trial ran on dropped contacts or
+    constraint rows and does not measure the task). A failure that is
     neither reflex nor blow-up is a timeout. ``params``: the policy's per-trial draws, name -> (T,) float64
     (a staged teacher's Algorithm 1 parameters, :meth:`sidiff.teachers.SearchTeacher.trial_params`), or
     ``None`` for a policy without any."""
@@ -48,9 +51,12 @@ class TrialResults:
     blown_up: torch.Tensor | None = None
     pose_error: torch.Tensor | None = None
     params: dict[str, torch.Tensor] | None = None
+    overflow: torch.Tensor | None = None
 
     def __post_init__(self) -> None:
         t = self.success.shape[0]
+        if self.overflow is None:
+            self.overflow = torch.zeros(t, dtype=torch.int32)
         if self.reflex is None:
             self.reflex = torch.zeros(t, dtype=torch.bool)
         if self.blown_up is None:
@@ -147,6 +153,7 @@ def _run_trials(policy, offsets: torch.Tensor, named: bool, *, shape, clearance,
     blown = torch.zeros(total, dtype=torch.bool)
     times = torch.zeros(total, dtype=torch.float64)
     pose_err = torch.zeros(total, 5, dtype=torch.float64)
+    overflow = torch.zeros(total, dtype=torch.int32)
     params: dict[str, torch.Tensor] | None = None
     env = None
     bar = tqdm(total=total, desc=f"trials {shape}", unit="trial", disable=not progress)
@@ -210,12 +217,26 @@ def _run_trials(policy, offsets: torch.Tensor, named: bool, *, shape, clearance,
         reflex[start:start + n] = rx & ~ok
         blown[start:start + n] = bl & ~ok
         times[start:start + n] = t_end
+        overflow[start:start + n] = base.sim.backend.overflow()[:n]  # since the chunk's reset: its own trials
         bar.update(n)
     bar.close()
     if env is not None:
         env.close()
+    over = int((overflow != 0).sum())
+    if over:
+        import warnings  # noqa: PLC0415
+
+        from sidiff.sim.backend import overflow_names  # noqa: PLC0415
+
+        bits = 0
+        for b in overflow.unique().tolist():
+            bits |= int(b)
+        warnings.warn(f"{shape}: {over} of {total} trials overflowed the physics engine's fixed buffers "
+                      f"({', '.join(overflow_names(bits))} dropped): they ran on incomplete contacts and do not "
+                      f"measure the task; raise [contact] nconmax / njmax (docs/physics.md)", RuntimeWarning,
+                      stacklevel=3)
     return TrialResults(offsets=offsets, success=succ, time=times, reflex=reflex, blown_up=blown, pose_error=pose_err,
-                        params=params)
+                        params=params, overflow=overflow)
 
 
 def record_trace(policy: str | Path | Callable[[int], Callable], offset: torch.Tensor, *, shape: str = "cuboid",

@@ -162,12 +162,36 @@ def test_warp_holds_every_contact_of_the_cylinder_rim():
     """At MuJoCo Warp's default capacities the rim's contacts overflow and are dropped, the peg sinks into
     the rim and the sensed wrench trips the reflex (1,146 of 1,152 Teacher-R trials on an H200); sized from
     the hole, every contact is kept and the peg rests on the rim as on MuJoCo C."""
+    from sidiff.sim.backend import OVERFLOW_CONTACTS, overflow_names
+
     reflexed, _, sim = _cylinder_on_the_rim(nconmax=48, njmax=64)
     print("default capacities: reflexed", reflexed, "depth", float(sim.depth()[0]))
     assert reflexed
+    flags = sim.backend.overflow()  # the dropped contacts are named, per world, until the world's next reset
+    assert flags.shape == (1,) and flags.dtype == torch.int32 and int(flags[0]) & OVERFLOW_CONTACTS, flags
+    assert "contacts" in overflow_names(int(flags[0]))
+    sim.reset(torch.tensor([[0.0, 0.0]]))
+    assert int(sim.backend.overflow()[0]) == 0
     reflexed, ncon, sim = _cylinder_on_the_rim()
     print("sized: reflexed", reflexed, "depth", float(sim.depth()[0]), "ncon", ncon)
     assert (sim.backend.nconmax, sim.backend.njmax) == (532, 1660)
     assert not reflexed and 0 < ncon <= sim.backend.nconmax, (reflexed, ncon)
+    assert int(sim.backend.overflow()[0]) == 0
     assert abs(float(sim.depth()[0])) < 2e-4  # resting on the rim, as on MuJoCo C (0.4 um)
     assert float(sim.signals.f_ext[0, :3].abs().max()) < 40.0
+
+
+def test_run_trials_names_a_trial_that_overflowed_the_engine():
+    """A trial on dropped contacts does not measure the task: run_trials counts it per trial and warns,
+    naming the shape and what was dropped (the cylinder's rim at MuJoCo Warp's default capacities)."""
+    from sidiff.config import load_scene_config, override_scene
+    from sidiff.evaluation import run_trials
+
+    cfg = override_scene(load_scene_config(), ["contact.nconmax=48", "contact.njmax=64"])
+    with pytest.warns(RuntimeWarning, match=r"cylinder: 1 of 1 trials overflowed .*contacts"):
+        res = run_trials("push-down", torch.tensor([[0.003, 0.0]]), shape="cylinder", num_envs=1, backend="warp",
+                         scene_cfg=cfg, max_time=0.3, progress=False)
+    assert res.overflow.shape == (1,) and int(res.overflow[0]) != 0
+    res = run_trials("push-down", torch.tensor([[0.003, 0.0]]), shape="cuboid", num_envs=1, max_time=0.3,
+                     progress=False)  # MuJoCo C, five hole geoms: nothing dropped
+    assert res.overflow.tolist() == [0]

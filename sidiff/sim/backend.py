@@ -126,6 +126,15 @@ class PhysicsBackend(ABC):
         """World poses of the bodies of :meth:`body_names`: positions (num_envs, nb, 3) [m] and quaternions
         (num_envs, nb, 4) (w, x, y, z), in B; host copies (for recording)."""
 
+    def overflow(self) -> torch.Tensor:
+        """Per-world capacity overflows since each world's last :meth:`reset`: (num_envs,) int32 on the CPU,
+        a bitmask of :data:`OVERFLOW_CONTACTS` (contacts dropped: the engine's contact buffer was full),
+        :data:`OVERFLOW_ROWS` (constraint rows dropped) and :data:`OVERFLOW_OTHER` (another of the engine's
+        fixed buffers); 0 where none. A world with a bit set ran on incomplete contacts: its trial does not
+        measure the task (raise ``[contact] nconmax`` / ``njmax``, docs/physics.md). Solver iteration limits
+        are not overflows. One host copy per call."""
+        return torch.zeros(self.num_envs, dtype=torch.int32)
+
     def joined_capture(self, stream, torch_capture: AbstractContextManager) -> AbstractContextManager:
         """A context that enters ``torch_capture`` (a ``torch.cuda.graph`` capturing on ``stream``) inside the
         backend's own stream scope, so that the backend's launches join that capture."""
@@ -134,6 +143,16 @@ class PhysicsBackend(ABC):
     def capture_physics(self, stream) -> Callable[[], None]:
         """A replay function of :meth:`physics` alone, captured on ``stream`` as the engine's own graph."""
         raise NotImplementedError(f"the {self.name} backend cannot capture its physics")
+
+
+#: :meth:`PhysicsBackend.overflow` bits: contacts dropped, constraint rows dropped, another fixed buffer full
+OVERFLOW_CONTACTS, OVERFLOW_ROWS, OVERFLOW_OTHER = 1, 2, 4
+
+
+def overflow_names(bits: int) -> list[str]:
+    """The names of the :meth:`PhysicsBackend.overflow` bits set in ``bits``."""
+    return [name for bit, name in ((OVERFLOW_CONTACTS, "contacts"), (OVERFLOW_ROWS, "constraint rows"),
+                                   (OVERFLOW_OTHER, "other buffers")) if int(bits) & bit]
 
 
 def quat_multiply(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:

@@ -17,6 +17,8 @@ from sidiff.config import SceneConfig
 from sidiff.scene import build_model
 from sidiff.shapes import ShapeSpec
 from sidiff.sim.backend import (
+    OVERFLOW_CONTACTS,
+    OVERFLOW_ROWS,
     PhysicsBackend,
     canonical_dof_order,
     finger_slice,
@@ -156,6 +158,16 @@ class MujocoCBackend(PhysicsBackend):
         for i, d in enumerate(self.datas):
             self._cons[i] = self._contact_torques(d)
             self._read(i, d)
+
+    def overflow(self) -> torch.Tensor:
+        """MuJoCo C's own buffer warnings since each world's last reset (``mj_resetData`` clears them): a full
+        contact buffer (``mjWARN_CONTACTFULL``) and a full constraint buffer (``mjWARN_CNSTRFULL``)."""
+        w = self._mj.mjtWarning
+        out = torch.zeros(self.num_envs, dtype=torch.int32)
+        for i, d in enumerate(self.datas):
+            out[i] = ((OVERFLOW_CONTACTS if d.warning[w.mjWARN_CONTACTFULL].number else 0)
+                      | (OVERFLOW_ROWS if d.warning[w.mjWARN_CNSTRFULL].number else 0))
+        return out
 
     def restore(self, mask: torch.Tensor) -> None:
         mj, m = self._mj, self.mj_model

@@ -20,6 +20,9 @@ from sidiff.config import SceneConfig
 from sidiff.scene import build_model, quiet_warp
 from sidiff.shapes import ShapeSpec
 from sidiff.sim.backend import (
+    OVERFLOW_CONTACTS,
+    OVERFLOW_OTHER,
+    OVERFLOW_ROWS,
     PhysicsBackend,
     finger_slice,
     hole_geom_ids,
@@ -30,6 +33,20 @@ from sidiff.sim.backend import (
 )
 
 __all__ = ["MujocoWarpBackend"]
+
+_OR_KERNEL: list = []
+
+
+def _or_kernel(wp):
+    """A Warp kernel ``dst[i] |= src[i]`` over int32 arrays (built once per process)."""
+    if not _OR_KERNEL:
+        @wp.kernel(enable_backward=False)
+        def or_into(src: wp.array(dtype=wp.int32), dst: wp.array(dtype=wp.int32)):
+            i = wp.tid()
+            dst[i] = dst[i] | src[i]
+
+        _OR_KERNEL.append(or_into)
+    return _OR_KERNEL[0]
 
 
 class MujocoWarpBackend(PhysicsBackend):
@@ -106,6 +123,18 @@ class MujocoWarpBackend(PhysicsBackend):
         self._hole_quat0 = self._t_geom_quat[0, self._hole].to(torch.float64).clone()
         self._pivot = torch.tensor(cfg.hole.position, dtype=torch.float64, device=self.device)
         self._graph_refs: list = []  # Warp graphs of captures, kept alive with the captures that use them
+        # MuJoCo Warp's per-world overflow bitmask (OverflowType) of each step (Newton clears it before the
+        # step), OR-ed into an accumulator by a Warp kernel after it (graph-safe); reset() clears it per world
+        self._overflow_acc = wp.zeros(n, dtype=wp.int32, device=wp_device)
+        self._t_overflow = to_t(self._overflow_acc)
+        self._or_into = _or_kernel(wp)
+        from mujoco_warp import OverflowType as O  # noqa: PLC0415, N817
+
+        contacts = O.BROADPHASE | O.NARROWPHASE | O.CCD | O.HFIELD | O.EPA_HORIZON
+        rows = O.NEFC | O.NJMAX_NNZ
+        other = O.ALL & ~(contacts | rows | O.ITERATIONS | O.LS_ITERATIONS)  # iteration limits are no overflow
+        self._overflow_bits = ((int(contacts), OVERFLOW_CONTACTS), (int(rows), OVERFLOW_ROWS),
+                               (int(other), OVERFLOW_OTHER))
 
     def _patch_contacts(self) -> None:
         """``ContactConfig`` on every colliding geom of every world of the MuJoCo Warp model."""
@@ -129,6 +158,9 @@ class MujocoWarpBackend(PhysicsBackend):
         self._solver.step(self._state, self._state_next, self._ctrl, None, self.dt)
         self._wp.copy(self._state.joint_q, self._state_next.joint_q)
         self._wp.copy(self._state.joint_qd, self._state_next.joint_qd)
+        d = self._solver.mjw_data
+        self._wp.launch(self._or_into, dim=self.num_envs, inputs=[d.overflow], outputs=[self._overflow_acc],
+                        device=self._overflow_acc.device)
 
     def sense(self) -> None:
         """``qfrc_constraint`` less the friction-loss rows, so the wrist sensor sees contacts only."""
@@ -150,6 +182,14 @@ class MujocoWarpBackend(PhysicsBackend):
         self._t_q.copy_(torch.where(m1, full, self._t_q))
         for t in (self._t_qd, self._t_bias, self._t_cons):
             t.masked_fill_(m1, 0.0)
+        self._t_overflow.masked_fill_(mask.reshape(n).to(self.device), 0)
+
+    def overflow(self) -> torch.Tensor:
+        raw = self._t_overflow.to("cpu", torch.int32)
+        out = torch.zeros_like(raw)
+        for engine, ours in self._overflow_bits:
+            out |= torch.where((raw & engine) != 0, ours, 0).to(torch.int32)
+        return out
 
     def restore(self, mask: torch.Tensor) -> None:
         m1 = mask.reshape(-1, 1)

@@ -65,6 +65,7 @@ def _run(device: str, cases: str, *, embed: int, hidden: int, bm: int, bn: int, 
     res = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=900)
     assert res.returncode == 0, res.stdout + res.stderr
     assert "checked" in res.stdout
+    print(res.stdout)  # the deviations, shown with pytest -rA
     return res.stdout
 
 

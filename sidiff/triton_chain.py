@@ -33,7 +33,7 @@ import torch
 
 from .diffusion import ACT_DIM, ForceDiffusionPolicy
 
-__all__ = ["fused_ddpm_triton", "check_grid"]
+__all__ = ["fused_ddpm_triton", "check_grid", "check_fused"]
 
 _ACT_PAD = 8  # the 6-D action padded to a power of two
 
@@ -108,6 +108,16 @@ if triton is not None:
             tl.atomic_xchg(bar_ptr, 0, sem="relaxed", scope="gpu")
 
 
+def check_fused(cfg) -> None:
+    """Refuse a policy config the fused Triton chains cannot run (not an FC DDPM), or a missing triton."""
+    if cfg.arch != "fc" or cfg.objective != "ddpm":
+        raise ValueError(f"the fused Triton chain needs an FC DDPM policy, got arch={cfg.arch!r}, "
+                         f"objective={cfg.objective!r}")
+    if triton is None:  # pragma: no cover - depends on the install
+        raise ImportError("the fused Triton chain needs the triton package (part of torch's CUDA build; "
+                          "`pip install triton` elsewhere)")
+
+
 def check_grid(hidden: int, cols: int, device: torch.device) -> int:
     """The number of programs (``hidden / cols``) after checking it: ``cols`` a power of two that
     divides ``hidden`` (itself a power of two), and on CUDA no more programs than the device has SMs,
@@ -135,12 +145,7 @@ def fused_ddpm_triton(policy: ForceDiffusionPolicy, *, cols: int = 8, num_warps:
     host sync) the function can be captured in a CUDA graph.
     ``cols`` is the number of trunk outputs each program owns (grid = hidden / cols programs)."""
     cfg = policy.cfg
-    if cfg.arch != "fc" or cfg.objective != "ddpm":
-        raise ValueError(f"the fused Triton chain needs an FC DDPM policy, got arch={cfg.arch!r}, "
-                         f"objective={cfg.objective!r}")
-    if triton is None:  # pragma: no cover - depends on the install
-        raise ImportError("the fused Triton chain needs the triton package (part of torch's CUDA build; "
-                          "`pip install triton` elsewhere)")
+    check_fused(cfg)
     dev = policy.obs_mean.device
     nprog = check_grid(cfg.hidden_dim, cols, dev)
     with torch.no_grad():

@@ -19,8 +19,8 @@ update always run in float32.
 
 The arithmetic and the draws are those of :meth:`sidiff.diffusion.ForceDiffusionPolicy.sample` with
 ``sampler="ddpm"``: a_N (B, 6), then z (steps, B, 6), from ``generator``. Outputs differ by float rounding
-(and the operand dtype) only (tested against the eager chain). Mish is written as in
-:mod:`sidiff.triton_chain`. Triton is an optional dependency; the CUDA build of torch includes it. The same
+(and the operand dtype) only (tested against the eager chain). Mish is
+:mod:`sidiff.triton_chain`'s. Triton is an optional dependency; the CUDA build of torch includes it. The same
 kernel runs on the CPU under ``TRITON_INTERPRET=1``, which is how the tests check it without a GPU.
 """
 
@@ -29,24 +29,16 @@ from __future__ import annotations
 import torch
 
 from .diffusion import ACT_DIM, ForceDiffusionPolicy, _randn
+from .triton_chain import check_fused, triton  # triton: None where it is not installed
 
 __all__ = ["fused_ddpm_rows"]
 
 _ACT_PAD = 16  # the 6-D action padded to tl.dot's smallest dimension
 
-try:  # optional: torch's CUDA build includes it
-    import triton
-    import triton.language as tl
-except ImportError:  # pragma: no cover - depends on the install
-    triton = None
-
 if triton is not None:
+    import triton.language as tl
 
-    @triton.jit
-    def _mish(x):
-        n = tl.exp(tl.minimum(x, 20.0))
-        q = n * (n + 2.0)
-        return tl.where(x > 20.0, x, x * q / (q + 2.0))
+    from .triton_chain import _mish
 
     @triton.jit
     def _trunk_layer(src, dst, w_ptr, b_ptr, lr, H: tl.constexpr, BM: tl.constexpr, BN: tl.constexpr,
@@ -123,12 +115,7 @@ def fused_ddpm_rows(policy: ForceDiffusionPolicy, *, block_rows: int = 32, block
     (powers of two >= 16 dividing the hidden width); ``dtype`` the trunk operands (bfloat16 or float32);
     ``precision`` the float32 products (``"tf32"`` or ``"ieee"``; ignored for bfloat16)."""
     cfg = policy.cfg
-    if cfg.arch != "fc" or cfg.objective != "ddpm":
-        raise ValueError(f"the fused Triton chain needs an FC DDPM policy, got arch={cfg.arch!r}, "
-                         f"objective={cfg.objective!r}")
-    if triton is None:  # pragma: no cover - depends on the install
-        raise ImportError("the fused Triton chain needs the triton package (part of torch's CUDA build; "
-                          "`pip install triton` elsewhere)")
+    check_fused(cfg)
     hidden, steps = cfg.hidden_dim, cfg.steps
     _pow2("block_rows", block_rows)
     for name, v in (("hidden width", hidden), ("block_n", block_n), ("block_k", block_k)):

@@ -160,17 +160,17 @@ def main(argv: list[str] | None = None) -> dict:
     sampling = {"sampler": args.sampler, "steps": args.sampler_steps, "eta": args.eta}
     if args.sampler_levels is not None:
         sampling["levels"] = list(args.sampler_levels)
-    if args.compile:
-        if (args.sampler not in (None, "ddpm") or args.sampler_steps is not None or args.eta != 0.0
-                or args.sampler_levels is not None):
-            ap.error("--compile runs the DDPM's own 50-step chain: leave --sampler/--sampler-steps/--sampler-levels/"
+    own_chain = (args.sampler in (None, "ddpm") and args.sampler_steps is None and args.eta == 0.0
+                 and args.sampler_levels is None)
+    for flag, on in (("--compile", args.compile), ("--triton", args.triton is not None)):
+        if on and not own_chain:
+            ap.error(f"{flag} runs the DDPM's own 50-step chain: leave --sampler/--sampler-steps/--sampler-levels/"
                      "--eta unset")
+    if args.compile:
         sampling["compile"] = True
     if args.triton is not None:
-        if (args.compile or args.sampler not in (None, "ddpm") or args.sampler_steps is not None or args.eta != 0.0
-                or args.sampler_levels is not None):
-            ap.error("--triton runs the DDPM's own 50-step chain: leave --compile/--sampler/--sampler-steps/"
-                     "--sampler-levels/--eta unset")
+        if args.compile:
+            ap.error("--triton and --compile are two ways to run the 50-step chain: give one")
         if not str(args.device).startswith("cuda"):
             ap.error(f"--triton runs on CUDA, got --device {args.device}")
         sampling["triton"] = args.triton

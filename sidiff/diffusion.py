@@ -628,20 +628,17 @@ def make_actor(policy: ForceDiffusionPolicy, *, sampler: str | None = None, step
     check_sampling(sampler, steps, eta, policy.cfg.objective, levels, policy.cfg.steps)  # now, not at a tick
     in_keys = ["observation", "mode"] if policy.cfg.use_mode else ["observation"]
     own = sampler is None or (sampler == "ddpm" and policy.cfg.objective == "ddpm")
-    if compile:
-        if not (own and (steps, eta, levels) == (None, 0.0, None) and policy.cfg.objective == "ddpm"
-                and policy.cfg.arch == "fc"):
-            raise ValueError(f"compile=True runs the FC DDPM's own 50-step chain; got arch={policy.cfg.arch!r}, "
+    own_fc_chain = (own and (steps, eta, levels) == (None, 0.0, None) and policy.cfg.objective == "ddpm"
+                    and policy.cfg.arch == "fc")
+    for what, on in (("compile=True", compile), ("triton", triton is not None)):
+        if on and not own_fc_chain:
+            raise ValueError(f"{what} runs the FC DDPM's own 50-step chain; got arch={policy.cfg.arch!r}, "
                              f"objective={policy.cfg.objective!r}, sampler={sampler!r}, steps={steps!r}, eta={eta!r}")
     if triton is not None:
         if triton not in TRITON_PRECISIONS:
             raise ValueError(f"triton must be one of {TRITON_PRECISIONS}, got {triton!r}")
         if compile or per_trial is not None:
             raise ValueError("triton runs the chain on CUDA from torch's RNG: not with compile or per_trial")
-        if not (own and (steps, eta, levels) == (None, 0.0, None) and policy.cfg.objective == "ddpm"
-                and policy.cfg.arch == "fc"):
-            raise ValueError(f"triton runs the FC DDPM's own 50-step chain; got arch={policy.cfg.arch!r}, "
-                             f"objective={policy.cfg.objective!r}, sampler={sampler!r}, steps={steps!r}, eta={eta!r}")
         if policy.obs_mean.device.type != "cuda":
             raise ValueError(f"triton runs on CUDA, got a policy on {policy.obs_mean.device}")
         return TensorDictModule(_TritonRows(policy, triton), in_keys=in_keys, out_keys=["action"])

@@ -224,13 +224,13 @@ def _run_trials(policy, offsets: torch.Tensor, named: bool, *, shape, clearance,
         env.close()
     over = int((overflow != 0).sum())
     if over:
+        import functools  # noqa: PLC0415
+        import operator  # noqa: PLC0415
         import warnings  # noqa: PLC0415
 
         from sidiff.sim.backend import overflow_names  # noqa: PLC0415
 
-        bits = 0
-        for b in overflow.unique().tolist():
-            bits |= int(b)
+        bits = functools.reduce(operator.or_, overflow.unique().tolist(), 0)
         warnings.warn(f"{shape}: {over} of {total} trials overflowed the physics engine's fixed buffers "
                       f"({', '.join(overflow_names(bits))} dropped): they ran on incomplete contacts and do not "
                       f"measure the task; raise [contact] nconmax / njmax (docs/physics.md)", RuntimeWarning,

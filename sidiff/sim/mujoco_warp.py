@@ -128,6 +128,7 @@ class MujocoWarpBackend(PhysicsBackend):
         self._overflow_acc = wp.zeros(n, dtype=wp.int32, device=wp_device)
         self._t_overflow = to_t(self._overflow_acc)
         self._or_into = _or_kernel(wp)
+        self._step_overflow = data.overflow
         from mujoco_warp import OverflowType as O  # noqa: PLC0415, N817
 
         contacts = O.BROADPHASE | O.NARROWPHASE | O.CCD | O.HFIELD | O.EPA_HORIZON
@@ -158,8 +159,7 @@ class MujocoWarpBackend(PhysicsBackend):
         self._solver.step(self._state, self._state_next, self._ctrl, None, self.dt)
         self._wp.copy(self._state.joint_q, self._state_next.joint_q)
         self._wp.copy(self._state.joint_qd, self._state_next.joint_qd)
-        d = self._solver.mjw_data
-        self._wp.launch(self._or_into, dim=self.num_envs, inputs=[d.overflow], outputs=[self._overflow_acc],
+        self._wp.launch(self._or_into, dim=self.num_envs, inputs=[self._step_overflow], outputs=[self._overflow_acc],
                         device=self._overflow_acc.device)
 
     def sense(self) -> None:

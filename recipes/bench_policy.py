@@ -90,8 +90,9 @@ def _triton_rows(policy, obs, mode, cols_list, sync) -> None:
 
 #: the one-kernel batch chain's configurations timed by --triton-rows: (rows a program, tile n, tile k, warps, dtype)
 #: (the likeliest first, so that a run cut short still has them)
-_ROWS_CONFIGS = [(32, 64, 64, 4, torch.bfloat16), (64, 64, 64, 4, torch.bfloat16), (16, 64, 64, 4, torch.bfloat16),
-                 (32, 64, 64, 4, torch.float32)]
+_ROWS_CONFIGS = [(32, 128, 64, 4, torch.bfloat16), (32, 256, 64, 4, torch.bfloat16), (32, 128, 128, 4, torch.bfloat16),
+                 (32, 256, 64, 8, torch.bfloat16), (32, 128, 32, 4, torch.bfloat16), (32, 64, 64, 4, torch.bfloat16),
+                 (64, 64, 64, 4, torch.bfloat16), (16, 64, 64, 4, torch.bfloat16), (32, 64, 64, 4, torch.float32)]
 _ROWS_CONFIGS += [(bm, bn, bk, w, torch.bfloat16) for bm in (16, 32, 64) for bn, bk in ((64, 64), (128, 64), (64, 128))
                   for w in (4, 8) if (bm, bn, bk, w, torch.bfloat16) not in _ROWS_CONFIGS]
 _ROWS_CONFIGS += [(32, 128, 32, 8, torch.float32)]

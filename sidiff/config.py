@@ -291,6 +291,12 @@ class SceneConfig:
     sensor: SensorConfig = SensorConfig()
     pose_error: PoseErrorConfig = PoseErrorConfig()
 
+    def __post_init__(self) -> None:
+        if self.pose_error.grasp_tilt > 0 and self.robot.grasp_stiffness <= 0:
+            raise ValueError(f"pose_error.grasp_tilt = {self.pose_error.grasp_tilt} deg needs a compliant grasp "
+                             f"(robot.grasp_stiffness > 0, got {self.robot.grasp_stiffness}): set grasp_tilt = 0 "
+                             "for a rigid grasp")
+
 
 def _section(cls, raw: dict, name: str, path: str = "scene config"):
     known = {f.name for f in fields(cls)}

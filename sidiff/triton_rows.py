@@ -100,7 +100,7 @@ def _pow2(name: str, v: int, lo: int = 16) -> None:
         raise ValueError(f"{name} must be a power of two >= {lo}, got {v}")
 
 
-def fused_ddpm_rows(policy: ForceDiffusionPolicy, *, block_rows: int = 32, block_n: int = 64, block_k: int = 64,
+def fused_ddpm_rows(policy: ForceDiffusionPolicy, *, block_rows: int = 32, block_n: int = 128, block_k: int = 64,
                     dtype: torch.dtype = torch.bfloat16, precision: str = "tf32", num_warps: int = 4):
     """The FC DDPM policy's 50-step chain at any batch size as one Triton kernel (module docstring).
 
@@ -112,8 +112,10 @@ def fused_ddpm_rows(policy: ForceDiffusionPolicy, *, block_rows: int = 32, block
     again after changing them.
 
     ``block_rows`` rows a program (grid = ceil(B / block_rows)); ``block_n`` x ``block_k`` the product tiles
-    (powers of two >= 16 dividing the hidden width); ``dtype`` the trunk operands (bfloat16 or float32);
-    ``precision`` the float32 products (``"tf32"`` or ``"ieee"``; ignored for bfloat16)."""
+    (powers of two >= 16 dividing the hidden width; the defaults, 32 rows and 128 x 64 tiles with 4 warps, were
+    the fastest bf16 setting of 20 at batch 4,096 on an H200, docs/benchmarks.md); ``dtype`` the trunk
+    operands (bfloat16 or float32); ``precision`` the float32 products (``"tf32"`` or ``"ieee"``; ignored for
+    bfloat16)."""
     cfg = policy.cfg
     check_fused(cfg)
     hidden, steps = cfg.hidden_dim, cfg.steps

@@ -15,14 +15,26 @@ def _env(graph: str, n: int = 8, **kwargs):
 
 
 def _rigid_grasp():
-    """The scene with the peg rigid in the hand: fewer contact modes, so float32 reorderings between a
-    graph and an eager run stay at their own size instead of being amplified by the peg's tilt."""
+    """The scene with the peg rigid in the hand and no pose errors: fewer contact modes, so float32
+    reorderings between a graph and an eager run stay at their own size instead of being amplified by the
+    peg's tilt (a grasp tilt error needs the compliant grasp: refused otherwise)."""
     import dataclasses
 
-    from sidiff.config import load_scene_config
+    from sidiff.config import PoseErrorConfig, load_scene_config
 
     cfg = load_scene_config()
-    return dataclasses.replace(cfg, robot=dataclasses.replace(cfg.robot, grasp_stiffness=0.0))
+    return dataclasses.replace(cfg, robot=dataclasses.replace(cfg.robot, grasp_stiffness=0.0),
+                               pose_error=PoseErrorConfig())
+
+
+def _no_pose_errors():
+    """The shipped scene without per-trial pose errors: an aligned push-down enters (with them it jams in
+    about half the trials, by design: docs/physics.md, "Pose errors")."""
+    import dataclasses
+
+    from sidiff.config import PoseErrorConfig, load_scene_config
+
+    return dataclasses.replace(load_scene_config(), pose_error=PoseErrorConfig())
 
 
 def test_cuda_env_specs():
@@ -109,7 +121,8 @@ def test_run_trials_on_cuda_holds_finished_worlds_and_keeps_the_cylinder_on_its_
     from sidiff.evaluation import run_trials
 
     offsets = torch.tensor([[0.0, 0.0], [0.003, 0.0]], dtype=torch.float64)
-    res = run_trials("push-down", offsets, shape="cuboid", num_envs=2, device="cuda", max_time=1.0)
+    res = run_trials("push-down", offsets, shape="cuboid", num_envs=2, device="cuda", max_time=1.0,
+                     scene_cfg=_no_pose_errors())
     assert bool(res.success[0]) and not bool(res.success[1])
     res = run_trials("push-down", offsets, shape="cylinder", num_envs=2, device="cuda", max_time=0.5)
     assert not bool(res.reflex.any()), res.labels

@@ -194,6 +194,11 @@ def test_joint_friction_is_felt_by_the_arm_but_not_by_the_wrist_sensor():
         RobotConfig(grasp_stiffness=0.0, grasp_slide_stiffness=5000.0)
     with pytest.raises(ValueError, match="grasp_slide_damping"):
         RobotConfig(grasp_slide_damping=float("inf"))
+    from sidiff.config import PoseErrorConfig, SceneConfig
+
+    with pytest.raises(ValueError, match=r"pose_error.grasp_tilt = 0.8 deg needs a compliant grasp.*got 0.0"):
+        SceneConfig(robot=RobotConfig(grasp_stiffness=0.0), pose_error=PoseErrorConfig(grasp_tilt=0.8))
+    assert SceneConfig(robot=RobotConfig(grasp_stiffness=0.0), pose_error=PoseErrorConfig(hole_yaw=0.3))
 
 
 def test_joint_damping_slows_the_arm_and_is_not_an_external_wrench():

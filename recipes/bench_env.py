@@ -7,7 +7,7 @@ loop rate, resets included, with the memory the card holds per world.
     python recipes/bench_env.py --device cuda --num-envs 1 1024 4096 --ticks 50
     python recipes/bench_env.py --device cuda --num-envs 4096 --ticks 50 --policy checkpoints/sidiff-cuboid
     python recipes/bench_env.py --device cuda --num-envs 4096 --ticks 50 \
-        --policy checkpoints/sidiff-cuboid --triton bf16
+        --policy checkpoints/sidiff-cuboid --triton bf16 --split   # + policy and env times apart
 """
 
 from __future__ import annotations
@@ -36,6 +36,9 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--triton", choices=TRITON_PRECISIONS, default=None,
                     help="with a DDPM checkpoint as --policy on CUDA: its 50-step chain as one Triton kernel for "
                          "the batch (sidiff.triton_rows) with bf16, TF32 or IEEE float32 trunk products")
+    ap.add_argument("--split", action="store_true",
+                    help="with --policy: after the timed ticks, time the policy call and the env's step-and-reset "
+                         "apart (a device sync between them) and print the milliseconds of each per tick")
     args = ap.parse_args(argv)
     if args.triton is not None and (args.policy is None or not args.device.startswith("cuda")):
         ap.error(f"--triton {args.triton} needs a checkpoint as --policy and a cuda --device, got --policy "
@@ -73,12 +76,32 @@ def main(argv: list[str] | None = None) -> None:
                 td = tick(td)
             sync()
         rate = args.ticks / (time.perf_counter() - t)
+        split = _split_ticks(policy, env, td, args.ticks, sync) if args.split and args.policy else None
         graph = getattr(env.sim, "graph_used", "off")
         mem = f"{torch.cuda.max_memory_allocated() / n / 1024:,.0f}" if cuda else "-"
         print(f"| {n} | {rate:,.1f} | {rate * env.decimation * n:,.0f} | {graph} | {mem} |", flush=True)
+        if split:
+            print(f"  {n} worlds, per tick with a sync between: policy {split[0]:.2f} ms, env step and resets "
+                  f"{split[1]:.2f} ms", flush=True)
         del env
         if cuda:
             torch.cuda.empty_cache()
+
+
+def _split_ticks(policy, env, td, ticks: int, sync) -> tuple[float, float]:
+    """Milliseconds per tick of the policy call and of the env's step-and-reset, timed apart."""
+    t_pol = t_env = 0.0
+    with torch.inference_mode():
+        for _ in range(ticks):
+            sync()
+            t0 = time.perf_counter()
+            td = policy(td)
+            sync()
+            t1 = time.perf_counter()
+            td = env.step_and_maybe_reset(td)[1]
+            sync()
+            t_pol, t_env = t_pol + t1 - t0, t_env + time.perf_counter() - t1
+    return 1e3 * t_pol / ticks, 1e3 * t_env / ticks
 
 
 if __name__ == "__main__":

@@ -219,6 +219,7 @@ def main(argv: list[str] | None = None) -> dict:
                             "ci95": list(res.interval),
                             "reflex": res.reflex.tolist(), "blown_up": res.blown_up.tolist(),
                             "overflowed_trials": int((res.overflow != 0).sum()), "overflow": res.overflow.tolist(),
+                            "engine_flags": res.engine_flags, "engine_overflow": res.engine_overflow.tolist(),
                             "pose_error_rad": res.pose_error.tolist()}
             run = checkpoint_sampling(method, sampling)
             if run is not None:  # the sampler a diffusion checkpoint ran, its own settings resolved

@@ -39,7 +39,9 @@ class TrialResults:
     ended it: a bug, counted apart), ``pose_error`` (T, 5) [rad] (the trial's pose errors), ``overflow`` (T,)
     int32 (the engine's capacity overflows during the trial, bits of
     :meth:`sidiff.sim.backend.PhysicsBackend.overflow`; non-zero: the trial ran on dropped contacts or
-    constraint rows and does not measure the task). A failure that is
+    constraint rows and does not measure the task), ``engine_overflow`` (T,) int32 (the engine's own flags
+    behind it, iteration limits included: :meth:`~sidiff.sim.backend.PhysicsBackend.engine_overflow`) and
+    ``engine_flags`` (each flag's name -> the number of trials that raised it). A failure that is
     neither reflex nor blow-up is a timeout. ``params``: the policy's per-trial draws, name -> (T,) float64
     (a staged teacher's Algorithm 1 parameters, :meth:`sidiff.teachers.SearchTeacher.trial_params`), or
     ``None`` for a policy without any."""
@@ -52,11 +54,17 @@ class TrialResults:
     pose_error: torch.Tensor | None = None
     params: dict[str, torch.Tensor] | None = None
     overflow: torch.Tensor | None = None
+    engine_overflow: torch.Tensor | None = None
+    engine_flags: dict[str, int] | None = None
 
     def __post_init__(self) -> None:
         t = self.success.shape[0]
         if self.overflow is None:
             self.overflow = torch.zeros(t, dtype=torch.int32)
+        if self.engine_overflow is None:
+            self.engine_overflow = torch.zeros(t, dtype=torch.int32)
+        if self.engine_flags is None:
+            self.engine_flags = {}
         if self.reflex is None:
             self.reflex = torch.zeros(t, dtype=torch.bool)
         if self.blown_up is None:
@@ -154,6 +162,8 @@ def _run_trials(policy, offsets: torch.Tensor, named: bool, *, shape, clearance,
     times = torch.zeros(total, dtype=torch.float64)
     pose_err = torch.zeros(total, 5, dtype=torch.float64)
     overflow = torch.zeros(total, dtype=torch.int32)
+    engine = torch.zeros(total, dtype=torch.int32)
+    flags: dict[str, int] = {}
     params: dict[str, torch.Tensor] | None = None
     env = None
     bar = tqdm(total=total, desc=f"trials {shape}", unit="trial", disable=not progress)
@@ -217,7 +227,12 @@ def _run_trials(policy, offsets: torch.Tensor, named: bool, *, shape, clearance,
         reflex[start:start + n] = rx & ~ok
         blown[start:start + n] = bl & ~ok
         times[start:start + n] = t_end
-        overflow[start:start + n] = base.sim.backend.overflow()[:n]  # since the chunk's reset: its own trials
+        backend = base.sim.backend
+        overflow[start:start + n] = backend.overflow()[:n]  # since the chunk's reset: its own trials
+        engine[start:start + n] = backend.engine_overflow()[:n]
+        for bits, count in zip(*engine[start:start + n].unique(return_counts=True), strict=True):
+            for name in backend.engine_overflow_names(int(bits)) if int(bits) else ():
+                flags[name] = flags.get(name, 0) + int(count)
         bar.update(n)
     bar.close()
     if env is not None:
@@ -231,12 +246,14 @@ def _run_trials(policy, offsets: torch.Tensor, named: bool, *, shape, clearance,
         from sidiff.sim.backend import overflow_names  # noqa: PLC0415
 
         bits = functools.reduce(operator.or_, overflow.unique().tolist(), 0)
+        named = ", ".join(f"{k} in {v} trials" for k, v in sorted(flags.items()))
         warnings.warn(f"{shape}: {over} of {total} trials overflowed the physics engine's fixed buffers "
-                      f"({', '.join(overflow_names(bits))} dropped): they ran on incomplete contacts and do not "
+                      f"({', '.join(overflow_names(bits))} dropped; engine flags: {named}): they ran on incomplete "
+                      "contacts and do not "
                       f"measure the task; raise [contact] nconmax / njmax (docs/physics.md)", RuntimeWarning,
                       stacklevel=3)
     return TrialResults(offsets=offsets, success=succ, time=times, reflex=reflex, blown_up=blown, pose_error=pose_err,
-                        params=params, overflow=overflow)
+                        params=params, overflow=overflow, engine_overflow=engine, engine_flags=flags)
 
 
 def record_trace(policy: str | Path | Callable[[int], Callable], offset: torch.Tensor, *, shape: str = "cuboid",

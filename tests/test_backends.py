@@ -192,6 +192,10 @@ def test_run_trials_names_a_trial_that_overflowed_the_engine():
         res = run_trials("push-down", torch.tensor([[0.003, 0.0]]), shape="cylinder", num_envs=1, backend="warp",
                          scene_cfg=cfg, max_time=0.3, progress=False)
     assert res.overflow.shape == (1,) and int(res.overflow[0]) != 0
+    # the engine's own flags behind it, named and counted (which of MuJoCo Warp's buffers was full)
+    print("engine flags", res.engine_flags)
+    assert res.engine_flags and int(res.engine_overflow[0]) != 0
+    assert set(res.engine_flags) & {"BROADPHASE", "NARROWPHASE", "CCD", "EPA_HORIZON"}, res.engine_flags
     res = run_trials("push-down", torch.tensor([[0.003, 0.0]]), shape="cuboid", num_envs=1, max_time=0.3,
                      progress=False)  # MuJoCo C, five hole geoms: nothing dropped
-    assert res.overflow.tolist() == [0]
+    assert res.overflow.tolist() == [0] and res.engine_overflow.shape == (1,)

@@ -135,6 +135,17 @@ class PhysicsBackend(ABC):
         are not overflows. One host copy per call."""
         return torch.zeros(self.num_envs, dtype=torch.int32)
 
+    def engine_overflow(self) -> torch.Tensor:
+        """The engine's own flags behind :meth:`overflow`, per world since its last :meth:`reset`: (num_envs,)
+        int32 on the CPU, bits of the engine's flag set (MuJoCo Warp: ``mujoco_warp.OverflowType``, its
+        solver and line-search iteration limits included; MuJoCo C: ``1 << mjtWarning``), spelled by
+        :meth:`engine_overflow_names`. It tells which of the engine's buffers or limits a trial hit."""
+        return self.overflow()
+
+    def engine_overflow_names(self, bits: int) -> list[str]:
+        """The names of the :meth:`engine_overflow` flags set in ``bits``."""
+        return overflow_names(bits)
+
     def joined_capture(self, stream, torch_capture: AbstractContextManager) -> AbstractContextManager:
         """A context that enters ``torch_capture`` (a ``torch.cuda.graph`` capturing on ``stream``) inside the
         backend's own stream scope, so that the backend's launches join that capture."""

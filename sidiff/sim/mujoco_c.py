@@ -169,6 +169,16 @@ class MujocoCBackend(PhysicsBackend):
                       | (OVERFLOW_ROWS if d.warning[w.mjWARN_CNSTRFULL].number else 0))
         return out
 
+    def engine_overflow(self) -> torch.Tensor:
+        out = torch.zeros(self.num_envs, dtype=torch.int32)
+        for i, d in enumerate(self.datas):
+            out[i] = sum(1 << k for k in range(len(d.warning)) if d.warning[k].number)
+        return out
+
+    def engine_overflow_names(self, bits: int) -> list[str]:
+        return [self._mj.mjtWarning(k).name for k in range(int(self._mj.mjtWarning.mjNWARNING))
+                if int(bits) >> k & 1]
+
     def restore(self, mask: torch.Tensor) -> None:
         mj, m = self._mj, self.mj_model
         for i in torch.nonzero(mask.reshape(-1)).flatten().tolist():

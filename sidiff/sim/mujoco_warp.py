@@ -73,6 +73,13 @@ class MujocoWarpBackend(PhysicsBackend):
                                           iterations=c.iterations, ls_iterations=c.ls_iterations,
                                           enable_multiccd=True, nconmax=self.nconmax, njmax=self.njmax)
         self.mj_model = self._solver.mj_model
+        # solver and line-search iteration limits are recorded per world (engine_overflow) and counted per trial
+        # by run_trials; MuJoCo Warp's own print of them, once a tick per world, is silenced (capacity
+        # overflows still print). The mask is compiled into the kernels, so it is set before the first step.
+        from mujoco_warp import OverflowType  # noqa: PLC0415
+
+        opt = self._solver.mjw_model.opt
+        opt.warn_overflow = int(opt.warn_overflow) & ~int(OverflowType.ITERATIONS | OverflowType.LS_ITERATIONS)
         self._patch_contacts()
         self._state, self._state_next = self.model.state(), self.model.state()
         self._ctrl = self.model.control()
@@ -190,6 +197,14 @@ class MujocoWarpBackend(PhysicsBackend):
         for engine, ours in self._overflow_bits:
             out |= torch.where((raw & engine) != 0, ours, 0).to(torch.int32)
         return out
+
+    def engine_overflow(self) -> torch.Tensor:
+        return self._t_overflow.to("cpu", torch.int32)
+
+    def engine_overflow_names(self, bits: int) -> list[str]:
+        from mujoco_warp import OverflowType  # noqa: PLC0415
+
+        return [f.name for f in OverflowType if f.value and (f.value & (f.value - 1)) == 0 and int(bits) & f.value]
 
     def restore(self, mask: torch.Tensor) -> None:
         m1 = mask.reshape(-1, 1)

@@ -97,13 +97,14 @@ def _table_row(key: str, r: dict) -> str:
     lo, hi = r["ci95"]
     o = r["outcomes"]
     return (f"| {label} | {shape} | {100 * r['success_rate']:.1f} % | [{100 * lo:.1f}, {100 * hi:.1f}] % | "
-            f"{r['mean_time']:.2f} | {succ_t} | {o['timeout']} | {o['reflex']} | {o['blow_up']} |")
+            f"{r['mean_time']:.2f} | {succ_t} | {o['timeout']} | {o['reflex']} | {o['blow_up']} | "
+            f"{r.get('overflowed_trials', 0)} |")
 
 
 def _write_results(results: dict, out: Path) -> str:
     """OUT/results.json and OUT/table.md of the entries so far, each written atomically; the table."""
     lines = ["| method | shape | success rate | 95 % interval | avg time, all [s] | avg time, successes [s] | "
-             "timeouts | reflexes | blow-ups |", "|---|---|---:|---|---:|---:|---:|---:|---:|"]
+             "timeouts | reflexes | blow-ups | overflowed |", "|---|---|---:|---|---:|---:|---:|---:|---:|---:|"]
     table = "\n".join(lines + [_table_row(k, r) for k, r in results.items()]) + "\n"
     write_json_atomic(out / "results.json", results, indent=1)
     write_text_atomic(out / "table.md", table)

@@ -81,7 +81,10 @@ def test_evaluate_recipe_keeps_what_a_cut_run_finished_and_resumes(tmp_path):
         ev.main(argv)
     kept = json.loads((tmp_path / "results.json").read_text())
     assert list(kept) == ["push-down/cuboid"] and kept["push-down/cuboid"]["trials"] == 1
-    assert "push-down" in (tmp_path / "table.md").read_text()
+    table = (tmp_path / "table.md").read_text()
+    assert "push-down" in table and "| overflowed |" in table  # trials on dropped contacts, counted apart
+    assert table.splitlines()[2].rstrip().endswith("| 0 |")
+    assert kept["push-down/cuboid"]["engine_overflow"] == [0] and kept["push-down/cuboid"]["engine_flags"] == {}
     ev.run_trials = lambda method, *a, **kw: (calls.append(method), real(method, *a, **kw))[1]
     calls.clear()
     res = ev.main([*argv, "--resume"])

@@ -90,15 +90,15 @@ def _triton_rows(policy, obs, mode, cols_list, sync) -> None:
 
 #: the one-kernel batch chain's configurations timed by --triton-rows: (rows a program, tile n, tile k, warps, dtype)
 #: (the likeliest first, so that a run cut short still has them)
-_ROWS_CONFIGS = [(32, 128, 64, 4, torch.bfloat16), (32, 256, 64, 4, torch.bfloat16), (32, 128, 128, 4, torch.bfloat16),
-                 (32, 256, 64, 8, torch.bfloat16), (32, 128, 32, 4, torch.bfloat16), (32, 64, 64, 4, torch.bfloat16),
-                 (64, 64, 64, 4, torch.bfloat16), (16, 64, 64, 4, torch.bfloat16), (32, 64, 64, 4, torch.float32)]
+_ROWS_CONFIGS = [(32, 256, 64, 8, torch.bfloat16), (32, 256, 128, 8, torch.bfloat16), (32, 128, 64, 4, torch.bfloat16),
+                 (64, 256, 64, 8, torch.bfloat16), (32, 256, 32, 8, torch.bfloat16), (32, 128, 128, 4, torch.bfloat16),
+                 (32, 64, 64, 4, torch.bfloat16), (16, 64, 64, 4, torch.bfloat16), (32, 128, 32, 8, torch.float32)]
 _ROWS_CONFIGS += [(bm, bn, bk, w, torch.bfloat16) for bm in (16, 32, 64) for bn, bk in ((64, 64), (128, 64), (64, 128))
                   for w in (4, 8) if (bm, bn, bk, w, torch.bfloat16) not in _ROWS_CONFIGS]
 _ROWS_CONFIGS += [(32, 128, 32, 8, torch.float32)]
 
 
-def _triton_batch_rows(policy, obs, mode, sync) -> None:
+def _triton_batch_rows(policy, obs, mode, sync, limit: int | None = None) -> None:
     """The one-kernel chain for a batch (sidiff.triton_rows) in each configuration of ``_ROWS_CONFIGS``,
     eager and in a CUDA graph, with its largest and mean deviation from the float32 eager chain under the
     same draws [N, N m]."""
@@ -107,7 +107,7 @@ def _triton_batch_rows(policy, obs, mode, sync) -> None:
     b = obs.shape[0]
     with torch.no_grad():
         ref = policy.sample(obs, mode, sampler="ddpm", generator=torch.Generator(obs.device).manual_seed(1))
-    for bm, bn, bk, warps, dtype in _ROWS_CONFIGS:
+    for bm, bn, bk, warps, dtype in _ROWS_CONFIGS[:limit]:
         name = "bf16" if dtype == torch.bfloat16 else "TF32"
         try:
             fused = fused_ddpm_rows(policy, block_rows=bm, block_n=bn, block_k=bk, dtype=dtype, num_warps=warps)
@@ -177,7 +177,11 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--triton-rows", action="store_true",
                     help="CUDA, batch > 1: also time the one-kernel Triton chain for a batch (sidiff.triton_rows) "
                          "in a sweep of tile configurations")
+    ap.add_argument("--triton-rows-limit", type=int, default=None, metavar="N",
+                    help="with --triton-rows: time only the first N configurations (the likeliest first)")
     args = ap.parse_args(argv)
+    if args.triton_rows_limit is not None and args.triton_rows_limit < 1:
+        ap.error(f"--triton-rows-limit must be >= 1, got {args.triton_rows_limit}")
     if args.tf32:
         torch.backends.cuda.matmul.allow_tf32 = True
     if args.threads:
@@ -214,7 +218,7 @@ def main(argv: list[str] | None = None) -> None:
             if args.triton_cols and sampler == "ddpm" and args.arch == "fc" and b == 1 and dev.type == "cuda":
                 _triton_rows(policy, obs, mode, args.triton_cols, sync)
             if args.triton_rows and sampler == "ddpm" and args.arch == "fc" and b > 1 and dev.type == "cuda":
-                _triton_batch_rows(policy, obs, mode, sync)
+                _triton_batch_rows(policy, obs, mode, sync, args.triton_rows_limit)
             if dev.type == "cuda":
                 graph = torch.cuda.CUDAGraph()
                 s_obs, s_mode = obs.clone(), mode.clone()

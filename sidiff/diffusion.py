@@ -565,10 +565,7 @@ class _TritonRows(nn.Module):
 
         dtype = torch.bfloat16 if precision == "bf16" else torch.float32
         self.policy = policy
-        # float32 operands take narrower k tiles and 8 warps (the fastest TF32 setting measured, docs/benchmarks.md)
-        tiles = {} if precision == "bf16" else {"block_k": 32, "num_warps": 8}
-        self.chain = fused_ddpm_rows(policy, dtype=dtype, precision="tf32" if precision == "bf16" else precision,
-                                     **tiles)
+        self.chain = fused_ddpm_rows(policy, dtype=dtype, precision="tf32" if precision == "bf16" else precision)
 
     def forward(self, observation: torch.Tensor, mode: torch.Tensor | None = None) -> torch.Tensor:
         return self.chain(observation, mode).to(observation.dtype)

@@ -100,8 +100,14 @@ def _pow2(name: str, v: int, lo: int = 16) -> None:
         raise ValueError(f"{name} must be a power of two >= {lo}, got {v}")
 
 
-def fused_ddpm_rows(policy: ForceDiffusionPolicy, *, block_rows: int = 32, block_n: int = 128, block_k: int = 64,
-                    dtype: torch.dtype = torch.bfloat16, precision: str = "tf32", num_warps: int = 4):
+#: the default tiles per operand dtype, (block_n, block_k, num_warps): the fastest measured at batch 4,096
+#: (bfloat16: 2.44 M actions/s from a CUDA graph on an H100, 2026-12-24; float32 with TF32: 1.25 M on an H200)
+DEFAULT_TILES = {torch.bfloat16: (256, 64, 8), torch.float32: (128, 32, 8)}
+
+
+def fused_ddpm_rows(policy: ForceDiffusionPolicy, *, block_rows: int = 32, block_n: int | None = None,
+                    block_k: int | None = None, dtype: torch.dtype = torch.bfloat16, precision: str = "tf32",
+                    num_warps: int | None = None):
     """The FC DDPM policy's 50-step chain at any batch size as one Triton kernel (module docstring).
 
     Returns ``f(obs (B, 36), mode (B,) int64 or None, generator=None, *, noise=None, validate=True) -> F_ff
@@ -112,20 +118,23 @@ def fused_ddpm_rows(policy: ForceDiffusionPolicy, *, block_rows: int = 32, block
     again after changing them.
 
     ``block_rows`` rows a program (grid = ceil(B / block_rows)); ``block_n`` x ``block_k`` the product tiles
-    (powers of two >= 16 dividing the hidden width; the defaults, 32 rows and 128 x 64 tiles with 4 warps, were
-    the fastest bf16 setting of 20 at batch 4,096 on an H200, docs/benchmarks.md); ``dtype`` the trunk
-    operands (bfloat16 or float32); ``precision`` the float32 products (``"tf32"`` or ``"ieee"``; ignored for
-    bfloat16)."""
+    (powers of two >= 16 dividing the hidden width) and ``num_warps`` the warps a program, by default those of
+    :data:`DEFAULT_TILES` for ``dtype`` (docs/benchmarks.md); ``dtype`` the trunk operands (bfloat16 or
+    float32); ``precision`` the float32 products (``"tf32"`` or ``"ieee"``; ignored for bfloat16)."""
     cfg = policy.cfg
     check_fused(cfg)
     hidden, steps = cfg.hidden_dim, cfg.steps
+    if dtype not in DEFAULT_TILES:
+        raise ValueError(f"dtype must be torch.bfloat16 or torch.float32, got {dtype}")
+    dn, dk, dw = DEFAULT_TILES[dtype]  # a default tile no wider than the net
+    block_n = min(dn, hidden) if block_n is None else block_n
+    block_k = min(dk, hidden) if block_k is None else block_k
+    num_warps = dw if num_warps is None else num_warps
     _pow2("block_rows", block_rows)
     for name, v in (("hidden width", hidden), ("block_n", block_n), ("block_k", block_k)):
         _pow2(name, v)
         if hidden % v:
             raise ValueError(f"{name} = {v} must divide the hidden width {hidden}")
-    if dtype not in (torch.bfloat16, torch.float32):
-        raise ValueError(f"dtype must be torch.bfloat16 or torch.float32, got {dtype}")
     if precision not in ("tf32", "ieee"):
         raise ValueError(f"precision must be 'tf32' or 'ieee', got {precision!r}")
     dev = policy.obs_mean.device

@@ -98,6 +98,10 @@ def test_settings_the_batch_kernel_cannot_run_are_refused():
     f = fused_ddpm_rows(pol, dtype=torch.float32, precision="ieee")
     with pytest.raises(ValueError, match=r"\(36,\)"):
         f(torch.zeros(36))
+    # the default tiles (256 wide for bf16) narrow to a smaller net; a tile given explicitly is kept and checked
+    fused_ddpm_rows(ForceDiffusionPolicy(DiffusionConfig(embed_dim=32, hidden_dim=64)))
+    with pytest.raises(ValueError, match="block_n = 256 must divide the hidden width 64"):
+        fused_ddpm_rows(ForceDiffusionPolicy(DiffusionConfig(embed_dim=32, hidden_dim=64)), block_n=256)
 
 
 @pytest.mark.gpu

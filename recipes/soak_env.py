@@ -66,10 +66,12 @@ def main(argv: list[str] | None = None) -> dict:
             row["cuda_alloc_mb"] = round(torch.cuda.memory_allocated(env.device) / 2**20, 1)
         rows.append(row)
         print(json.dumps(row), flush=True)
+    backend = env.sim.backend  # episodes that ran on dropped contacts: counted at each (auto-)reset, and now
+    overflowed = backend.overflowed_episodes() + int((backend.overflow() != 0).sum())
     collector.shutdown()
     summary = {"machine": machine_name(args.device), "worlds": args.num_envs, "ticks": args.ticks,
                "policy": args.policy, "non_finite_observations": nan, "blow_ups": blowups, "reflex_stops": reflexes,
-               "successes": successes, "trials_ended": trials,
+               "successes": successes, "trials_ended": trials, "overflowed_episodes": overflowed,
                "rss_mb_start": round(rss0, 1), "rss_mb_peak": max(r["rss_mb"] for r in rows),
                "rss_mb_drift_second_half": round(rows[-1]["rss_mb"] - rows[len(rows) // 2]["rss_mb"], 1)}
     print(json.dumps(summary, indent=1))

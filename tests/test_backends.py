@@ -172,6 +172,7 @@ def test_warp_holds_every_contact_of_the_cylinder_rim():
     assert "contacts" in overflow_names(int(flags[0]))
     sim.reset(torch.tensor([[0.0, 0.0]]))
     assert int(sim.backend.overflow()[0]) == 0
+    assert sim.backend.overflowed_episodes() == 1  # the ended episode that overflowed, kept past the reset
     reflexed, ncon, sim = _cylinder_on_the_rim()
     print("sized: reflexed", reflexed, "depth", float(sim.depth()[0]), "ncon", ncon)
     assert (sim.backend.nconmax, sim.backend.njmax) == (532, 1660)

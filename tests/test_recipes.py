@@ -407,3 +407,12 @@ def test_gpu_rows_steps_name_flags_their_recipes_accept_and_resume_by_step(tmp_p
     fake[:] = [rows.Step("slow", ("-c", "import time; time.sleep(1.2)"), "past the budget"), fake[1]]
     cut = rows.main(["--out", str(tmp_path / "o3"), "--budget-s", "1"])
     assert cut["slow"].startswith("rc 0") and cut["two"] == "not started (budget)"
+
+
+def test_soak_recipe_counts_outcomes_and_overflowed_episodes_across_auto_resets():
+    """A short soak under a TorchRL collector with a random policy: every counter is reported, the episodes
+    that overflowed the engine are counted across the collector's auto-resets (none on the cuboid)."""
+    summary = _load("soak_env").main(["--ticks", "40", "--num-envs", "2", "--reports", "2", "--policy", "random"])
+    assert summary["ticks"] == 40 and summary["worlds"] == 2
+    assert summary["non_finite_observations"] == 0 and summary["blow_ups"] == 0
+    assert summary["overflowed_episodes"] == 0 and summary["rss_mb_peak"] >= summary["rss_mb_start"] > 0

@@ -135,6 +135,12 @@ class PhysicsBackend(ABC):
         are not overflows. One host copy per call."""
         return torch.zeros(self.num_envs, dtype=torch.int32)
 
+    def overflowed_episodes(self) -> int:
+        """The number of world resets whose world had an :meth:`overflow` bit set, since the backend was built:
+        the episodes that ended having run on dropped contacts or rows, a count that auto-resets (a collector's)
+        do not clear. One host read per call."""
+        return 0
+
     def engine_overflow(self) -> torch.Tensor:
         """The engine's own flags behind :meth:`overflow`, per world since its last :meth:`reset`: (num_envs,)
         int32 on the CPU, bits of the engine's flag set (MuJoCo Warp: ``mujoco_warp.OverflowType``, its

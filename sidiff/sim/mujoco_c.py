@@ -67,6 +67,7 @@ class MujocoCBackend(PhysicsBackend):
         fs = finger_slice(self._finger_dof)
         self._order = canonical_dof_order(m, self.info.arm_joint_labels, self.info.finger_joint_labels)
         self.datas = [mujoco.MjData(m) for _ in range(n)]
+        self._ovf_episodes = 0  # overflowed_episodes()
         nv = m.nv
         self._qpos, self._qvel = np.zeros((n, m.nq)), np.zeros((n, nv))
         self._bias, self._cons, self._tau = np.zeros((n, nv)), np.zeros((n, nv)), np.zeros((n, nv))
@@ -144,8 +145,11 @@ class MujocoCBackend(PhysicsBackend):
         q = q_arm.detach().to("cpu", torch.float64).numpy()
         tilt = (None if grasp_tilt is None or not self._grasp_dof
                 else grasp_tilt.detach().to("cpu", torch.float64).numpy())
+        w = mj.mjtWarning
         for i in idx:
             d = self.datas[i]
+            full = d.warning[w.mjWARN_CONTACTFULL].number or d.warning[w.mjWARN_CNSTRFULL].number
+            self._ovf_episodes += bool(full)  # overflowed_episodes(): counted before mj_resetData clears it
             mj.mj_resetData(m, d)
             d.qpos[:7] = q[i]
             d.qpos[self._finger_dof] = self.cfg.robot.finger_opening
@@ -168,6 +172,9 @@ class MujocoCBackend(PhysicsBackend):
             out[i] = ((OVERFLOW_CONTACTS if d.warning[w.mjWARN_CONTACTFULL].number else 0)
                       | (OVERFLOW_ROWS if d.warning[w.mjWARN_CNSTRFULL].number else 0))
         return out
+
+    def overflowed_episodes(self) -> int:
+        return self._ovf_episodes
 
     def engine_overflow(self) -> torch.Tensor:
         out = torch.zeros(self.num_envs, dtype=torch.int32)

@@ -143,6 +143,8 @@ class MujocoWarpBackend(PhysicsBackend):
         other = O.ALL & ~(contacts | rows | O.ITERATIONS | O.LS_ITERATIONS)  # iteration limits are no overflow
         self._overflow_bits = ((int(contacts), OVERFLOW_CONTACTS), (int(rows), OVERFLOW_ROWS),
                                (int(other), OVERFLOW_OTHER))
+        self._capacity_bits = int(contacts | rows | other)
+        self._ovf_episodes = torch.zeros((), dtype=torch.int64, device=self.device)  # overflowed_episodes()
 
     def _patch_contacts(self) -> None:
         """``ContactConfig`` on every colliding geom of every world of the MuJoCo Warp model."""
@@ -189,7 +191,9 @@ class MujocoWarpBackend(PhysicsBackend):
         self._t_q.copy_(torch.where(m1, full, self._t_q))
         for t in (self._t_qd, self._t_bias, self._t_cons):
             t.masked_fill_(m1, 0.0)
-        self._t_overflow.masked_fill_(mask.reshape(n).to(self.device), 0)
+        reset = mask.reshape(n).to(self.device)
+        self._ovf_episodes += ((self._t_overflow & self._capacity_bits) != 0).logical_and(reset).sum()  # no sync
+        self._t_overflow.masked_fill_(reset, 0)
 
     def overflow(self) -> torch.Tensor:
         raw = self._t_overflow.to("cpu", torch.int32)
@@ -197,6 +201,9 @@ class MujocoWarpBackend(PhysicsBackend):
         for engine, ours in self._overflow_bits:
             out |= torch.where((raw & engine) != 0, ours, 0).to(torch.int32)
         return out
+
+    def overflowed_episodes(self) -> int:
+        return int(self._ovf_episodes)
 
     def engine_overflow(self) -> torch.Tensor:
         return self._t_overflow.to("cpu", torch.int32)

@@ -340,7 +340,7 @@ def test_gpu_rows_steps_name_flags_their_recipes_accept_and_resume_by_step(tmp_p
     data, data_d = tmp_path / "demos", tmp_path / "demos_d"
     data.mkdir()
     plan = rows.steps(tmp_path / "out", data, data_d)
-    assert len({s.name for s in plan}) == len(plan) == 33
+    assert len({s.name for s in plan}) == len(plan) == 34
     real = argparse.ArgumentParser.parse_args
 
     def parse_only(self, args=None, namespace=None):

@@ -354,8 +354,10 @@ def test_gpu_rows_steps_name_flags_their_recipes_accept_and_resume_by_step(tmp_p
                 _load(Path(s.argv[0]).stem).main(list(s.argv[1:]))
             checked.append((s.name, got.value.args[0]))
     monkeypatch.setattr(argparse.ArgumentParser, "parse_args", real)
-    assert len(checked) == 30
+    assert len(checked) == 31
     ns = dict(checked)
+    assert ns["cylinder-flags"].shape == ["cylinder"] and ns["cylinder-flags"].num_envs == 1152
+    assert ns["env-ddpm-triton"].split and ns["env-ddpm-triton"].triton == "bf16"
     assert ns["train-2000"].epochs == 2000 and ns["train-2000"].device == "cuda"
     assert ns["train-2000"].data == str(data)  # --data feeds both training steps
     assert ns["distill-2000"].teacher.endswith("ours2000/last")

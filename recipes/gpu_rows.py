@@ -192,6 +192,9 @@ def main(argv: list[str] | None = None) -> dict:
                     help="start no step after this many seconds (the step in flight finishes)")
     ap.add_argument("--redo", action="store_true", help="run finished steps again")
     ap.add_argument("--dry-run", action="store_true", help="print the commands and exit")
+    ap.add_argument("--pack", default=None, metavar="TGZ",
+                    help="at the end, write OUT's logs and result files (results.json, tables, heatmaps) into "
+                         "this one .tar.gz, for a job that can bring back only a few files")
     args = ap.parse_args(argv)
     out = Path(args.out).resolve()  # the steps run in the repository root
     plan = steps(out, *(Path(d).resolve() if d else None for d in (args.data, args.data_d)))
@@ -235,7 +238,25 @@ def main(argv: list[str] | None = None) -> dict:
     print("| step | status |\n|---|---|")
     for name, status in summary.items():
         print(f"| {name} | {status} |")
+    if args.pack:
+        print(f"packed {_pack(out, Path(args.pack))}")
     return summary
+
+
+#: what --pack keeps of OUT: the logs and each evaluation's results (not checkpoints or buffers)
+_PACKED = ("*.log", "*.done", "results.json", "*.md", "*.csv", "*.png")
+
+
+def _pack(out: Path, tgz: Path) -> str:
+    """OUT's logs and result files in one .tar.gz at ``tgz``; the count of files and the size."""
+    import tarfile  # noqa: PLC0415
+
+    files = sorted({p for pat in _PACKED for p in out.rglob(pat) if p.is_file()})
+    tgz.parent.mkdir(parents=True, exist_ok=True)
+    with tarfile.open(tgz, "w:gz") as tar:
+        for p in files:
+            tar.add(p, arcname=str(p.relative_to(out.parent)))
+    return f"{len(files)} files, {tgz.stat().st_size / 2**20:.1f} MB: {tgz}"
 
 
 if __name__ == "__main__":

@@ -409,6 +409,16 @@ def test_gpu_rows_steps_name_flags_their_recipes_accept_and_resume_by_step(tmp_p
     fake[:] = [rows.Step("slow", ("-c", "import time; time.sleep(1.2)"), "past the budget"), fake[1]]
     cut = rows.main(["--out", str(tmp_path / "o3"), "--budget-s", "1"])
     assert cut["slow"].startswith("rc 0") and cut["two"] == "not started (budget)"
+    (tmp_path / "o2" / "eval_x").mkdir()  # --pack: the logs and result files in one archive
+    (tmp_path / "o2" / "eval_x" / "results.json").write_text("{}")
+    (tmp_path / "o2" / "eval_x" / "model.safetensors").write_text("not packed")
+    rows.main(["--out", str(tmp_path / "o2"), "--pack", str(tmp_path / "rows.tgz")])
+    import tarfile
+
+    with tarfile.open(tmp_path / "rows.tgz") as tar:
+        names = sorted(tar.getnames())
+    assert names == ["o2/eval_x/results.json", "o2/logs/one.done", "o2/logs/one.log", "o2/logs/slow.done",
+                     "o2/logs/slow.log", "o2/logs/two.log"], names
 
 
 def test_soak_recipe_counts_outcomes_and_overflowed_episodes_across_auto_resets():

@@ -130,6 +130,10 @@ def steps(out: Path, data: Path | None, data_d: Path | None = None) -> list[Step
         Step("env-scaling", ("recipes/bench_env.py", "--device", "cuda", "--num-envs", "4096", "16384", "32768",
                              "--ticks", "20"),
              "env-steps/s and CUDA memory per world at 4,096 / 16,384 / 32,768 worlds"),
+        Step("env-press", ("recipes/bench_env.py", "--device", "cuda", "--num-envs", "4096", "16384", "--ticks", "20",
+                           "--policy", "push-down"),
+             "the env with every peg pressed onto the board (push-down, 7 N): the contact-loaded rate to set "
+             "beside mjw-anchor's contact-rich scene (the zero-action rows have no peg contact)"),
         Step("env-ddpm", ("recipes/bench_env.py", "--device", "cuda", "--num-envs", "4096", "--ticks", "20",
                           "--policy", ddpm, "--split"),
              "policy (DDPM-50) and env in the loop at 4,096 worlds"),

@@ -109,15 +109,23 @@ def _episodes(collector):
         if batch.ndim == 3:
             batch = batch.reshape(-1, batch.shape[-1])
         n, t = batch.batch_size
-        for i in range(n):
-            row = batch[i]
-            traj = row["collector", "traj_ids"]
-            done = row["next", "done"].reshape(t)
-            for k in range(t):
-                key = (i, int(traj[k]))  # a trajectory is unique per row of the batch
-                pending[key].append(row[k])
-                if bool(done[k]):
-                    yield torch.stack(pending.pop(key))
+        dones = batch["next", "done"].reshape(n, t)
+        trajs = batch["collector", "traj_ids"].reshape(n, t)
+        # a row's frames split into runs of one trajectory: a run ends at a done, where the trajectory id
+        # changes, or at the batch's end; one slice a run, not one index a frame (62 us a frame before)
+        last = torch.ones(n, 1, dtype=torch.bool)
+        ends = dones | torch.cat([trajs[:, 1:] != trajs[:, :-1], last], dim=1)
+        ends[:, -1] = True
+        prev = start = -1
+        for i, k in torch.nonzero(ends).tolist():  # row-major: each row's runs in order
+            if i != prev:
+                prev, start = i, 0
+            key = (i, int(trajs[i, k]))  # a trajectory is unique per row of the batch
+            pending[key].append(batch[i, start:k + 1])
+            start = k + 1
+            if bool(dones[i, k]):
+                parts = pending.pop(key)
+                yield torch.cat(parts) if len(parts) > 1 else parts[0].clone()
 
 
 def make_env(kind: str, cfg: CollectConfig, seed: int, worker: int = 0, first_trial: int = 0) -> PegInHoleEnv:

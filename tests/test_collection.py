@@ -174,3 +174,25 @@ def test_a_collection_runs_on_its_scene_records_it_and_refuses_another_on_resume
     assert json.loads((tmp_path / "demos" / "sidiff_buffer.json").read_text())["trials"]["search"] == 1  # kept
     collect(tmp_path / "demos", _cfg(search_trials=2, insertion_trials=0, scene=scene), progress=False)  # resumes
     assert json.loads((tmp_path / "demos" / "sidiff_buffer.json").read_text())["trials"]["search"] == 2
+
+
+def test_episodes_split_a_collectors_batches_into_whole_trajectories():
+    """The split of [env, time] batches into episodes, one slice a run of frames: an episode that spans two
+    batches is joined, worlds finish out of step, and every frame lands in its episode once, in order."""
+    import torch
+    from tensordict import TensorDict
+
+    from sidiff.collection import _episodes
+
+    def batch(obs, done, traj):
+        done = torch.tensor(done).reshape(2, -1, 1)
+        return TensorDict({"observation": torch.tensor(obs, dtype=torch.float32).reshape(2, -1, 1),
+                           "next": TensorDict({"done": done}, done.shape[:2]),
+                           "collector": TensorDict({"traj_ids": torch.tensor(traj)}, done.shape[:2])}, done.shape[:2])
+
+    b1 = batch([[0, 1, 2, 3, 4], [10, 11, 12, 13, 14]], [[0, 1, 0, 0, 0], [0, 0, 0, 0, 1]],
+               [[0, 0, 1, 1, 1], [5, 5, 5, 5, 5]])
+    b2 = batch([[5, 6, 7, 8, 9], [15, 16, 17, 18, 19]], [[0, 1, 1, 0, 0], [1, 0, 0, 0, 0]],
+               [[1, 1, 2, 3, 3], [6, 7, 7, 7, 7]])
+    eps = [e["observation"].flatten().tolist() for e in _episodes([b1, b2])]
+    assert eps == [[0, 1], [10, 11, 12, 13, 14], [2, 3, 4, 5, 6], [7], [15]]  # world 1's trial 7 and world 0's 3 run on

@@ -95,7 +95,6 @@ _ROWS_CONFIGS = [(32, 256, 64, 8, torch.bfloat16), (32, 256, 128, 8, torch.bfloa
                  (32, 64, 64, 4, torch.bfloat16), (16, 64, 64, 4, torch.bfloat16), (32, 128, 32, 8, torch.float32)]
 _ROWS_CONFIGS += [(bm, bn, bk, w, torch.bfloat16) for bm in (16, 32, 64) for bn, bk in ((64, 64), (128, 64), (64, 128))
                   for w in (4, 8) if (bm, bn, bk, w, torch.bfloat16) not in _ROWS_CONFIGS]
-_ROWS_CONFIGS += [(32, 128, 32, 8, torch.float32)]
 
 
 def _triton_batch_rows(policy, obs, mode, sync, limit: int | None = None) -> None:

@@ -113,9 +113,7 @@ def _episodes(collector):
         trajs = batch["collector", "traj_ids"].reshape(n, t)
         # a row's frames split into runs of one trajectory: a run ends at a done, where the trajectory id
         # changes, or at the batch's end; one slice a run, not one index a frame (62 us a frame before)
-        last = torch.ones(n, 1, dtype=torch.bool)
-        ends = dones | torch.cat([trajs[:, 1:] != trajs[:, :-1], last], dim=1)
-        ends[:, -1] = True
+        ends = dones | torch.cat([trajs[:, 1:] != trajs[:, :-1], torch.ones(n, 1, dtype=torch.bool)], dim=1)
         prev = start = -1
         for i, k in torch.nonzero(ends).tolist():  # row-major: each row's runs in order
             if i != prev:

@@ -249,8 +249,8 @@ def _run_trials(policy, offsets: torch.Tensor, named: bool, *, shape, clearance,
         named = ", ".join(f"{k} in {v} trials" for k, v in sorted(flags.items()))
         warnings.warn(f"{shape}: {over} of {total} trials overflowed the physics engine's fixed buffers "
                       f"({', '.join(overflow_names(bits))} dropped; engine flags: {named}): they ran on incomplete "
-                      "contacts and do not "
-                      f"measure the task; raise [contact] nconmax / njmax (docs/physics.md)", RuntimeWarning,
+                      "contacts and do not measure the task; raise [contact] nconmax / njmax (docs/physics.md)",
+                      RuntimeWarning,
                       stacklevel=3)
     return TrialResults(offsets=offsets, success=succ, time=times, reflex=reflex, blown_up=blown, pose_error=pose_err,
                         params=params, overflow=overflow, engine_overflow=engine, engine_flags=flags)

@@ -145,11 +145,9 @@ class MujocoCBackend(PhysicsBackend):
         q = q_arm.detach().to("cpu", torch.float64).numpy()
         tilt = (None if grasp_tilt is None or not self._grasp_dof
                 else grasp_tilt.detach().to("cpu", torch.float64).numpy())
-        w = mj.mjtWarning
         for i in idx:
             d = self.datas[i]
-            full = d.warning[w.mjWARN_CONTACTFULL].number or d.warning[w.mjWARN_CNSTRFULL].number
-            self._ovf_episodes += bool(full)  # overflowed_episodes(): counted before mj_resetData clears it
+            self._ovf_episodes += bool(self._overflow_of(d))  # overflowed_episodes(): before mj_resetData clears it
             mj.mj_resetData(m, d)
             d.qpos[:7] = q[i]
             d.qpos[self._finger_dof] = self.cfg.robot.finger_opening
@@ -166,21 +164,20 @@ class MujocoCBackend(PhysicsBackend):
     def overflow(self) -> torch.Tensor:
         """MuJoCo C's own buffer warnings since each world's last reset (``mj_resetData`` clears them): a full
         contact buffer (``mjWARN_CONTACTFULL``) and a full constraint buffer (``mjWARN_CNSTRFULL``)."""
+        return torch.tensor([self._overflow_of(d) for d in self.datas], dtype=torch.int32)
+
+    def _overflow_of(self, d) -> int:
+        """One world's :meth:`overflow` bits, from its ``MjData`` warnings."""
         w = self._mj.mjtWarning
-        out = torch.zeros(self.num_envs, dtype=torch.int32)
-        for i, d in enumerate(self.datas):
-            out[i] = ((OVERFLOW_CONTACTS if d.warning[w.mjWARN_CONTACTFULL].number else 0)
-                      | (OVERFLOW_ROWS if d.warning[w.mjWARN_CNSTRFULL].number else 0))
-        return out
+        return ((OVERFLOW_CONTACTS if d.warning[w.mjWARN_CONTACTFULL].number else 0)
+                | (OVERFLOW_ROWS if d.warning[w.mjWARN_CNSTRFULL].number else 0))
 
     def overflowed_episodes(self) -> int:
         return self._ovf_episodes
 
     def engine_overflow(self) -> torch.Tensor:
-        out = torch.zeros(self.num_envs, dtype=torch.int32)
-        for i, d in enumerate(self.datas):
-            out[i] = sum(1 << k for k in range(len(d.warning)) if d.warning[k].number)
-        return out
+        return torch.tensor([sum(1 << k for k in range(len(d.warning)) if d.warning[k].number) for d in self.datas],
+                            dtype=torch.int32)
 
     def engine_overflow_names(self, bits: int) -> list[str]:
         return [self._mj.mjtWarning(k).name for k in range(int(self._mj.mjtWarning.mjNWARNING))

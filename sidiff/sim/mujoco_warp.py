@@ -73,13 +73,13 @@ class MujocoWarpBackend(PhysicsBackend):
                                           iterations=c.iterations, ls_iterations=c.ls_iterations,
                                           enable_multiccd=True, nconmax=self.nconmax, njmax=self.njmax)
         self.mj_model = self._solver.mj_model
+        from mujoco_warp import OverflowType as O  # noqa: PLC0415, N817
+
         # solver and line-search iteration limits are recorded per world (engine_overflow) and counted per trial
         # by run_trials; MuJoCo Warp's own print of them, once a tick per world, is silenced (capacity
         # overflows still print). The mask is compiled into the kernels, so it is set before the first step.
-        from mujoco_warp import OverflowType  # noqa: PLC0415
-
         opt = self._solver.mjw_model.opt
-        opt.warn_overflow = int(opt.warn_overflow) & ~int(OverflowType.ITERATIONS | OverflowType.LS_ITERATIONS)
+        opt.warn_overflow = int(opt.warn_overflow) & ~int(O.ITERATIONS | O.LS_ITERATIONS)
         self._patch_contacts()
         self._state, self._state_next = self.model.state(), self.model.state()
         self._ctrl = self.model.control()
@@ -136,8 +136,6 @@ class MujocoWarpBackend(PhysicsBackend):
         self._t_overflow = to_t(self._overflow_acc)
         self._or_into = _or_kernel(wp)
         self._step_overflow = data.overflow
-        from mujoco_warp import OverflowType as O  # noqa: PLC0415, N817
-
         contacts = O.BROADPHASE | O.NARROWPHASE | O.CCD | O.HFIELD | O.EPA_HORIZON
         rows = O.NEFC | O.NJMAX_NNZ
         other = O.ALL & ~(contacts | rows | O.ITERATIONS | O.LS_ITERATIONS)  # iteration limits are no overflow

@@ -118,6 +118,9 @@ def main(argv: list[str] | None = None) -> dict:
                          "method's search, another's insertion), optionally labelled (repeatable; default "
                          "teacher-d and teacher-r)")
     add_common_args(ap, shapes=True)
+    ap.add_argument("--backend", default="auto", choices=("auto", "mujoco", "warp"),
+                    help="physics engine: auto (MuJoCo C on the CPU, MuJoCo Warp on CUDA), mujoco or warp (MuJoCo "
+                         "Warp, on the CPU too: slow, but with the CUDA engine's fixed buffers and flags)")
     ap.add_argument("--num-envs", type=positive_int, default=32, help="worlds simulated at a time (default 32)")
     ap.add_argument("--seed", type=int, default=0,
                     help="seed of the randomized teachers' draws and the policies' sampling noise (default 0)")
@@ -199,7 +202,8 @@ def main(argv: list[str] | None = None) -> dict:
             clearance_mm = 1e3 * (args.clearance if args.clearance is not None else min(load_shape(shape).clearance))
             settings = {"method": label, "source": method, "shape": shape, "clearance_mm": clearance_mm,
                         "seed": args.seed, "sampling": sampling, "scene": scene_info,
-                        "num_envs": args.num_envs, "device": args.device, "code_revision": revision}
+                        "num_envs": args.num_envs, "device": args.device, "backend": args.backend,
+                        "code_revision": revision}
             old = previous.get(key)
             if old is not None and all(old.get(k) == v for k, v in settings.items()) \
                     and old.get("offsets_m") == offsets.tolist():
@@ -212,7 +216,7 @@ def main(argv: list[str] | None = None) -> dict:
                 res = run_trials(method, offsets, shape=shape, clearance=args.clearance, num_envs=args.num_envs,
                                  task=task, device=args.device, record=rrd, record_worlds=args.record,
                                  seed=args.seed, progress=not args.no_progress, schedule=args.schedule,
-                                 sampling=sampling, scene_cfg=scene)
+                                 sampling=sampling, scene_cfg=scene, backend=args.backend)
             results[key] = {**settings, "success_rate": res.success_rate,
                             "mean_time": res.mean_time, "mean_success_time": res.mean_success_time,
                             "trials": len(res.success), "success": res.success.tolist(), "time": res.time.tolist(),

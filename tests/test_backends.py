@@ -141,6 +141,28 @@ def test_warp_capacities_sized_from_the_hole():
     assert warp_capacities(129, nconmax=48, njmax=64) == (48, 64)  # [contact] values are kept
 
 
+def test_epa_horizon_is_raised_for_the_process_and_never_lowered():
+    """[contact] epa_horizon raises MuJoCo Warp's EPA horizon buffer (24 edges in mujoco-warp 3.17), which the
+    cylinder overflowed (EPA_HORIZON) in 5 of 96 Teacher-R trials; 0 or a smaller size keeps it."""
+    pytest.importorskip("mujoco_warp")
+    from mujoco_warp._src import collision_convex
+
+    from sidiff.config import ContactConfig, load_scene_config
+    from sidiff.sim.backend import raise_epa_horizon
+
+    assert load_scene_config().contact.epa_horizon == 64  # the shipped scene's
+    before = collision_convex.MJ_MAX_EPAHORIZON
+    try:
+        assert raise_epa_horizon(0) == before
+        assert raise_epa_horizon(before + 40) == before + 40 == collision_convex.MJ_MAX_EPAHORIZON
+        assert raise_epa_horizon(8) == before + 40  # never lowered: another sim in the process may need it
+    finally:
+        collision_convex.MJ_MAX_EPAHORIZON = before
+    for bad in (-1, 2.5, True):
+        with pytest.raises(ValueError, match=rf"contact.epa_horizon .*got {bad!r}"):
+            ContactConfig(epa_horizon=bad)
+
+
 def _cylinder_on_the_rim(**contact) -> tuple[bool, int, PegInHoleSim]:
     """The cylinder pushed down with 7 N onto the hole's rim 3 mm off (MuJoCo C counts up to 116 contact
     points there) for 0.3 s on MuJoCo Warp: (reflexed, MuJoCo Warp's contact count, sim)."""

@@ -220,6 +220,23 @@ def warp_capacities(hole_geoms: int, nconmax: int = 0, njmax: int = 0) -> tuple[
     return con, rows
 
 
+def raise_epa_horizon(size: int) -> int:
+    """Raise MuJoCo Warp's EPA horizon buffer (edges per convex pair; 24 in mujoco-warp 3.17) to ``size``, for
+    the whole process; ``0`` or a smaller size keeps it. Returns the size in force. The buffer is allocated by
+    MuJoCo Warp's convex collision at each call (on CUDA once, in the graph capture), from the module constant
+    this sets, so it takes effect for any step run after it. At 24, the cylinder's peg on its 129-segment
+    hole overflowed it in about 5-7 % of the trials (``EPA_HORIZON``): EPA gave up on that pair, its contact
+    was dropped for the step (docs/physics.md)."""
+    from mujoco_warp._src import collision_convex  # noqa: PLC0415
+
+    if not hasattr(collision_convex, "MJ_MAX_EPAHORIZON"):
+        raise RuntimeError("contact.epa_horizon: this mujoco-warp has no MJ_MAX_EPAHORIZON to raise (the project "
+                           "pins mujoco-warp 3.17); set [contact] epa_horizon = 0")
+    if size > collision_convex.MJ_MAX_EPAHORIZON:
+        collision_convex.MJ_MAX_EPAHORIZON = int(size)
+    return int(collision_convex.MJ_MAX_EPAHORIZON)
+
+
 def make_mujoco_solver(model, **kwargs):
     """``newton.solvers.SolverMuJoCo(model, **kwargs)``, silencing Newton's warning that the joint order is
     not depth-first: with a compliant grasp the peg's tilt joint comes after the fingers, and the backends

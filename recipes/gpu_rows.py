@@ -8,7 +8,9 @@ Each step is one recipe run with the flags docs/benchmarks.md gives; its output 
 and a finished step (exit 0) writes ``OUT/logs/NAME.done`` with its wall time, so a run cut by a job's time
 limit is started again with the same command and goes on with the first unfinished step (the training step
 resumes its own checkpoint). ``--budget-s`` starts no step after that many seconds, for jobs of a fixed
-length. Needs a CUDA device; the env steps also need Warp, Newton and MuJoCo Warp, the training steps only
+length; a resumable step (``forge-train``) is given the budget left as its ``--max-minutes`` and is done only
+when its run has reached its last iteration, so the same command in the next job resumes it. Needs a CUDA
+device; the env steps also need Warp, Newton and MuJoCo Warp, the training steps only
 torch, tensordict and torchrl. ``--data`` is a demonstration buffer (``recipes/collect.py``); without it the
 training steps train on the buffer the ``collect`` step writes with the CUDA env. ``--data-d`` is Teacher-D's
 buffer for Table II's teacher-d variant (default: the ``collect-d`` step's).
@@ -17,9 +19,11 @@ buffer for Table II's teacher-d variant (default: the ``collect-d`` step's).
 from __future__ import annotations
 
 import argparse
+import json
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -29,6 +33,7 @@ from sidiff.cli import positive_int, run_recipe
 from sidiff.machine import machine_name
 
 ROOT = Path(__file__).resolve().parent.parent
+FORGE_ITERATIONS = 300  #: forge-train's PPO iterations (4,096 x 16 actions each)
 KEPT = range(250, 2001, 250)  #: the training step's kept epochs (--keep-every 250)
 SHAPES = ["cuboid", "cylinder", "usb_a", "hexagonal_prism", "pentagonal_prism", "triangular_prism"]
 
@@ -52,6 +57,19 @@ class Step:
     name: str
     argv: tuple[str, ...]
     what: str
+    #: the recipe takes ``--max-minutes`` (a resumable run): under ``--budget-s`` it gets the budget left, and
+    #: the step is done only once ``finished`` says so (else the next job resumes it)
+    resumable: bool = False
+    finished: Callable[[], bool] | None = None
+
+
+def forge_finished(run: Path) -> bool:
+    """Whether the PPO run in ``run`` (``recipes/train_rl.py --out``) reached its last iteration."""
+    cfg = run / "last" / "config.json"
+    if not cfg.is_file():
+        return False
+    train = json.loads(cfg.read_text()).get("train", {})
+    return int(train.get("iteration", -1)) >= int(train.get("ppo", {}).get("iterations", 1 << 62))
 
 
 #: Table II's variants: (name, buffer, train.py flags, distill.py flags), trained and distilled as the shipped pair.
@@ -179,6 +197,20 @@ def steps(out: Path, data: Path | None, data_d: Path | None = None) -> list[Step
                              "--method", f"ddpm={ddpm}", "--shape", "cuboid", "--shape", "usb_a", "--triton",
                              "bf16", "--out", str(out / "eval_triton"), "--resume", "--no-progress"),
              "the same trials and draws with the chain as one Triton kernel in bf16: protocol success unchanged?"),
+        Step("forge-train", ("recipes/train_rl.py", "--out", str(runs / "forge"), "--device", "cuda", "--num-envs",
+                             "4096", "--iterations", str(FORGE_ITERATIONS), "--minibatches", "8", "--epochs", "5",
+                             "--no-progress"),
+             f"the FORGE-style PPO baseline (issue 18): 4,096 worlds x 16 actions, {FORGE_ITERATIONS} iterations "
+             "over the 1 -> 0.4 -> 0.1 mm curriculum, resumed across jobs; its curve and wall time",
+             resumable=True, finished=lambda: forge_finished(runs / "forge")),
+        Step("forge-eval-01", ("recipes/evaluate.py", "--method", f"forge={runs / 'forge' / 'last'}", "--device",
+                               "cuda", "--num-envs", "288", "--trials", "9", *rows, "--out", str(out / "eval_forge_01"),
+                               "--resume", "--no-progress"),
+             "the PPO agent on the six 0.1 mm rows of Table I, 288 trials each"),
+        Step("forge-eval-02", ("recipes/evaluate.py", "--method", f"forge={runs / 'forge' / 'last'}", "--device",
+                               "cuda", "--num-envs", "288", "--trials", "9", "--clearance", "0.0002", *prisms,
+                               "--out", str(out / "eval_forge_02"), "--resume", "--no-progress"),
+             "the same on the three prisms at 0.2 mm"),
         Step("soak-random", ("recipes/soak_env.py", "--device", "cuda", "--num-envs", "4096", "--ticks", "2000",
                              "--policy", "random", "--reports", "5"),
              "8.2 M world-ticks of uniform random F_ff under a collector: NaNs, blow-ups, memory drift"),
@@ -231,12 +263,18 @@ def main(argv: list[str] | None = None) -> dict:
             continue
         print(f"== {s.name}: {s.what}", flush=True)
         t = time.monotonic()
-        with open(logs / f"{s.name}.log", "w") as fh:
-            rc = subprocess.run([sys.executable, *s.argv], cwd=ROOT, stdout=fh, stderr=subprocess.STDOUT).returncode
+        argv = list(s.argv)
+        if s.resumable and args.budget_s is not None:  # end cleanly within the budget; the next job resumes
+            argv += ["--max-minutes", f"{max(0.5, (args.budget_s - (t - t0)) / 60):.2f}"]
+        with open(logs / f"{s.name}.log", "a" if s.resumable else "w") as fh:
+            rc = subprocess.run([sys.executable, *argv], cwd=ROOT, stdout=fh, stderr=subprocess.STDOUT).returncode
         wall = time.monotonic() - t
-        if rc == 0:
+        cut = rc == 0 and s.finished is not None and not s.finished()
+        if rc == 0 and not cut:
             done.write_text(f"{wall:.1f} s\n")
-        summary[s.name] = f"rc {rc}, {wall:.1f} s"
+        summary[s.name] = f"rc {rc}, {wall:.1f} s" + (", cut: run the same command to resume" if cut else "")
+        if cut:  # the steps after it need its result
+            break
         tail = (logs / f"{s.name}.log").read_text().splitlines()[-6:]
         print("\n".join(f"    {line}" for line in tail), flush=True)
     print("| step | status |\n|---|---|")

@@ -340,7 +340,7 @@ def test_gpu_rows_steps_name_flags_their_recipes_accept_and_resume_by_step(tmp_p
     data, data_d = tmp_path / "demos", tmp_path / "demos_d"
     data.mkdir()
     plan = rows.steps(tmp_path / "out", data, data_d)
-    assert len({s.name for s in plan}) == len(plan) == 35
+    assert len({s.name for s in plan}) == len(plan) == 38
     real = argparse.ArgumentParser.parse_args
 
     def parse_only(self, args=None, namespace=None):
@@ -354,8 +354,12 @@ def test_gpu_rows_steps_name_flags_their_recipes_accept_and_resume_by_step(tmp_p
                 _load(Path(s.argv[0]).stem).main(list(s.argv[1:]))
             checked.append((s.name, got.value.args[0]))
     monkeypatch.setattr(argparse.ArgumentParser, "parse_args", real)
-    assert len(checked) == 32
+    assert len(checked) == 35
     ns = dict(checked)
+    assert ns["forge-train"].device == "cuda" and ns["forge-train"].num_envs == 4096
+    assert ns["forge-eval-01"].method == [f"forge={ns['forge-train'].out}/last"] and ns["forge-eval-02"].resume
+    assert ns["forge-eval-01"].shape == ns["blowups-01"].shape and ns["forge-eval-02"].clearance == 0.0002
+    assert not rows.forge_finished(tmp_path / "no_run")
     assert ns["env-press"].policy == "push-down" and ns["env-press"].num_envs == [4096, 16384]
     assert ns["cylinder-flags"].shape == ["cylinder"] and ns["cylinder-flags"].num_envs == 1152
     assert ns["env-ddpm-triton"].split and ns["env-ddpm-triton"].triton == "bf16"
@@ -420,6 +424,23 @@ def test_gpu_rows_steps_name_flags_their_recipes_accept_and_resume_by_step(tmp_p
         names = sorted(tar.getnames())
     assert names == ["o2/eval_x/results.json", "o2/logs/one.done", "o2/logs/one.log", "o2/logs/slow.done",
                      "o2/logs/slow.log", "o2/logs/two.log"], names
+    # a resumable step gets the budget left as --max-minutes and stays unfinished (the next steps wait) until
+    # its run says it is finished; the same command then resumes it
+    state = {"finished": False}
+    args_seen = tmp_path / "args.txt"
+    code = f"import sys; open({str(args_seen)!r}, 'a').write(' '.join(sys.argv[1:]) + ';')"
+    fake[:] = [rows.Step("train", ("-c", code),
+                         "resumable", resumable=True, finished=lambda: state["finished"]),
+               rows.Step("one", ("-c", f"open({str(marker)!r}, 'a').write('1')"), "needs the run")]
+    marker.write_text("")
+    cut = rows.main(["--out", str(tmp_path / "o4"), "--budget-s", "120"])
+    assert "cut" in cut["train"] and "one" not in cut and marker.read_text() == ""
+    state["finished"] = True
+    again = rows.main(["--out", str(tmp_path / "o4"), "--budget-s", "120"])
+    assert again["train"].startswith("rc 0") and "cut" not in again["train"] and marker.read_text() == "1"
+    runs = [a.split() for a in args_seen.read_text().split(";") if a]
+    assert len(runs) == 2 and all(r[0] == "--max-minutes" and 0.5 <= float(r[1]) <= 2.0 for r in runs), runs
+    assert rows.main(["--out", str(tmp_path / "o4")])["train"].startswith("done before")
 
 
 def test_soak_recipe_counts_outcomes_and_overflowed_episodes_across_auto_resets():

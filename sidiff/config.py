@@ -132,8 +132,9 @@ class HoleConfig:
 class ContactConfig:
     """Contact model (docs/physics.md). ``nconmax`` and ``njmax``: MuJoCo Warp's capacities per world
     (contact points, constraint rows), 0 for :func:`sidiff.sim.backend.warp_capacities`' sizing from the hole.
-    ``epa_horizon``: the edge buffer of MuJoCo Warp's EPA penetration solver per convex pair (0: MuJoCo Warp's
-    own, 24; a larger value raises it for the whole process, :func:`sidiff.sim.backend.raise_epa_horizon`)."""
+    ``epa_horizon``: the edge buffer of MuJoCo Warp's EPA penetration solver per convex pair, raised for the
+    whole process (:func:`sidiff.sim.backend.raise_epa_horizon`); 0 sizes it from the hole
+    (:func:`sidiff.sim.backend.warp_epa_horizon`: 64 for the cylinder, MuJoCo Warp's 24 for the others)."""
 
     friction: float = 0.3
     torsional_friction: float = 0.0
@@ -154,8 +155,7 @@ class ContactConfig:
         for key in ("nconmax", "njmax", "epa_horizon"):
             v = getattr(self, key)
             if isinstance(v, bool) or not isinstance(v, int) or v < 0:
-                hint = "MuJoCo Warp's own" if key == "epa_horizon" else "sized from the hole"
-                raise ValueError(f"contact.{key} must be an integer >= 0 (0: {hint}), got {v!r}")
+                raise ValueError(f"contact.{key} must be an integer >= 0 (0: sized from the hole), got {v!r}")
         if not (math.isfinite(self.friction) and self.friction >= 0):
             raise ValueError(f"contact.friction must be >= 0, got {self.friction!r}")
         if self.cone not in ("elliptic", "pyramidal"):

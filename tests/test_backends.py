@@ -148,9 +148,11 @@ def test_epa_horizon_is_raised_for_the_process_and_never_lowered():
     from mujoco_warp._src import collision_convex
 
     from sidiff.config import ContactConfig, load_scene_config
-    from sidiff.sim.backend import raise_epa_horizon
+    from sidiff.sim.backend import raise_epa_horizon, warp_epa_horizon
 
-    assert load_scene_config().contact.epa_horizon == 64  # the shipped scene's
+    assert load_scene_config().contact.epa_horizon == 0  # the shipped scene sizes it from the hole:
+    assert warp_epa_horizon(129) == 64 and warp_epa_horizon(5) == 0  # the cylinder's 64, the cuboid keeps 24
+    assert warp_epa_horizon(5, 40) == 40  # a [contact] value is taken as given
     before = collision_convex.MJ_MAX_EPAHORIZON
     try:
         assert raise_epa_horizon(0) == before

@@ -24,7 +24,7 @@ def test_warp_backend_matches_the_physics_on_cpu():
     obs = sim.observation()
     assert obs.shape == (2, 36) and obs.dtype == torch.float32 and bool(torch.isfinite(obs).all())
     assert not bool(sim.blown_up.any())
-    assert sim.backend.epa_horizon >= 64  # the shipped scene's [contact] epa_horizon, in force
+    assert sim.backend.epa_horizon >= 24  # MuJoCo Warp's own for the cuboid (the cylinder's 64 if one was built)
 
 
 def test_warp_backend_resets_a_blown_up_world_on_device():

@@ -220,6 +220,21 @@ def warp_capacities(hole_geoms: int, nconmax: int = 0, njmax: int = 0) -> tuple[
     return con, rows
 
 
+#: the EPA horizon a hole beyond MuJoCo Warp's default capacities gets (the cylinder: 0 of 96 overflowed at 64)
+WARP_SIZED_EPA_HORIZON = 64
+
+
+def warp_epa_horizon(hole_geoms: int, epa_horizon: int = 0) -> int:
+    """The EPA horizon to raise MuJoCo Warp's to (:func:`raise_epa_horizon`; 0 keeps its 24) for a hole of
+    ``hole_geoms`` colliding geoms: a non-zero ``[contact] epa_horizon`` as given, else
+    :data:`WARP_SIZED_EPA_HORIZON` for a hole that :func:`warp_capacities` sizes beyond the defaults (the
+    cylinder's 129 wall segments, which overflowed 24 in 5 of 96 Teacher-R trials) and 0 for the others (the
+    cuboid, prisms and USB-A never overflowed it; the buffer is ``4 x nconmax x worlds`` bytes per edge)."""
+    if epa_horizon:
+        return int(epa_horizon)
+    return WARP_SIZED_EPA_HORIZON if warp_capacities(hole_geoms)[0] is not None else 0
+
+
 def raise_epa_horizon(size: int) -> int:
     """Raise MuJoCo Warp's EPA horizon buffer (edges per convex pair; 24 in mujoco-warp 3.17) to ``size``, for
     the whole process; ``0`` or a smaller size keeps it. Returns the size in force. The buffer is allocated by

@@ -31,6 +31,7 @@ from sidiff.sim.backend import (
     mj_dof_indices,
     raise_epa_horizon,
     warp_capacities,
+    warp_epa_horizon,
 )
 
 __all__ = ["MujocoWarpBackend"]
@@ -70,7 +71,7 @@ class MujocoWarpBackend(PhysicsBackend):
         self.model, self.info = build_model(spec, cfg, num_worlds=n, device=wp_device, separate_worlds=True)
         c = cfg.contact
         self.nconmax, self.njmax = warp_capacities(len(self.info.hole_shapes), c.nconmax, c.njmax)
-        self.epa_horizon = raise_epa_horizon(c.epa_horizon)
+        self.epa_horizon = raise_epa_horizon(warp_epa_horizon(len(self.info.hole_shapes), c.epa_horizon))
         self._solver = make_mujoco_solver(self.model, use_mujoco_cpu=False, separate_worlds=True, cone=c.cone,
                                           iterations=c.iterations, ls_iterations=c.ls_iterations,
                                           enable_multiccd=True, nconmax=self.nconmax, njmax=self.njmax)

@@ -184,6 +184,30 @@ def test_evaluate_recipe_runs_on_another_scene_and_records_it(tmp_path, sim_scen
     with pytest.raises(ValueError, match="unknown key 'frict'"):
         _load("evaluate").main([*common, "--set", "contact.frict=0.4"])
     assert not seen
+    assert saved["push-down/cuboid"]["backend"] == "auto"
+
+
+@pytest.mark.slow
+def test_evaluate_recipe_runs_mujoco_warp_on_the_cpu(tmp_path, monkeypatch):
+    """--backend warp runs the protocol on MuJoCo Warp on Warp's CPU device (its fixed buffers and flags) and
+    records the backend; an unknown one is refused by the parser."""
+    import sidiff.evaluation as evaluation
+
+    seen = []
+    real = evaluation.run_trials
+
+    def spy(*a, **kw):
+        seen.append(kw.get("backend"))
+        return real(*a, **kw)
+
+    ev = _load("evaluate")
+    monkeypatch.setattr(ev, "run_trials", spy)
+    res = ev.main(["--method", "push-down", "--trials", "1", "--regions", "1", "--distances-mm", "2", "--max-time",
+                   "0.05", "--num-envs", "1", "--backend", "warp", "--out", str(tmp_path), "--no-progress"])
+    assert seen == ["warp"] and res["push-down/cuboid"]["backend"] == "warp"
+    assert res["push-down/cuboid"]["trials"] == 1
+    with pytest.raises(SystemExit):
+        ev.main(["--method", "push-down", "--backend", "bullet", "--out", str(tmp_path)])
 
 
 def test_evaluate_recipe_runs_a_distilled_checkpoint_with_its_own_sampler(tmp_path, monkeypatch):

@@ -51,6 +51,7 @@ from sidiff.placement import evaluation_grid
 from sidiff.policies import available_policies, checkpoint_sampling, is_checkpoint, split_staged
 from sidiff.report import write_tables
 from sidiff.shapes import load_shape
+from sidiff.sim import BACKENDS
 
 
 def _key(method: str) -> str:
@@ -118,7 +119,7 @@ def main(argv: list[str] | None = None) -> dict:
                          "method's search, another's insertion), optionally labelled (repeatable; default "
                          "teacher-d and teacher-r)")
     add_common_args(ap, shapes=True)
-    ap.add_argument("--backend", default="auto", choices=("auto", "mujoco", "warp"),
+    ap.add_argument("--backend", default="auto", choices=("auto", *BACKENDS),
                     help="physics engine: auto (MuJoCo C on the CPU, MuJoCo Warp on CUDA), mujoco or warp (MuJoCo "
                          "Warp, on the CPU too: slow, but with the CUDA engine's fixed buffers and flags)")
     ap.add_argument("--num-envs", type=positive_int, default=32, help="worlds simulated at a time (default 32)")

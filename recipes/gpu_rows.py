@@ -19,7 +19,6 @@ buffer for Table II's teacher-d variant (default: the ``collect-d`` step's).
 from __future__ import annotations
 
 import argparse
-import json
 import subprocess
 import sys
 import time
@@ -65,11 +64,14 @@ class Step:
 
 def forge_finished(run: Path) -> bool:
     """Whether the PPO run in ``run`` (``recipes/train_rl.py --out``) reached its last iteration."""
-    cfg = run / "last" / "config.json"
-    if not cfg.is_file():
+    from sidiff.checkpoint import CheckpointError, read_meta  # noqa: PLC0415
+    from sidiff.forge import FORMAT_VERSION  # noqa: PLC0415
+
+    try:
+        train = read_meta(run / "last", FORMAT_VERSION, kind="FORGE checkpoint")["train"]
+    except CheckpointError:  # no checkpoint yet (or a foreign one: train_rl.py names the fault when it resumes)
         return False
-    train = json.loads(cfg.read_text()).get("train", {})
-    return int(train.get("iteration", -1)) >= int(train.get("ppo", {}).get("iterations", 1 << 62))
+    return int(train["iteration"]) >= int(train["ppo"]["iterations"])
 
 
 #: Table II's variants: (name, buffer, train.py flags, distill.py flags), trained and distilled as the shipped pair.
@@ -273,10 +275,10 @@ def main(argv: list[str] | None = None) -> dict:
         if rc == 0 and not cut:
             done.write_text(f"{wall:.1f} s\n")
         summary[s.name] = f"rc {rc}, {wall:.1f} s" + (", cut: run the same command to resume" if cut else "")
-        if cut:  # the steps after it need its result
-            break
         tail = (logs / f"{s.name}.log").read_text().splitlines()[-6:]
         print("\n".join(f"    {line}" for line in tail), flush=True)
+        if cut:  # the steps after it need its result
+            break
     print("| step | status |\n|---|---|")
     for name, status in summary.items():
         print(f"| {name} | {status} |")

@@ -70,8 +70,9 @@ class MujocoWarpBackend(PhysicsBackend):
         wp_device = str(self.device) if self.device.type == "cuda" else "cpu"
         self.model, self.info = build_model(spec, cfg, num_worlds=n, device=wp_device, separate_worlds=True)
         c = cfg.contact
-        self.nconmax, self.njmax = warp_capacities(len(self.info.hole_shapes), c.nconmax, c.njmax)
-        self.epa_horizon = raise_epa_horizon(warp_epa_horizon(len(self.info.hole_shapes), c.epa_horizon))
+        holes = len(self.info.hole_shapes)
+        self.nconmax, self.njmax = warp_capacities(holes, c.nconmax, c.njmax)
+        self.epa_horizon = raise_epa_horizon(warp_epa_horizon(holes, c.epa_horizon))
         self._solver = make_mujoco_solver(self.model, use_mujoco_cpu=False, separate_worlds=True, cone=c.cone,
                                           iterations=c.iterations, ls_iterations=c.ls_iterations,
                                           enable_multiccd=True, nconmax=self.nconmax, njmax=self.njmax)

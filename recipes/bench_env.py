@@ -8,6 +8,14 @@ loop rate, resets included, with the memory the card holds per world.
     python recipes/bench_env.py --device cuda --num-envs 4096 --ticks 50 --policy checkpoints/sidiff-cuboid
     python recipes/bench_env.py --device cuda --num-envs 4096 --ticks 50 \
         --policy checkpoints/sidiff-cuboid --triton bf16 --split   # + policy and env times apart
+    python recipes/bench_env.py --device cuda --num-envs 4096 --ticks 20 --policy push-down \
+        --graph off --profile 5   # + where the env's tick goes: Warp (physics) against torch kernels
+
+``--profile K`` runs K more env steps under ``torch.profiler`` (the policy's call outside it) and prints the
+device time per tick by kind of kernel: Warp's (MuJoCo Warp's physics and collision, the backend's own), and
+torch's (the controller, sensing and bookkeeping), with the busiest kernels. ``--graph off`` keeps every
+launch visible and apart; under a CUDA graph the totals stand but the profiler may see the graph only. On
+the CPU the same table lists torch's operators by CPU time.
 """
 
 from __future__ import annotations
@@ -23,6 +31,7 @@ from sidiff.diffusion import TRITON_PRECISIONS
 from sidiff.env import PegInHoleEnv
 from sidiff.machine import machine_name
 from sidiff.policies import make_policy, policy_schedule
+from sidiff.sim import GRAPH_MODES
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -39,7 +48,13 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--split", action="store_true",
                     help="with --policy: after the timed ticks, time the policy call and the env's step-and-reset "
                          "apart (a device sync between them) and print the milliseconds of each per tick")
+    ap.add_argument("--graph", choices=GRAPH_MODES, default="auto",
+                    help="how a tick uses CUDA graphs on MuJoCo Warp (default auto; off: eager launches)")
+    ap.add_argument("--profile", type=int, default=0, metavar="K",
+                    help="after the timed ticks, profile K env steps and print the device time by kind of kernel")
     args = ap.parse_args(argv)
+    if args.profile < 0:
+        ap.error(f"--profile must be >= 0 ticks, got {args.profile}")
     if args.triton is not None and (args.policy is None or not args.device.startswith("cuda")):
         ap.error(f"--triton {args.triton} needs a checkpoint as --policy and a cuda --device, got --policy "
                  f"{args.policy} --device {args.device}")
@@ -54,7 +69,7 @@ def main(argv: list[str] | None = None) -> None:
     for n in args.num_envs:
         if cuda:
             torch.cuda.reset_peak_memory_stats()
-        env = PegInHoleEnv(args.shape, num_envs=n, seed=0, device=args.device, schedule=schedule)
+        env = PegInHoleEnv(args.shape, num_envs=n, seed=0, device=args.device, schedule=schedule, graph=args.graph)
         td = env.reset()
         if args.policy is None:
             act = TensorDict({"action": torch.zeros(n, 6, device=args.device)}, [n], device=args.device)
@@ -83,6 +98,9 @@ def main(argv: list[str] | None = None) -> None:
         if split:
             print(f"  {n} worlds, per tick with a sync between: policy {split[0]:.2f} ms, env step and resets "
                   f"{split[1]:.2f} ms", flush=True)
+        if args.profile:
+            act_fn = (lambda _td, a=act: _td.set("action", a["action"])) if args.policy is None else policy
+            print(profile_env(env, td, act_fn, args.profile, cuda, sync), flush=True)
         del env
         if cuda:
             torch.cuda.empty_cache()
@@ -102,6 +120,60 @@ def _split_ticks(policy, env, td, ticks: int, sync) -> tuple[float, float]:
             sync()
             t_pol, t_env = t_pol + t1 - t0, t_env + time.perf_counter() - t1
     return 1e3 * t_pol / ticks, 1e3 * t_env / ticks
+
+
+def kernel_kind(name: str) -> str:
+    """``"warp"`` for a Warp kernel (MuJoCo Warp's physics, the backend's own kernels: Warp names them
+    ``<function>_cuda_kernel_forward``), else ``"torch"`` (ATen, cuBLAS, cuSOLVER, Triton)."""
+    return "warp" if "_cuda_kernel_" in name else "torch"
+
+
+def profile_env(env, td, act_fn, ticks: int, cuda: bool, sync) -> str:
+    """A Markdown report of ``ticks`` env steps under ``torch.profiler``: wall and device milliseconds per
+    tick, device time and launches by kernel kind (:func:`kernel_kind`), the ten busiest kernels (CUDA);
+    the ten busiest operators by CPU time (CPU). The policy's call (``act_fn``) runs outside the profile."""
+    from torch.profiler import ProfilerActivity, profile
+
+    acts = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if cuda else [])
+    wall = 0.0
+    with torch.inference_mode(), profile(activities=acts) as prof:
+        for _ in range(ticks):
+            td = act_fn(td)
+            sync()
+            t0 = time.perf_counter()
+            td = env.step_and_maybe_reset(td)[1]
+            sync()
+            wall += time.perf_counter() - t0
+    rows = prof.key_averages()
+    lines = [f"  profile of {ticks} env steps at {env.num_envs} worlds: {1e3 * wall / ticks:.2f} ms a tick (wall)"]
+    if cuda:
+        kernels = [r for r in rows if getattr(r, "device_type", None) is not None
+                   and str(r.device_type).endswith("CUDA") and _dev_us(r) > 0]
+        by = {"warp": [0.0, 0], "torch": [0.0, 0]}
+        for r in kernels:
+            k = by[kernel_kind(r.key)]
+            k[0] += _dev_us(r)
+            k[1] += r.count
+        busy = sum(v[0] for v in by.values())
+        lines.append(f"  device busy {busy / 1e3 / ticks:.2f} ms a tick; " + "; ".join(
+            f"{k} kernels {v[0] / 1e3 / ticks:.2f} ms ({100 * v[0] / max(busy, 1e-9):.0f} %), "
+            f"{v[1] / ticks:.0f} launches" for k, v in by.items()) + " per tick")
+        lines.append("  | kernel | kind | ms a tick | launches a tick |")
+        lines.append("  |---|---|---:|---:|")
+        for r in sorted(kernels, key=_dev_us, reverse=True)[:10]:
+            lines.append(f"  | {r.key[:90]} | {kernel_kind(r.key)} | {_dev_us(r) / 1e3 / ticks:.3f} | "
+                         f"{r.count / ticks:.1f} |")
+    else:
+        lines.append("  | operator | CPU ms a tick (self) | calls a tick |")
+        lines.append("  |---|---:|---:|")
+        for r in sorted(rows, key=lambda r: r.self_cpu_time_total, reverse=True)[:10]:
+            lines.append(f"  | {r.key[:90]} | {r.self_cpu_time_total / 1e3 / ticks:.3f} | {r.count / ticks:.1f} |")
+    return "\n".join(lines)
+
+
+def _dev_us(row) -> float:
+    """A profiler row's own device time [us] (torch >= 2.4 names it ``self_device_time_total``)."""
+    return float(getattr(row, "self_device_time_total", None) or getattr(row, "self_cuda_time_total", 0.0))
 
 
 if __name__ == "__main__":

@@ -154,6 +154,10 @@ def steps(out: Path, data: Path | None, data_d: Path | None = None) -> list[Step
                            "--policy", "push-down"),
              "the env with every peg pressed onto the board (push-down, 7 N): the contact-loaded rate to set "
              "beside mjw-anchor's contact-rich scene (the zero-action rows have no peg contact)"),
+        Step("env-profile", ("recipes/bench_env.py", "--device", "cuda", "--num-envs", "4096", "16384", "--ticks",
+                             "10", "--policy", "push-down", "--graph", "off", "--profile", "5"),
+             "where the contact-loaded tick goes (issue 17's 10 M target): Warp's physics against torch's controller "
+             "and sensing kernels, device milliseconds a tick and launches, eager so that every kernel is seen"),
         Step("env-ddpm", ("recipes/bench_env.py", "--device", "cuda", "--num-envs", "4096", "--ticks", "20",
                           "--policy", ddpm, "--split"),
              "policy (DDPM-50) and env in the loop at 4,096 worlds"),

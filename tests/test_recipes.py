@@ -299,6 +299,22 @@ def test_bench_env_runs_a_policy_in_the_loop(capsys):
     assert cells[4] == "-"  # no CUDA memory on the CPU
 
 
+def test_bench_env_profiles_the_env_step(capsys):
+    """``bench_env.py --profile K`` reports K profiled env steps: wall time a tick and the busiest operators
+    with their per-tick calls (on the CPU; on CUDA the same report splits Warp from torch kernels)."""
+    mod = _load("bench_env")
+    mod.main(["--num-envs", "2", "--ticks", "2", "--policy", "push-down", "--profile", "2"])
+    out = capsys.readouterr().out
+    line = next(x for x in out.splitlines() if "profile of 2 env steps at 2 worlds" in x)
+    assert float(line.split(": ")[1].split(" ms")[0]) > 0
+    ops = [x for x in out.splitlines() if x.startswith("  | aten::")]
+    assert ops and all(float(x.split("|")[3]) > 0 for x in ops)  # calls a tick
+    assert mod.kernel_kind("solve_cuda_kernel_forward") == "warp"
+    assert mod.kernel_kind("void at::native::vectorized_elementwise_kernel<4>") == "torch"
+    with pytest.raises(SystemExit):
+        mod.main(["--profile", "-1"])
+
+
 def test_probe_search_follows_the_search_trial_by_trial(tmp_path):
     """recipes/probe_search.py: per-trial closest approach, capture entries and speeds, grouped by outcome."""
     res = _load("probe_search").main(["--distances-mm", "5", "--regions", "2", "--trials", "1", "--max-time", "0.3",

@@ -380,7 +380,7 @@ def test_gpu_rows_steps_name_flags_their_recipes_accept_and_resume_by_step(tmp_p
     data, data_d = tmp_path / "demos", tmp_path / "demos_d"
     data.mkdir()
     plan = rows.steps(tmp_path / "out", data, data_d)
-    assert len({s.name for s in plan}) == len(plan) == 38
+    assert len({s.name for s in plan}) == len(plan) == 39
     real = argparse.ArgumentParser.parse_args
 
     def parse_only(self, args=None, namespace=None):
@@ -394,7 +394,7 @@ def test_gpu_rows_steps_name_flags_their_recipes_accept_and_resume_by_step(tmp_p
                 _load(Path(s.argv[0]).stem).main(list(s.argv[1:]))
             checked.append((s.name, got.value.args[0]))
     monkeypatch.setattr(argparse.ArgumentParser, "parse_args", real)
-    assert len(checked) == 35
+    assert len(checked) == 36
     ns = dict(checked)
     assert ns["forge-train"].device == "cuda" and ns["forge-train"].num_envs == 4096
     assert ns["forge-eval-01"].method == [f"forge={ns['forge-train'].out}/last"] and ns["forge-eval-02"].resume

@@ -26,7 +26,7 @@ import time
 import torch
 from tensordict import TensorDict
 
-from sidiff.cli import run_recipe
+from sidiff.cli import non_negative_int, run_recipe
 from sidiff.diffusion import TRITON_PRECISIONS
 from sidiff.env import PegInHoleEnv
 from sidiff.machine import machine_name
@@ -50,11 +50,9 @@ def main(argv: list[str] | None = None) -> None:
                          "apart (a device sync between them) and print the milliseconds of each per tick")
     ap.add_argument("--graph", choices=GRAPH_MODES, default="auto",
                     help="how a tick uses CUDA graphs on MuJoCo Warp (default auto; off: eager launches)")
-    ap.add_argument("--profile", type=int, default=0, metavar="K",
+    ap.add_argument("--profile", type=non_negative_int, default=0, metavar="K",
                     help="after the timed ticks, profile K env steps and print the device time by kind of kernel")
     args = ap.parse_args(argv)
-    if args.profile < 0:
-        ap.error(f"--profile must be >= 0 ticks, got {args.profile}")
     if args.triton is not None and (args.policy is None or not args.device.startswith("cuda")):
         ap.error(f"--triton {args.triton} needs a checkpoint as --policy and a cuda --device, got --policy "
                  f"{args.policy} --device {args.device}")
@@ -147,12 +145,11 @@ def profile_env(env, td, act_fn, ticks: int, cuda: bool, sync) -> str:
     rows = prof.key_averages()
     lines = [f"  profile of {ticks} env steps at {env.num_envs} worlds: {1e3 * wall / ticks:.2f} ms a tick (wall)"]
     if cuda:
-        kernels = [r for r in rows if getattr(r, "device_type", None) is not None
-                   and str(r.device_type).endswith("CUDA") and _dev_us(r) > 0]
+        kernels = [r for r in rows if str(r.device_type).endswith("CUDA") and r.self_device_time_total > 0]
         by = {"warp": [0.0, 0], "torch": [0.0, 0]}
         for r in kernels:
             k = by[kernel_kind(r.key)]
-            k[0] += _dev_us(r)
+            k[0] += r.self_device_time_total
             k[1] += r.count
         busy = sum(v[0] for v in by.values())
         lines.append(f"  device busy {busy / 1e3 / ticks:.2f} ms a tick; " + "; ".join(
@@ -160,8 +157,8 @@ def profile_env(env, td, act_fn, ticks: int, cuda: bool, sync) -> str:
             f"{v[1] / ticks:.0f} launches" for k, v in by.items()) + " per tick")
         lines.append("  | kernel | kind | ms a tick | launches a tick |")
         lines.append("  |---|---|---:|---:|")
-        for r in sorted(kernels, key=_dev_us, reverse=True)[:10]:
-            lines.append(f"  | {r.key[:90]} | {kernel_kind(r.key)} | {_dev_us(r) / 1e3 / ticks:.3f} | "
+        for r in sorted(kernels, key=lambda r: r.self_device_time_total, reverse=True)[:10]:
+            lines.append(f"  | {r.key[:90]} | {kernel_kind(r.key)} | {r.self_device_time_total / 1e3 / ticks:.3f} | "
                          f"{r.count / ticks:.1f} |")
     else:
         lines.append("  | operator | CPU ms a tick (self) | calls a tick |")
@@ -169,11 +166,6 @@ def profile_env(env, td, act_fn, ticks: int, cuda: bool, sync) -> str:
         for r in sorted(rows, key=lambda r: r.self_cpu_time_total, reverse=True)[:10]:
             lines.append(f"  | {r.key[:90]} | {r.self_cpu_time_total / 1e3 / ticks:.3f} | {r.count / ticks:.1f} |")
     return "\n".join(lines)
-
-
-def _dev_us(row) -> float:
-    """A profiler row's own device time [us] (torch >= 2.4 names it ``self_device_time_total``)."""
-    return float(getattr(row, "self_device_time_total", None) or getattr(row, "self_cuda_time_total", 0.0))
 
 
 if __name__ == "__main__":

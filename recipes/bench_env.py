@@ -10,6 +10,8 @@ loop rate, resets included, with the memory the card holds per world.
         --policy checkpoints/sidiff-cuboid --triton bf16 --split   # + policy and env times apart
     python recipes/bench_env.py --device cuda --num-envs 4096 --ticks 20 --policy push-down \
         --graph off --profile 5   # + where the env's tick goes: Warp (physics) against torch kernels
+    python recipes/bench_env.py --device cuda --num-envs 16384 --ticks 20 --policy push-down \
+        --set contact.iterations=8   # another scene: here the solver's Newton iterations capped at 8
 
 ``--profile K`` runs K more env steps under ``torch.profiler`` (the policy's call outside it) and prints the
 device time per tick by kind of kernel: Warp's (MuJoCo Warp's physics and collision, the backend's own), and
@@ -26,7 +28,7 @@ import time
 import torch
 from tensordict import TensorDict
 
-from sidiff.cli import non_negative_int, run_recipe
+from sidiff.cli import add_scene_args, non_negative_int, run_recipe, scene_from_args, scene_label
 from sidiff.diffusion import TRITON_PRECISIONS
 from sidiff.env import PegInHoleEnv
 from sidiff.machine import machine_name
@@ -52,7 +54,12 @@ def main(argv: list[str] | None = None) -> None:
                     help="how a tick uses CUDA graphs on MuJoCo Warp (default auto; off: eager launches)")
     ap.add_argument("--profile", type=non_negative_int, default=0, metavar="K",
                     help="after the timed ticks, profile K env steps and print the device time by kind of kernel")
+    add_scene_args(ap)
     args = ap.parse_args(argv)
+    try:
+        scene = scene_from_args(args)
+    except ValueError as exc:
+        ap.error(str(exc))
     if args.triton is not None and (args.policy is None or not args.device.startswith("cuda")):
         ap.error(f"--triton {args.triton} needs a checkpoint as --policy and a cuda --device, got --policy "
                  f"{args.policy} --device {args.device}")
@@ -61,13 +68,16 @@ def main(argv: list[str] | None = None) -> None:
     sync = torch.cuda.synchronize if cuda else (lambda: None)
     print(f"machine: {machine_name(args.device)}, torch {torch.__version__}, device {args.device}")
     print(f"policy: {args.policy or 'zero actions'}" + (f", one Triton kernel ({args.triton})" if args.triton else ""))
+    if scene is not None:
+        print(f"scene: {scene_label({'file': args.scene, 'set': list(args.scene_set or [])})}")
     print("| worlds | policy ticks/s | env-steps/s (1 ms) | CUDA graph | peak CUDA memory per world [kB] |")
     print("|---:|---:|---:|---|---:|")
     schedule = "two_stage" if args.policy is None else policy_schedule(args.policy)
     for n in args.num_envs:
         if cuda:
             torch.cuda.reset_peak_memory_stats()
-        env = PegInHoleEnv(args.shape, num_envs=n, seed=0, device=args.device, schedule=schedule, graph=args.graph)
+        env = PegInHoleEnv(args.shape, num_envs=n, seed=0, device=args.device, schedule=schedule, graph=args.graph,
+                           scene_cfg=scene)
         td = env.reset()
         if args.policy is None:
             act = TensorDict({"action": torch.zeros(n, 6, device=args.device)}, [n], device=args.device)

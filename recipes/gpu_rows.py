@@ -9,7 +9,10 @@ and a finished step (exit 0) writes ``OUT/logs/NAME.done`` with its wall time, s
 limit is started again with the same command and goes on with the first unfinished step (the training step
 resumes its own checkpoint). ``--budget-s`` starts no step after that many seconds, for jobs of a fixed
 length; a resumable step (``forge-train``) is given the budget left as its ``--max-minutes`` and is done only
-when its run has reached its last iteration, so the same command in the next job resumes it. Needs a CUDA
+when its run has reached its last iteration, so the same command in the next job resumes it.
+``--deadline-s`` is the hard limit a budget is not: the step still running at that second is killed (its log
+kept, no ``.done``), no step starts after it, and ``--pack`` still writes its archive, so a job that must
+end by its own time limit brings back what the steps before it measured. Needs a CUDA
 device; the env steps also need Warp, Newton and MuJoCo Warp, the training steps only
 torch, tensordict and torchrl. ``--data`` is a demonstration buffer (``recipes/collect.py``); without it the
 training steps train on the buffer the ``collect`` step writes with the CUDA env. ``--data-d`` is Teacher-D's
@@ -154,6 +157,10 @@ def steps(out: Path, data: Path | None, data_d: Path | None = None) -> list[Step
                            "--policy", "push-down"),
              "the env with every peg pressed onto the board (push-down, 7 N): the contact-loaded rate to set "
              "beside mjw-anchor's contact-rich scene (the zero-action rows have no peg contact)"),
+        Step("env-press-it8", ("recipes/bench_env.py", "--device", "cuda", "--num-envs", "4096", "16384", "--ticks",
+                               "20", "--policy", "push-down", "--set", "contact.iterations=8"),
+             "env-press with the solver's Newton iterations capped at 8 (default 50): MuJoCo Warp iterates until the "
+             "batch's slowest world converges (about 13 a step against 2.3 a world on MuJoCo C)"),
         Step("env-profile", ("recipes/bench_env.py", "--device", "cuda", "--num-envs", "4096", "16384", "--ticks",
                              "10", "--policy", "push-down", "--graph", "off", "--profile", "5"),
              "where the contact-loaded tick goes (issue 17's 10 M target): Warp's physics against torch's controller "
@@ -232,6 +239,9 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--only", nargs="+", default=None, metavar="STEP", help="run these steps (default: all)")
     ap.add_argument("--budget-s", type=positive_int, default=None,
                     help="start no step after this many seconds (the step in flight finishes)")
+    ap.add_argument("--deadline-s", type=positive_int, default=None,
+                    help="kill the step still running this many seconds after the start and start no more "
+                         "(the pack is still written)")
     ap.add_argument("--redo", action="store_true", help="run finished steps again")
     ap.add_argument("--dry-run", action="store_true", help="print the commands and exit")
     ap.add_argument("--pack", default=None, metavar="TGZ",
@@ -267,14 +277,26 @@ def main(argv: list[str] | None = None) -> dict:
         if args.budget_s is not None and time.monotonic() - t0 > args.budget_s:
             summary[s.name] = "not started (budget)"
             continue
+        left = None if args.deadline_s is None else args.deadline_s - (time.monotonic() - t0)
+        if left is not None and left <= 0:
+            summary[s.name] = "not started (deadline)"
+            continue
         print(f"== {s.name}: {s.what}", flush=True)
         t = time.monotonic()
         argv = list(s.argv)
         if s.resumable and args.budget_s is not None:  # end cleanly within the budget; the next job resumes
             argv += ["--max-minutes", f"{max(0.5, (args.budget_s - (t - t0)) / 60):.2f}"]
         with open(logs / f"{s.name}.log", "a" if s.resumable else "w") as fh:
-            rc = subprocess.run([sys.executable, *argv], cwd=ROOT, stdout=fh, stderr=subprocess.STDOUT).returncode
+            try:
+                rc = subprocess.run([sys.executable, *argv], cwd=ROOT, stdout=fh, stderr=subprocess.STDOUT,
+                                    timeout=left).returncode
+            except subprocess.TimeoutExpired:
+                rc = None
         wall = time.monotonic() - t
+        if rc is None:  # killed at the deadline: its log stays, it is not done, nothing after it starts
+            summary[s.name] = f"killed at the deadline ({args.deadline_s} s), {wall:.1f} s"
+            print(f"    killed at the deadline after {wall:.1f} s (log: {logs / f'{s.name}.log'})", flush=True)
+            continue
         cut = rc == 0 and s.finished is not None and not s.finished()
         if rc == 0 and not cut:
             done.write_text(f"{wall:.1f} s\n")

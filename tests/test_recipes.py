@@ -3,6 +3,7 @@
 import importlib.util
 import json
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -299,6 +300,26 @@ def test_bench_env_runs_a_policy_in_the_loop(capsys):
     assert cells[4] == "-"  # no CUDA memory on the CPU
 
 
+def test_bench_env_runs_another_scene(capsys, monkeypatch):
+    """``bench_env.py --set SECTION.KEY=VALUE`` builds the env on the overridden scene and says so; a bad key
+    is refused by name."""
+    mod = _load("bench_env")
+    seen, real = [], mod.PegInHoleEnv
+
+    def spy(*a, **k):
+        seen.append(k["scene_cfg"])
+        return real(*a, **k)
+
+    monkeypatch.setattr(mod, "PegInHoleEnv", spy)
+    mod.main(["--num-envs", "2", "--ticks", "2", "--set", "contact.iterations=8"])
+    out = capsys.readouterr().out
+    assert "scene: the shipped scene with contact.iterations=8" in out
+    assert seen[0].contact.iterations == 8 and seen[0].contact.ls_iterations == 20
+    with pytest.raises(SystemExit):
+        mod.main(["--num-envs", "2", "--set", "contact.iterationz=8"])
+    assert "unknown key 'iterationz' of [contact]" in capsys.readouterr().err
+
+
 def test_bench_env_profiles_the_env_step(capsys):
     """``bench_env.py --profile K`` reports K profiled env steps: wall time a tick and the busiest operators
     with their per-tick calls (on the CPU; on CUDA the same report splits Warp from torch kernels)."""
@@ -380,7 +401,7 @@ def test_gpu_rows_steps_name_flags_their_recipes_accept_and_resume_by_step(tmp_p
     data, data_d = tmp_path / "demos", tmp_path / "demos_d"
     data.mkdir()
     plan = rows.steps(tmp_path / "out", data, data_d)
-    assert len({s.name for s in plan}) == len(plan) == 39
+    assert len({s.name for s in plan}) == len(plan) == 40
     real = argparse.ArgumentParser.parse_args
 
     def parse_only(self, args=None, namespace=None):
@@ -394,13 +415,14 @@ def test_gpu_rows_steps_name_flags_their_recipes_accept_and_resume_by_step(tmp_p
                 _load(Path(s.argv[0]).stem).main(list(s.argv[1:]))
             checked.append((s.name, got.value.args[0]))
     monkeypatch.setattr(argparse.ArgumentParser, "parse_args", real)
-    assert len(checked) == 36
+    assert len(checked) == 37
     ns = dict(checked)
     assert ns["forge-train"].device == "cuda" and ns["forge-train"].num_envs == 4096
     assert ns["forge-eval-01"].method == [f"forge={ns['forge-train'].out}/last"] and ns["forge-eval-02"].resume
     assert ns["forge-eval-01"].shape == ns["blowups-01"].shape and ns["forge-eval-02"].clearance == 0.0002
     assert not rows.forge_finished(tmp_path / "no_run")
     assert ns["env-press"].policy == "push-down" and ns["env-press"].num_envs == [4096, 16384]
+    assert ns["env-press-it8"].scene_set == ["contact.iterations=8"] and ns["env-press-it8"].policy == "push-down"
     assert ns["cylinder-flags"].shape == ["cylinder"] and ns["cylinder-flags"].num_envs == 1152
     assert ns["env-ddpm-triton"].split and ns["env-ddpm-triton"].triton == "bf16"
     assert ns["train-2000"].epochs == 2000 and ns["train-2000"].device == "cuda"
@@ -454,6 +476,14 @@ def test_gpu_rows_steps_name_flags_their_recipes_accept_and_resume_by_step(tmp_p
     fake[:] = [rows.Step("slow", ("-c", "import time; time.sleep(1.2)"), "past the budget"), fake[1]]
     cut = rows.main(["--out", str(tmp_path / "o3"), "--budget-s", "1"])
     assert cut["slow"].startswith("rc 0") and cut["two"] == "not started (budget)"
+    prev = list(fake)
+    fake[:] = [rows.Step("stuck", ("-c", "import time; time.sleep(30)"), "past the deadline"), fake[1]]
+    t_kill = time.monotonic()
+    killed = rows.main(["--out", str(tmp_path / "o4"), "--deadline-s", "1", "--pack", str(tmp_path / "o4.tgz")])
+    assert time.monotonic() - t_kill < 20  # killed, not waited for
+    assert killed["stuck"].startswith("killed at the deadline") and killed["two"] == "not started (deadline)"
+    assert not (tmp_path / "o4" / "logs" / "stuck.done").exists() and (tmp_path / "o4.tgz").is_file()
+    fake[:] = prev
     (tmp_path / "o2" / "eval_x").mkdir()  # --pack: the logs and result files in one archive
     (tmp_path / "o2" / "eval_x" / "results.json").write_text("{}")
     (tmp_path / "o2" / "eval_x" / "model.safetensors").write_text("not packed")

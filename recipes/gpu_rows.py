@@ -171,6 +171,11 @@ def steps(out: Path, data: Path | None, data_d: Path | None = None) -> list[Step
         Step("env-ddpm-triton", ("recipes/bench_env.py", "--device", "cuda", "--num-envs", "4096", "--ticks", "20",
                                  "--policy", ddpm, "--triton", "bf16", "--split"),
              "the same with the DDPM-50 chain as one Triton kernel for the batch (bf16)"),
+        Step("env-ddpm-triton-it8", ("recipes/bench_env.py", "--device", "cuda", "--num-envs", "4096", "--ticks",
+                                     "20", "--policy", ddpm, "--triton", "bf16", "--split", "--set",
+                                     "contact.iterations=8"),
+             "env-ddpm-triton with the solver's Newton iterations capped at 8: the policy-and-env target at 4,096 "
+             "worlds with both levers in"),
         Step("env-student", ("recipes/bench_env.py", "--device", "cuda", "--num-envs", "4096", "--ticks", "20",
                              "--policy", student),
              "policy (2-step student) and env in the loop at 4,096 worlds"),

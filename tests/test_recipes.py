@@ -401,7 +401,7 @@ def test_gpu_rows_steps_name_flags_their_recipes_accept_and_resume_by_step(tmp_p
     data, data_d = tmp_path / "demos", tmp_path / "demos_d"
     data.mkdir()
     plan = rows.steps(tmp_path / "out", data, data_d)
-    assert len({s.name for s in plan}) == len(plan) == 40
+    assert len({s.name for s in plan}) == len(plan) == 41
     real = argparse.ArgumentParser.parse_args
 
     def parse_only(self, args=None, namespace=None):
@@ -415,7 +415,7 @@ def test_gpu_rows_steps_name_flags_their_recipes_accept_and_resume_by_step(tmp_p
                 _load(Path(s.argv[0]).stem).main(list(s.argv[1:]))
             checked.append((s.name, got.value.args[0]))
     monkeypatch.setattr(argparse.ArgumentParser, "parse_args", real)
-    assert len(checked) == 37
+    assert len(checked) == 38
     ns = dict(checked)
     assert ns["forge-train"].device == "cuda" and ns["forge-train"].num_envs == 4096
     assert ns["forge-eval-01"].method == [f"forge={ns['forge-train'].out}/last"] and ns["forge-eval-02"].resume
@@ -423,6 +423,9 @@ def test_gpu_rows_steps_name_flags_their_recipes_accept_and_resume_by_step(tmp_p
     assert not rows.forge_finished(tmp_path / "no_run")
     assert ns["env-press"].policy == "push-down" and ns["env-press"].num_envs == [4096, 16384]
     assert ns["env-press-it8"].scene_set == ["contact.iterations=8"] and ns["env-press-it8"].policy == "push-down"
+    it8 = ns["env-ddpm-triton-it8"]
+    assert it8.scene_set == ["contact.iterations=8"] and it8.policy == ns["env-ddpm-triton"].policy
+    assert it8.triton == "bf16" and it8.split
     assert ns["cylinder-flags"].shape == ["cylinder"] and ns["cylinder-flags"].num_envs == 1152
     assert ns["env-ddpm-triton"].split and ns["env-ddpm-triton"].triton == "bf16"
     assert ns["train-2000"].epochs == 2000 and ns["train-2000"].device == "cuda"

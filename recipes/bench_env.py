@@ -28,7 +28,7 @@ import time
 import torch
 from tensordict import TensorDict
 
-from sidiff.cli import add_scene_args, non_negative_int, run_recipe, scene_from_args, scene_label
+from sidiff.cli import add_scene_args, non_negative_int, run_recipe, scene_from_args, scene_info, scene_label
 from sidiff.diffusion import TRITON_PRECISIONS
 from sidiff.env import PegInHoleEnv
 from sidiff.machine import machine_name
@@ -69,7 +69,7 @@ def main(argv: list[str] | None = None) -> None:
     print(f"machine: {machine_name(args.device)}, torch {torch.__version__}, device {args.device}")
     print(f"policy: {args.policy or 'zero actions'}" + (f", one Triton kernel ({args.triton})" if args.triton else ""))
     if scene is not None:
-        print(f"scene: {scene_label({'file': args.scene, 'set': list(args.scene_set or [])})}")
+        print(f"scene: {scene_label(scene_info(args))}")
     print("| worlds | policy ticks/s | env-steps/s (1 ms) | CUDA graph | peak CUDA memory per world [kB] |")
     print("|---:|---:|---:|---|---:|")
     schedule = "two_stage" if args.policy is None else policy_schedule(args.policy)

@@ -39,6 +39,7 @@ from sidiff.cli import (
     positive_int,
     run_recipe,
     scene_from_args,
+    scene_info,
     scene_label,
 )
 from sidiff.config import ProtocolConfig, TaskConfig, load_protocol_config, load_task_config
@@ -183,9 +184,9 @@ def main(argv: list[str] | None = None) -> dict:
     protocol = config_from_args(ProtocolConfig, args, base=load_protocol_config(), **extra)
     task = config_from_args(TaskConfig, args, base=load_task_config())
     scene = scene_from_args(args)
-    scene_info = {"file": args.scene, "set": list(args.scene_set or [])}
+    scene_entry = scene_info(args)
     if scene is not None:
-        print(f"scene: {scene_label(scene_info)}")
+        print(f"scene: {scene_label(scene_entry)}")
     methods = args.method or ["teacher-d", "teacher-r"]
     shapes = args.shape or ["cuboid"]
     offsets = evaluation_grid(protocol=protocol)
@@ -202,7 +203,7 @@ def main(argv: list[str] | None = None) -> dict:
                 raise SystemExit(f"evaluate.py: {method!r} on {shape!r} is given twice")
             clearance_mm = 1e3 * (args.clearance if args.clearance is not None else min(load_shape(shape).clearance))
             settings = {"method": label, "source": method, "shape": shape, "clearance_mm": clearance_mm,
-                        "seed": args.seed, "sampling": sampling, "scene": scene_info,
+                        "seed": args.seed, "sampling": sampling, "scene": scene_entry,
                         "num_envs": args.num_envs, "device": args.device, "backend": args.backend,
                         "code_revision": revision}
             old = previous.get(key)

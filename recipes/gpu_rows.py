@@ -113,6 +113,11 @@ def steps(out: Path, data: Path | None, data_d: Path | None = None) -> list[Step
     demos = data if data is not None else out / "demos_gpu"
     demos_d = data_d if data_d is not None else out / "demos_gpu_d"
     ddpm, student = "checkpoints/sidiff-cuboid-offaxis", "checkpoints/sidiff-cuboid-offaxis-consistency"
+    press = ("recipes/bench_env.py", "--device", "cuda", "--num-envs", "4096", "16384", "--ticks", "20", "--policy",
+             "push-down")
+    ddpm_triton = ("recipes/bench_env.py", "--device", "cuda", "--num-envs", "4096", "--ticks", "20", "--policy", ddpm,
+                   "--triton", "bf16", "--split")
+    it8 = ("--set", "contact.iterations=8")  # the solver's Newton iterations capped (docs/physics.md, [contact])
     rows = [a for s in SHAPES for a in ("--shape", s)]  # the six shapes at their 0.1 mm clearance
     prisms = [a for s in SHAPES[3:] for a in ("--shape", s)]
     return [
@@ -153,12 +158,10 @@ def steps(out: Path, data: Path | None, data_d: Path | None = None) -> list[Step
         Step("env-scaling", ("recipes/bench_env.py", "--device", "cuda", "--num-envs", "4096", "16384", "32768",
                              "--ticks", "20"),
              "env-steps/s and CUDA memory per world at 4,096 / 16,384 / 32,768 worlds"),
-        Step("env-press", ("recipes/bench_env.py", "--device", "cuda", "--num-envs", "4096", "16384", "--ticks", "20",
-                           "--policy", "push-down"),
+        Step("env-press", press,
              "the env with every peg pressed onto the board (push-down, 7 N): the contact-loaded rate to set "
              "beside mjw-anchor's contact-rich scene (the zero-action rows have no peg contact)"),
-        Step("env-press-it8", ("recipes/bench_env.py", "--device", "cuda", "--num-envs", "4096", "16384", "--ticks",
-                               "20", "--policy", "push-down", "--set", "contact.iterations=8"),
+        Step("env-press-it8", (*press, *it8),
              "env-press with the solver's Newton iterations capped at 8 (default 50): MuJoCo Warp iterates until the "
              "batch's slowest world converges (about 13 a step against 2.3 a world on MuJoCo C)"),
         Step("env-profile", ("recipes/bench_env.py", "--device", "cuda", "--num-envs", "4096", "16384", "--ticks",
@@ -168,12 +171,9 @@ def steps(out: Path, data: Path | None, data_d: Path | None = None) -> list[Step
         Step("env-ddpm", ("recipes/bench_env.py", "--device", "cuda", "--num-envs", "4096", "--ticks", "20",
                           "--policy", ddpm, "--split"),
              "policy (DDPM-50) and env in the loop at 4,096 worlds"),
-        Step("env-ddpm-triton", ("recipes/bench_env.py", "--device", "cuda", "--num-envs", "4096", "--ticks", "20",
-                                 "--policy", ddpm, "--triton", "bf16", "--split"),
+        Step("env-ddpm-triton", ddpm_triton,
              "the same with the DDPM-50 chain as one Triton kernel for the batch (bf16)"),
-        Step("env-ddpm-triton-it8", ("recipes/bench_env.py", "--device", "cuda", "--num-envs", "4096", "--ticks",
-                                     "20", "--policy", ddpm, "--triton", "bf16", "--split", "--set",
-                                     "contact.iterations=8"),
+        Step("env-ddpm-triton-it8", (*ddpm_triton, *it8),
              "env-ddpm-triton with the solver's Newton iterations capped at 8: the policy-and-env target at 4,096 "
              "worlds with both levers in"),
         Step("env-student", ("recipes/bench_env.py", "--device", "cuda", "--num-envs", "4096", "--ticks", "20",

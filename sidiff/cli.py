@@ -19,8 +19,8 @@ import types
 import typing
 from typing import Any
 
-__all__ = ["add_config_args", "config_from_args", "add_common_args", "add_scene_args", "scene_from_args", "scene_label",
-           "run_recipe", "positive_int"]
+__all__ = ["add_config_args", "config_from_args", "add_common_args", "add_scene_args", "scene_from_args", "scene_info",
+           "scene_label", "run_recipe", "positive_int"]
 
 _SIMPLE = (int, float, str)
 
@@ -124,6 +124,11 @@ def scene_from_args(args: argparse.Namespace):
         raise ValueError(f"--scene {args.scene!r}: no such file")
     cfg = load_scene_config(Path(args.scene) if args.scene is not None else None)
     return override_scene(cfg, args.scene_set or [])
+
+
+def scene_info(args: argparse.Namespace) -> dict:
+    """The flags of :func:`add_scene_args` as a results entry's ``scene``: ``{"file": ..., "set": [...]}``."""
+    return {"file": args.scene, "set": list(args.scene_set or [])}
 
 
 def scene_label(scene: dict | None) -> str:

@@ -52,6 +52,8 @@ def main(argv: list[str] | None = None) -> None:
                          "apart (a device sync between them) and print the milliseconds of each per tick")
     ap.add_argument("--graph", choices=GRAPH_MODES, default="auto",
                     help="how a tick uses CUDA graphs on MuJoCo Warp (default auto; off: eager launches)")
+    ap.add_argument("--fused", action="store_true",
+                    help="the controller and sensing as two Warp kernels a physics step (sidiff.sim.fused; cuda)")
     ap.add_argument("--profile", type=non_negative_int, default=0, metavar="K",
                     help="after the timed ticks, profile K env steps and print the device time by kind of kernel")
     add_scene_args(ap)
@@ -67,7 +69,8 @@ def main(argv: list[str] | None = None) -> None:
     cuda = args.device.startswith("cuda")
     sync = torch.cuda.synchronize if cuda else (lambda: None)
     print(f"machine: {machine_name(args.device)}, torch {torch.__version__}, device {args.device}")
-    print(f"policy: {args.policy or 'zero actions'}" + (f", one Triton kernel ({args.triton})" if args.triton else ""))
+    print(f"policy: {args.policy or 'zero actions'}" + (f", one Triton kernel ({args.triton})" if args.triton else "")
+          + (", fused controller and sensing (two Warp kernels a step)" if args.fused else ""))
     if scene is not None:
         print(f"scene: {scene_label(scene_info(args))}")
     print("| worlds | policy ticks/s | env-steps/s (1 ms) | CUDA graph | peak CUDA memory per world [kB] |")
@@ -77,7 +80,7 @@ def main(argv: list[str] | None = None) -> None:
         if cuda:
             torch.cuda.reset_peak_memory_stats()
         env = PegInHoleEnv(args.shape, num_envs=n, seed=0, device=args.device, schedule=schedule, graph=args.graph,
-                           scene_cfg=scene)
+                           scene_cfg=scene, **({"backend": "warp", "fused": True} if args.fused else {}))
         td = env.reset()
         if args.policy is None:
             act = TensorDict({"action": torch.zeros(n, 6, device=args.device)}, [n], device=args.device)

@@ -150,6 +150,9 @@ def main(argv: list[str] | None = None) -> dict:
                          "decreasing from the top one, e.g. 49 6 (default: the checkpoint's own, docs/policy.md)")
     ap.add_argument("--eta", type=float, default=0.0,
                     help="ddim noise in [0, 1]: 0 deterministic, 1 the DDPM posterior's (default 0)")
+    ap.add_argument("--fused", action="store_true",
+                    help="MuJoCo Warp only: the controller and sensing as two Warp kernels a physics step "
+                         "(sidiff.sim.fused)")
     ap.add_argument("--out", default="outputs/eval", help="output folder (default outputs/eval)")
     ap.add_argument("--record", type=non_negative_int, default=0, metavar="K",
                     help="save a Rerun recording of the first K trials per method and shape")
@@ -180,6 +183,10 @@ def main(argv: list[str] | None = None) -> dict:
         if not str(args.device).startswith("cuda"):
             ap.error(f"--triton runs on CUDA, got --device {args.device}")
         sampling["triton"] = args.triton
+    cuda = str(args.device).startswith("cuda")
+    if args.fused and (args.backend == "mujoco" or (args.backend == "auto" and not cuda)):
+        ap.error(f"--fused runs on MuJoCo Warp: give --device cuda or --backend warp, got --device {args.device} "
+                 f"--backend {args.backend}")
     extra = {} if args.distances_mm is None else {"distances": tuple(d * 1e-3 for d in args.distances_mm)}
     protocol = config_from_args(ProtocolConfig, args, base=load_protocol_config(), **extra)
     task = config_from_args(TaskConfig, args, base=load_task_config())
@@ -205,7 +212,7 @@ def main(argv: list[str] | None = None) -> dict:
             settings = {"method": label, "source": method, "shape": shape, "clearance_mm": clearance_mm,
                         "seed": args.seed, "sampling": sampling, "scene": scene_entry,
                         "num_envs": args.num_envs, "device": args.device, "backend": args.backend,
-                        "code_revision": revision}
+                        "code_revision": revision, **({"fused": True} if args.fused else {})}
             old = previous.get(key)
             if old is not None and all(old.get(k) == v for k, v in settings.items()) \
                     and old.get("offsets_m") == offsets.tolist():
@@ -218,7 +225,8 @@ def main(argv: list[str] | None = None) -> dict:
                 res = run_trials(method, offsets, shape=shape, clearance=args.clearance, num_envs=args.num_envs,
                                  task=task, device=args.device, record=rrd, record_worlds=args.record,
                                  seed=args.seed, progress=not args.no_progress, schedule=args.schedule,
-                                 sampling=sampling, scene_cfg=scene, backend=args.backend)
+                                 sampling=sampling, scene_cfg=scene, backend=args.backend,
+                                 **({"fused": True} if args.fused else {}))
             results[key] = {**settings, "success_rate": res.success_rate,
                             "mean_time": res.mean_time, "mean_success_time": res.mean_success_time,
                             "trials": len(res.success), "success": res.success.tolist(), "time": res.time.tolist(),

@@ -74,6 +74,8 @@ class PegInHoleEnv(EnvBase):
             (MuJoCo Warp also runs on Warp's CPU device, slowly: how the tests check it).
         graph: MuJoCo Warp on CUDA only: ``"auto"``, ``"whole"``, ``"split"`` or ``"off"``, how a step
             uses CUDA graphs (:mod:`sidiff.sim.graphs`).
+        fused: MuJoCo Warp only: the controller and sensing as two Warp kernels a physics step
+            (:mod:`sidiff.sim.fused`) instead of the torch step; the same equations in float32.
         schedule: ``"two_stage"`` (SI-Diff: search until the z displacement reaches ``task.switch_depth``
             and has stayed there ``task.switch_hold``, then mode 1 with the desired position moved to the
             TCP's position at the switch and shifted by ``-(insertion_depth - switch_depth)`` along z_E;
@@ -99,7 +101,7 @@ class PegInHoleEnv(EnvBase):
                  switch_depth: float | None = None, switch_hold: float | None = None,
                  max_time: float | None = None, max_offset: float | None = None,
                  success_tolerance: float | None = None, trial_seed: int | None = None, trial_offset: int = 0,
-                 trial_stride: int | None = None, trial_start: int = 0) -> None:
+                 trial_stride: int | None = None, trial_start: int = 0, fused: bool = False) -> None:
         backend = resolve_backend(backend, device)
         device = torch.device(device)
         if graph not in GRAPH_MODES:
@@ -117,7 +119,7 @@ class PegInHoleEnv(EnvBase):
         self.task = task = dataclasses.replace(task or load_task_config(), **overrides)
         super().__init__(device=device, batch_size=torch.Size([num_envs]))
         self.sim = PegInHoleSim(shape, clearance=clearance, num_envs=num_envs, scene_cfg=scene_cfg,
-                                backend=backend, device=device, graph=graph)
+                                backend=backend, device=device, graph=graph, fused=fused)
         self.backend = backend
         spec = self.sim.spec
         if schedule == "two_stage" and task.switch_depth >= spec.insertion_depth:

@@ -76,6 +76,27 @@ def test_graph_env_matches_eager_env_through_a_partial_reset():
     assert torch.equal(a["mode"], b["mode"])
 
 
+@pytest.mark.parametrize("graph", ["whole", "split", "off"])
+def test_fused_step_on_cuda_matches_the_torch_step(graph):
+    """The fused step (sidiff.sim.fused) replayed from each kind of capture, against the torch step eager."""
+    n = 8
+    envs = [_env(graph, n, scene_cfg=_rigid_grasp(), fused=True), _env("off", n, scene_cfg=_rigid_grasp())]
+    off = torch.zeros(n, 2, dtype=torch.float64)
+    off[::2, 0] = 3e-3
+    act = torch.zeros(n, 6, device="cuda")
+    act[:, 2] = -5.0
+    act[:, 0] = 1.0
+    tds = [e.reset(TensorDict({"offset": off}, [n])) for e in envs]
+    for _ in range(20):
+        tds = [e.step(td.set("action", act))["next"] for e, td in zip(envs, tds, strict=True)]
+    assert envs[0].sim.graph_used == graph
+    a, b = tds
+    assert float((a["observation"] - b["observation"]).abs().max()) < 0.05   # [N, N m, m/s]: float32 reorderings
+    assert float((a["z_disp"] - b["z_disp"]).abs().max()) < 1e-5
+    assert float(envs[0].sim.signals.f_ext_raw[::2, 2].min()) > 2.0            # the 3 mm worlds press on the board
+    assert not bool(envs[0].sim.blown_up.any())
+
+
 def test_collector_on_the_cuda_env():
     from torchrl.collectors import Collector
 

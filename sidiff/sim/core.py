@@ -151,12 +151,19 @@ class PegInHoleSim:
         backend: ``"mujoco"`` (MuJoCo C, the default here), ``"warp"`` (MuJoCo Warp) or ``"auto"`` (by device).
         device: ``"cpu"`` or ``"cuda[:k]"`` (MuJoCo Warp only; ``"cpu"`` runs it on Warp's CPU device).
         graph: on a graph-capable backend, how :meth:`policy_step` uses CUDA graphs (:data:`GRAPH_MODES`).
+        fused: MuJoCo Warp only: run the step's controller and sensing as two Warp kernels per step
+            (:mod:`sidiff.sim.fused`) instead of about 170 torch launches; the same equations in float32.
     """
 
     def __init__(self, shape: str | ShapeSpec = "cuboid", *, clearance: float | None = None,
                  chamfer: float | None = None, num_envs: int = 1, seed: int = 0,
                  scene_cfg: SceneConfig | None = None, backend: str = "mujoco",
-                 device: str | torch.device = "cpu", graph: str = "auto") -> None:
+                 device: str | torch.device = "cpu", graph: str = "auto", fused: bool = False) -> None:
+        if not isinstance(fused, bool):
+            raise ValueError(f"fused must be True or False, got {fused!r}")
+        if fused and resolve_backend(backend, device) != "warp":
+            raise ValueError(f"fused=True needs the MuJoCo Warp backend (backend='warp'), got backend={backend!r} "
+                             f"on {device}")
         if isinstance(num_envs, bool) or not isinstance(num_envs, int) or num_envs < 1:
             raise ValueError(f"num_envs must be a positive int, got {num_envs!r}")
         if graph not in GRAPH_MODES:
@@ -227,7 +234,13 @@ class PegInHoleSim:
         from sidiff.sim.graphs import TickGraphs  # noqa: PLC0415
 
         self.graphs = TickGraphs(self, graph if self.backend.graph_capable else "off")
+        #: The fused step (:class:`sidiff.sim.fused.FusedStep`), or None: the torch step.
+        self.fused = None
         self.reset()
+        if fused:
+            from sidiff.sim.fused import FusedStep  # noqa: PLC0415
+
+            self.fused = FusedStep(self, self.graphs.f_hold)
 
     @property
     def tick_dt(self) -> float:
@@ -592,8 +605,13 @@ class PegInHoleSim:
         self._hist_old.copy_(self._hist_new.clone())  # a shift, not a ring index: graph-replayable
         torch.cat([f_ext, f_in, twist], dim=1, out=self._hist_last)
         self.time += self.dt
-        self.signals = Signals(f_ext=f_ext, f_ext_raw=f_raw, f_in=f_in, twist=twist, command=cmd, f_ff=f_ff,
-                               error=err, tcp_pos=p, rot=r)
+        fresh = Signals(f_ext=f_ext, f_ext_raw=f_raw, f_in=f_in, twist=twist, command=cmd, f_ff=f_ff, error=err,
+                        tcp_pos=p, rot=r)
+        if self.fused is None:
+            self.signals = fresh
+        else:  # the fused step's fixed buffers stay the signals
+            for name in self.fused.buffers:
+                getattr(self.signals, name).copy_(getattr(fresh, name))
         return self.signals
 
     def control_step(self, f_ff: torch.Tensor) -> Signals:
@@ -616,6 +634,15 @@ class PegInHoleSim:
     def eager_tick(self, f_ff: torch.Tensor, steps: int) -> Signals:
         """``steps`` filtered 1 kHz steps holding a validated ``f_ff``, without graphs; state updated in place
         only (so that a capture of it replays)."""
+        if self.fused is not None:
+            hold = self.fused.f_hold
+            if f_ff.data_ptr() != hold.data_ptr():
+                hold.copy_(f_ff)
+            self.f_ext_mean.zero_()
+            for _ in range(steps):
+                self.fused.step()  # the tick's sum of the sensed wrench accumulates in the kernel
+            self.f_ext_mean /= steps
+            return self.signals
         self.f_ext_mean.zero_()
         for _ in range(steps):
             sig = self._step(self.filter(f_ff))

@@ -33,7 +33,8 @@ class TickGraphs:
         self.mode = mode
         self.used = "off"
         n = sim.num_envs
-        self._f_hold = torch.zeros(n, 6, dtype=sim.dtype, device=sim.device)  # the tick's F_ff, read by the graphs
+        #: the tick's F_ff, read by the graphs (and by a fused step)
+        self.f_hold = torch.zeros(n, 6, dtype=sim.dtype, device=sim.device)
         self._ticks: dict[int, Callable[[], None] | None] = {}  # decimation -> replay (None: eager)
         self._warm = False
         self._refs: list[tuple] = []  # graphs, streams and their static tensors, kept alive
@@ -51,7 +52,7 @@ class TickGraphs:
         replay = self._ticks[steps]
         if replay is None:
             return sim.eager_tick(f_ff, steps)
-        self._f_hold.copy_(f_ff)
+        self.f_hold.copy_(f_ff)
         replay()
         return sim.signals
 
@@ -84,7 +85,7 @@ class TickGraphs:
         graph = torch.cuda.CUDAGraph()
         capture = torch.cuda.graph(graph, stream=stream, capture_error_mode="thread_local")
         with sim.backend.joined_capture(stream, capture):
-            sim.eager_tick(self._f_hold, steps)
+            sim.eager_tick(self.f_hold, steps)
         torch.cuda.current_stream(sim.device).wait_stream(stream)
         self._refs.append((graph, stream))
         return graph.replay
@@ -93,17 +94,28 @@ class TickGraphs:
         sim = self.sim
         stream = self._stream()
         pre, post = torch.cuda.CUDAGraph(), torch.cuda.CUDAGraph()
-        with torch.cuda.graph(pre, stream=stream, capture_error_mode="thread_local"):
-            u = sim.filter(self._f_hold)
-            sim.begin_step()
-            ctl = sim.control(u)
-        physics = sim.backend.capture_physics(stream)
-        with torch.cuda.graph(post, stream=stream, capture_error_mode="thread_local"):
-            sim.backend.sense()
-            sim.finish_step(u, *ctl)
-            sim.f_ext_mean += sim.signals.f_ext
+        fused = sim.fused
+        if fused is not None:  # the fused step's two kernels, launched on the capturing stream
+            with sim.backend.stream_scope(stream), torch.cuda.graph(pre, stream=stream,
+                                                                   capture_error_mode="thread_local"):
+                fused.pre()
+            physics = sim.backend.capture_physics(stream)
+            with sim.backend.stream_scope(stream), torch.cuda.graph(post, stream=stream,
+                                                                   capture_error_mode="thread_local"):
+                fused.post()
+            self._refs.append((pre, post, stream))
+        else:
+            with torch.cuda.graph(pre, stream=stream, capture_error_mode="thread_local"):
+                u = sim.filter(self.f_hold)
+                sim.begin_step()
+                ctl = sim.control(u)
+            physics = sim.backend.capture_physics(stream)
+            with torch.cuda.graph(post, stream=stream, capture_error_mode="thread_local"):
+                sim.backend.sense()
+                sim.finish_step(u, *ctl)
+                sim.f_ext_mean += sim.signals.f_ext
+            self._refs.append((pre, post, stream, u, ctl))
         torch.cuda.current_stream(sim.device).wait_stream(stream)
-        self._refs.append((pre, post, stream, u, ctl))
 
         def replay() -> None:
             sim.f_ext_mean.zero_()

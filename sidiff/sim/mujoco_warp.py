@@ -122,6 +122,7 @@ class MujocoWarpBackend(PhysicsBackend):
         self.contact_arm, self.tau_arm = self._t_cons[:, :7], t_tau[:, :7]
         self.q_fingers, self.qd_fingers, self.bias_fingers = t_q[:, fs], t_qd[:, fs], t_bias[:, fbias]
         self.tau_fingers = t_tau[:, fs]
+        self._t_tau, self._finger_bias_col = t_tau, fbias.start
         # Newton's order: the tilt hinges last (empty without a grasp)
         self.tau_grasp = t_tau[:, nq - 2:nq] if cfg.robot.grasp_stiffness > 0 else t_tau[:, 0:0]
         self._start_q = torch.zeros(n, nq, dtype=self.dtype, device=self.device)
@@ -245,7 +246,23 @@ class MujocoWarpBackend(PhysicsBackend):
         quat = self._wp.to_torch(d.xquat).detach().cpu().numpy()[:, 1:].astype(np.float64)
         return pos, quat
 
+    def fused_views(self) -> dict:
+        """The full-width tensors a fused step (:mod:`sidiff.sim.fused`) reads and writes: ``q``, ``qd``,
+        ``start_q`` (n, nq) and ``tau`` (n, nv) in Newton's order; ``bias``, ``cons_all`` (``qfrc_constraint``)
+        and ``cons`` (the contact torques) (n, nv) in MuJoCo's; ``finger_bias_col``, the fingers' first column
+        of ``bias``; ``efc``: (type, id, force, nefc) of the constraint rows where the joints have friction
+        loss (else None); ``friction_type``, the friction-loss row type."""
+        efc = ((self._efc_type, self._efc_id, self._efc_force, self._nefc) if self._has_joint_friction else None)
+        return {"q": self._t_q, "qd": self._t_qd, "bias": self._t_bias, "start_q": self._start_q, "tau": self._t_tau,
+                "cons_all": self._t_cons_all, "cons": self._t_cons, "finger_bias_col": self._finger_bias_col,
+                "efc": efc, "friction_type": self._friction_row}
+
     # -- CUDA graphs --------------------------------------------------------------------------------
+    def stream_scope(self, stream):
+        """A context in which Warp launches go to the torch CUDA ``stream`` (made before a capture on it)."""
+        wp = self._wp
+        return wp.ScopedStream(wp.stream_from_torch(stream))
+
     def joined_capture(self, stream, torch_capture):
         wp = self._wp
         wstream = wp.stream_from_torch(stream)  # before the capture begins: making a Warp stream is not capturable

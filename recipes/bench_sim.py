@@ -5,6 +5,12 @@ also gives the largest depth difference to an eager twin stepped alongside with 
 
     python recipes/bench_sim.py --num-envs 1 8 64 --ticks 100
     python recipes/bench_sim.py --device cuda --num-envs 1 4096 16384 --graph off whole split
+    python recipes/bench_sim.py --device cuda --num-envs 4096 16384 --graph whole --placement press --warmup 30 \
+        --ticks 20 --fused     # every peg pressed onto the board, the fused step (sidiff.sim.fused)
+
+``--placement half`` (default): half the worlds 3 mm off the hole on the surface, half over it, the desired pose
+20 mm below the start and F_ff,z = -5 N. ``press``: every world 3 mm off along x, the desired pose at the start,
+F_ff,z = -7 N (contact-loaded). ``--fused`` times the fused step; the eager twin is the torch step.
 """
 
 from __future__ import annotations
@@ -19,17 +25,21 @@ from sidiff.machine import machine_name
 from sidiff.sim import PegInHoleSim
 
 
-def _make(shape: str, n: int, device: str, graph: str):
+def _make(shape: str, n: int, device: str, graph: str, placement: str = "half", fused: bool = False):
     if device.startswith("cuda"):
         from sidiff.sim import PegInHoleSimWarp  # noqa: PLC0415
 
-        sim = PegInHoleSimWarp(shape, num_envs=n, device=device, graph=graph)
+        sim = PegInHoleSimWarp(shape, num_envs=n, device=device, graph=graph, fused=fused)
     else:
         sim = PegInHoleSim(shape, num_envs=n)
     off = torch.zeros(n, 2, dtype=torch.float64)
-    off[1::2, 0] = 3e-3  # half the worlds in contact on the surface, half inserting
-    sim.reset(off)
-    sim.shift_desired_along_z(-0.02)
+    if placement == "press":  # every peg on the surface
+        off[:, 0] = 3e-3
+        sim.reset(off)
+    else:
+        off[1::2, 0] = 3e-3  # half the worlds in contact on the surface, half inserting
+        sim.reset(off)
+        sim.shift_desired_along_z(-0.02)
     return sim
 
 
@@ -44,29 +54,38 @@ def main(argv: list[str] | None = None) -> None:
                     help="time this many runs of --ticks in a row and report the fastest (robust to a busy machine)")
     ap.add_argument("--graph", nargs="+", default=["off"], choices=["off", "whole", "split", "auto"],
                     help="CUDA: PegInHoleSimWarp graph modes to time")
+    ap.add_argument("--placement", choices=("half", "press"), default="half",
+                    help="half: half the worlds on the surface, half inserting (default); press: all on the surface")
+    ap.add_argument("--warmup", type=int, default=5, help="untimed ticks first (kernel loads, capture; default 5)")
+    ap.add_argument("--fused", action="store_true",
+                    help="CUDA: time the fused step (sidiff.sim.fused); the eager twin keeps the torch step")
     args = ap.parse_args(argv)
+    if args.warmup < 1:
+        raise ValueError(f"--warmup must be >= 1, got {args.warmup}")
     if args.ticks < 1 or args.repeats < 1:
         raise ValueError(f"--ticks and --repeats must be >= 1, got {args.ticks} and {args.repeats}")
     torch.set_num_threads(args.threads)
     cuda = args.device.startswith("cuda")
     modes = args.graph if cuda else ["off"]
     print(f"machine: {machine_name(args.device)}, torch {torch.__version__}, device {args.device}, "
-          f"{'MuJoCo Warp' if cuda else 'MuJoCo C'}")
+          f"{'MuJoCo Warp' if cuda else 'MuJoCo C'}, placement {args.placement}"
+          + (", fused step" if args.fused and cuda else ""))
     print("| worlds | mode | steps/s per world | env-steps/s total | real-time factor | max depth diff to eager [m] |")
     print("|---:|---|---:|---:|---:|---:|")
     sync = torch.cuda.synchronize if cuda else (lambda: None)
     for n in args.num_envs:
         for mode in modes:
             try:
-                sim = _make(args.shape, n, args.device, mode)
-                twin = _make(args.shape, n, args.device, "off") if mode != "off" else None
+                sim = _make(args.shape, n, args.device, mode, args.placement, args.fused and cuda)
+                twin = (_make(args.shape, n, args.device, "off", args.placement)
+                        if mode != "off" or (args.fused and cuda) else None)
             except Exception as exc:  # noqa: BLE001 - a benchmark reports and goes on with the next size
                 print(f"| {n} | {mode} | failed: {type(exc).__name__}: {str(exc)[:100]} | | | |")
                 continue
             f = torch.zeros(n, 6, dtype=sim.p_des.dtype, device=sim.p_des.device)
-            f[:, 2] = -5.0
+            f[:, 2] = -7.0 if args.placement == "press" else -5.0
             dec = sim.cfg.controller.decimation
-            for _ in range(5):  # the first ticks load kernels and capture the graph
+            for _ in range(args.warmup):  # the first ticks load kernels and capture the graph
                 sim.policy_step(f)
             sync()
             rate = 0.0
@@ -78,11 +97,11 @@ def main(argv: list[str] | None = None) -> None:
                 rate = max(rate, args.ticks * dec / (time.perf_counter() - t))
             diff = ""
             if twin is not None:
-                for _ in range(5 + args.ticks * args.repeats):
+                for _ in range(args.warmup + args.ticks * args.repeats):
                     twin.policy_step(f)
                 diff = f"{float((sim.depth() - twin.depth()).abs().max()):.2e}"
             used = getattr(sim, "graph_used", mode)
-            label = mode if used == mode else f"{mode} -> {used}"
+            label = (mode if used == mode else f"{mode} -> {used}") + (", fused" if sim.fused is not None else "")
             print(f"| {n} | {label} | {rate:,.0f} | {rate * n:,.0f} | {rate * sim.dt:.2f} | {diff} |", flush=True)
             del sim, twin
             if cuda:

@@ -118,6 +118,9 @@ def steps(out: Path, data: Path | None, data_d: Path | None = None) -> list[Step
     ddpm_triton = ("recipes/bench_env.py", "--device", "cuda", "--num-envs", "4096", "--ticks", "20", "--policy", ddpm,
                    "--triton", "bf16", "--split")
     it8 = ("--set", "contact.iterations=8")  # the solver's Newton iterations capped (docs/physics.md, [contact])
+    fused = ("--fused",)  # the controller and sensing as two Warp kernels a step (sidiff.sim.fused)
+    teacher_r = ("recipes/evaluate.py", "--method", "teacher-r", "--device", "cuda", "--num-envs", "288", "--trials",
+                 "9", "--shape", "cuboid", "--no-progress")
     rows = [a for s in SHAPES for a in ("--shape", s)]  # the six shapes at their 0.1 mm clearance
     prisms = [a for s in SHAPES[3:] for a in ("--shape", s)]
     return [
@@ -164,6 +167,16 @@ def steps(out: Path, data: Path | None, data_d: Path | None = None) -> list[Step
         Step("env-press-it8", (*press, *it8),
              "env-press with the solver's Newton iterations capped at 8 (default 50): MuJoCo Warp iterates until the "
              "batch's slowest world converges (about 13 a step against 2.3 a world on MuJoCo C)"),
+        Step("fused-tests", ("-m", "pytest", "-q", "-m", "gpu", "tests/test_env_cuda.py", "-k", "fused",
+                             "-p", "no:cacheprovider"),
+             "the fused step replayed from a whole and a split capture and eager, against the torch step"),
+        Step("env-press-fused", (*press, *fused),
+             "env-press with the fused step (two Warp kernels a physics step for the controller and sensing, against "
+             "about 250 torch launches)"),
+        Step("fused-eval-base", (*teacher_r, "--out", str(out / "eval_fused_base")),
+             "Teacher-R on 288 cuboid trials on the CUDA env with the torch step: the baseline of fused-eval"),
+        Step("fused-eval", (*teacher_r, "--fused", "--out", str(out / "eval_fused")),
+             "the same trials with the fused step: protocol success unchanged?"),
         Step("env-profile", ("recipes/bench_env.py", "--device", "cuda", "--num-envs", "4096", "16384", "--ticks",
                              "10", "--policy", "push-down", "--graph", "off", "--profile", "5"),
              "where the contact-loaded tick goes (issue 17's 10 M target): Warp's physics against torch's controller "
@@ -176,6 +189,8 @@ def steps(out: Path, data: Path | None, data_d: Path | None = None) -> list[Step
         Step("env-ddpm-triton-it8", (*ddpm_triton, *it8),
              "env-ddpm-triton with the solver's Newton iterations capped at 8: the policy-and-env target at 4,096 "
              "worlds with both levers in"),
+        Step("env-ddpm-triton-fused", (*ddpm_triton, *fused),
+             "env-ddpm-triton with the fused step: the policy-and-env target at 4,096 worlds"),
         Step("env-student", ("recipes/bench_env.py", "--device", "cuda", "--num-envs", "4096", "--ticks", "20",
                              "--policy", student),
              "policy (2-step student) and env in the loop at 4,096 worlds"),

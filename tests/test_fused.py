@@ -16,8 +16,8 @@ TOL = {"f_ext": 2e-3, "f_ext_raw": 2e-2, "f_in": 2e-3, "command": 2e-3, "f_ff": 
        "error": 1e-6, "tcp_pos": 1e-6, "rot": 1e-6}
 
 
-def _pair(n: int = 4):
-    sims = [PegInHoleSimWarp("cuboid", num_envs=n, device="cpu", fused=f) for f in (False, True)]
+def _pair(n: int = 4, scene_cfg=None):
+    sims = [PegInHoleSimWarp("cuboid", num_envs=n, device="cpu", fused=f, scene_cfg=scene_cfg) for f in (False, True)]
     for sim in sims:
         sim.reset(OFFSETS[:n], pose_error=POSE_ERROR[:n])
         sim.seed_noise(3)
@@ -54,6 +54,26 @@ def test_fused_step_agrees_with_the_torch_step():
     # the unfiltered torch step on a fused sim writes into the same buffers
     fused_sim.control_step(f)
     assert all(getattr(fused_sim.signals, name) is buf for name, buf in buffers.items())
+
+
+def test_fused_step_applies_the_sigmoid_joint_friction_as_the_torch_step():
+    import dataclasses
+
+    from sidiff.config import load_scene_config
+
+    cfg = load_scene_config()
+    cfg = dataclasses.replace(cfg, robot=dataclasses.replace(cfg.robot, joint_friction_model="sigmoid"))
+    torch_sim, fused_sim = _pair(2, cfg)
+    _, coulomb = _pair(2)
+    assert fused_sim._sigmoid_friction is not None
+    f = _push(2)
+    for _ in range(2):
+        a, b = torch_sim.policy_step(f), fused_sim.policy_step(f)
+        coulomb.policy_step(f)
+        assert float((torch_sim.backend.tau_arm - fused_sim.backend.tau_arm).abs().max()) <= 1e-3
+        assert float((a.tcp_pos - b.tcp_pos).abs().max()) <= 1e-6
+    # the sigmoid friction is in the commanded torque (the Coulomb model's friction is MuJoCo's, not in it)
+    assert float((fused_sim.backend.tau_arm - coulomb.backend.tau_arm).abs().max()) > 0.05
 
 
 def test_fused_step_restores_a_blown_up_world_and_records_it():

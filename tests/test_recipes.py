@@ -401,7 +401,7 @@ def test_gpu_rows_steps_name_flags_their_recipes_accept_and_resume_by_step(tmp_p
     data, data_d = tmp_path / "demos", tmp_path / "demos_d"
     data.mkdir()
     plan = rows.steps(tmp_path / "out", data, data_d)
-    assert len({s.name for s in plan}) == len(plan) == 41
+    assert len({s.name for s in plan}) == len(plan) == 46
     real = argparse.ArgumentParser.parse_args
 
     def parse_only(self, args=None, namespace=None):
@@ -415,7 +415,7 @@ def test_gpu_rows_steps_name_flags_their_recipes_accept_and_resume_by_step(tmp_p
                 _load(Path(s.argv[0]).stem).main(list(s.argv[1:]))
             checked.append((s.name, got.value.args[0]))
     monkeypatch.setattr(argparse.ArgumentParser, "parse_args", real)
-    assert len(checked) == 38
+    assert len(checked) == 42
     ns = dict(checked)
     assert ns["forge-train"].device == "cuda" and ns["forge-train"].num_envs == 4096
     assert ns["forge-eval-01"].method == [f"forge={ns['forge-train'].out}/last"] and ns["forge-eval-02"].resume
@@ -426,6 +426,10 @@ def test_gpu_rows_steps_name_flags_their_recipes_accept_and_resume_by_step(tmp_p
     it8 = ns["env-ddpm-triton-it8"]
     assert it8.scene_set == ["contact.iterations=8"] and it8.policy == ns["env-ddpm-triton"].policy
     assert it8.triton == "bf16" and it8.split
+    assert ns["env-press-fused"].fused and ns["env-press-fused"].policy == "push-down"
+    assert ns["env-ddpm-triton-fused"].fused and ns["env-ddpm-triton-fused"].triton == "bf16"
+    assert ns["fused-eval"].fused and not ns["fused-eval-base"].fused
+    assert ns["fused-eval"].method == ns["fused-eval-base"].method == ["teacher-r"]
     assert ns["cylinder-flags"].shape == ["cylinder"] and ns["cylinder-flags"].num_envs == 1152
     assert ns["env-ddpm-triton"].split and ns["env-ddpm-triton"].triton == "bf16"
     assert ns["train-2000"].epochs == 2000 and ns["train-2000"].device == "cuda"
@@ -523,3 +527,12 @@ def test_soak_recipe_counts_outcomes_and_overflowed_episodes_across_auto_resets(
     assert summary["ticks"] == 40 and summary["worlds"] == 2
     assert summary["non_finite_observations"] == 0 and summary["blow_ups"] == 0
     assert summary["overflowed_episodes"] == 0 and summary["rss_mb_peak"] >= summary["rss_mb_start"] > 0
+
+
+def test_bench_sim_presses_every_peg_and_refuses_a_bad_warmup(capsys):
+    bench = _load("bench_sim")
+    bench.main(["--num-envs", "2", "--ticks", "2", "--warmup", "2", "--placement", "press"])
+    out = capsys.readouterr().out
+    assert "placement press" in out and "| 2 | off |" in out
+    with pytest.raises(ValueError, match="--warmup must be >= 1, got 0"):
+        bench.main(["--num-envs", "1", "--warmup", "0"])

@@ -16,9 +16,10 @@ checkpoint), OUT/train_log.jsonl and OUT/training_curve.png. The curriculum (--c
 from __future__ import annotations
 
 import argparse
+import functools
 
 from sidiff.cli import add_config_args, config_from_args, run_recipe
-from sidiff.forge import ForgeConfig
+from sidiff.forge import ForgeConfig, make_forge_env
 from sidiff.rl import PPOConfig, train_forge
 
 
@@ -32,15 +33,21 @@ def main(argv: list[str] | None = None):
     ap.add_argument("--extend", action="store_true",
                     help="resume a run with a larger --iterations (stages kept; the added ones at the last clearance)")
     ap.add_argument("--no-progress", action="store_true", help="no progress bar")
+    ap.add_argument("--fused", action="store_true",
+                    help="the env's controller and sensing as two Warp kernels a step (sidiff.sim.fused; cuda only)")
     add_config_args(ap, PPOConfig, group="ppo")
     add_config_args(ap, ForgeConfig, group="agent")
     args = ap.parse_args(argv)
     if args.max_minutes is not None and not args.max_minutes > 0:
         raise ValueError(f"--max-minutes must be positive, got {args.max_minutes!r}")
+    if args.fused and not str(args.device).startswith("cuda"):
+        ap.error(f"--fused runs on MuJoCo Warp on CUDA: give --device cuda, got --device {args.device}")
     ppo = config_from_args(PPOConfig, args)
     cfg = config_from_args(ForgeConfig, args)
+    factory = functools.partial(make_forge_env, fused=True) if args.fused else None
     last = train_forge(args.out, cfg, ppo, device=args.device, resume=not args.no_resume,
-                       max_minutes=args.max_minutes, progress=not args.no_progress, extend=args.extend)
+                       max_minutes=args.max_minutes, progress=not args.no_progress, extend=args.extend,
+                       env_factory=factory)
     print(f"checkpoint: {last}")
     print(f"training curve: {last.parent / 'training_curve.png'}")
     return last

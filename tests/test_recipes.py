@@ -536,3 +536,9 @@ def test_bench_sim_presses_every_peg_and_refuses_a_bad_warmup(capsys):
     assert "placement press" in out and "| 2 | off |" in out
     with pytest.raises(ValueError, match="--warmup must be >= 1, got 0"):
         bench.main(["--num-envs", "1", "--warmup", "0"])
+
+
+def test_train_rl_refuses_fused_off_cuda(capsys):
+    with pytest.raises(SystemExit):
+        _load("train_rl").main(["--out", "unused", "--fused"])
+    assert "--fused runs on MuJoCo Warp on CUDA: give --device cuda, got --device cpu" in capsys.readouterr().err

@@ -44,7 +44,7 @@ from sidiff.cli import (
 )
 from sidiff.config import ProtocolConfig, TaskConfig, load_protocol_config, load_task_config
 from sidiff.data import write_json_atomic, write_text_atomic
-from sidiff.diffusion import SAMPLERS, TRITON_PRECISIONS, check_sampling
+from sidiff.diffusion import SAMPLERS, TRITON_PRECISIONS, check_dither, check_sampling
 from sidiff.env import SCHEDULES
 from sidiff.evaluation import run_trials
 from sidiff.figures import plot_heatmap
@@ -153,6 +153,9 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--fused", action="store_true",
                     help="MuJoCo Warp only: the controller and sensing as two Warp kernels a physics step "
                          "(sidiff.sim.fused)")
+    ap.add_argument("--dither", type=float, default=0.0, metavar="N",
+                    help="diffusion checkpoints: white noise of this std [N] on F_ff's f_x, f_y every tick "
+                         "(docs/policy.md, \"Dither\"; default 0)")
     ap.add_argument("--out", default="outputs/eval", help="output folder (default outputs/eval)")
     ap.add_argument("--record", type=non_negative_int, default=0, metavar="K",
                     help="save a Rerun recording of the first K trials per method and shape")
@@ -169,6 +172,11 @@ def main(argv: list[str] | None = None) -> dict:
     sampling = {"sampler": args.sampler, "steps": args.sampler_steps, "eta": args.eta}
     if args.sampler_levels is not None:
         sampling["levels"] = list(args.sampler_levels)
+    try:
+        if check_dither(args.dither) > 0:
+            sampling["dither"] = args.dither
+    except ValueError as exc:
+        ap.error(f"--dither: {exc}")
     own_chain = (args.sampler in (None, "ddpm") and args.sampler_steps is None and args.eta == 0.0
                  and args.sampler_levels is None)
     for flag, on in (("--compile", args.compile), ("--triton", args.triton is not None)):

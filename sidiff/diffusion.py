@@ -610,9 +610,28 @@ def trial_sampling_seed(seed: int, trial: int) -> int:
     return mix_seed(int(seed) * 2_000_003 + int(trial) + 0x632BE59BD9B4E019)
 
 
+def check_dither(dither: float) -> float:
+    """``dither`` [N] as a float: finite and >= 0, else a ValueError naming it."""
+    if isinstance(dither, bool) or not isinstance(dither, (int, float)) or not math.isfinite(dither) or dither < 0:
+        raise ValueError(f"dither must be a finite number of newtons >= 0, got {dither!r}")
+    return float(dither)
+
+
+class _Dither(nn.Module):
+    """An actor's F_ff plus white noise of std ``sigma`` [N] on f_x and f_y (E frame), from torch's RNG."""
+
+    def __init__(self, inner: nn.Module, sigma: float) -> None:
+        super().__init__()
+        self.inner, self.sigma = inner, sigma
+
+    def forward(self, *args: torch.Tensor) -> torch.Tensor:
+        out = self.inner(*args)
+        return torch.cat([out[:, :2] + self.sigma * torch.randn_like(out[:, :2]), out[:, 2:]], dim=1)
+
+
 def make_actor(policy: ForceDiffusionPolicy, *, sampler: str | None = None, steps: int | None = None,
                eta: float = 0.0, compile: bool = False, per_trial: tuple[int, float] | None = None, levels=None,
-               triton: str | None = None):
+               triton: str | None = None, dither: float = 0.0):
     """Wrap the policy as a ``TensorDictModule``: in_keys (``observation``, ``mode``) -> ``action``,
     usable as the policy of a ``torchrl.collectors.Collector``. ``sampler``, ``steps``, ``eta`` and
     ``levels`` are those of :meth:`ForceDiffusionPolicy.sample` (default: the policy's own, for a DDPM the
@@ -622,10 +641,13 @@ def make_actor(policy: ForceDiffusionPolicy, *, sampler: str | None = None, step
     only; in_keys then add ``trial`` and ``time``) instead of torch's RNG. ``triton``: run that 50-step chain
     as one Triton kernel for the whole batch (:func:`sidiff.triton_rows.fused_ddpm_rows`; FC DDPM on CUDA
     only; the same draws from torch's RNG) with the trunk operands in ``"bf16"``, ``"tf32"`` or ``"ieee"``
-    float32 (outputs equal to float rounding)."""
+    float32 (outputs equal to float rounding). ``dither``: the std [N] of white noise added to the sampled
+    F_ff's f_x and f_y (E frame) at every call, after the clip to the demonstrated range; drawn from the
+    trial's generator under ``per_trial``, else from torch's RNG (docs/policy.md, "Dither")."""
     from tensordict.nn import TensorDictModule  # noqa: PLC0415
 
     check_sampling(sampler, steps, eta, policy.cfg.objective, levels, policy.cfg.steps)  # now, not at a tick
+    dither = check_dither(dither)
     in_keys = ["observation", "mode"] if policy.cfg.use_mode else ["observation"]
     own = sampler is None or (sampler == "ddpm" and policy.cfg.objective == "ddpm")
     own_fc_chain = (own and (steps, eta, levels) == (None, 0.0, None) and policy.cfg.objective == "ddpm"
@@ -641,7 +663,9 @@ def make_actor(policy: ForceDiffusionPolicy, *, sampler: str | None = None, step
             raise ValueError("triton runs the chain on CUDA from torch's RNG: not with compile or per_trial")
         if policy.obs_mean.device.type != "cuda":
             raise ValueError(f"triton runs on CUDA, got a policy on {policy.obs_mean.device}")
-        return TensorDictModule(_TritonRows(policy, triton), in_keys=in_keys, out_keys=["action"])
+        module = _TritonRows(policy, triton)
+        return TensorDictModule(_Dither(module, dither) if dither > 0 else module, in_keys=in_keys,
+                                out_keys=["action"])
     if per_trial is not None:
         if compile:
             chain = compile_ddpm(policy)
@@ -652,15 +676,25 @@ def make_actor(policy: ForceDiffusionPolicy, *, sampler: str | None = None, step
             def sample(obs, mode, generator):
                 return policy.sample(obs, mode, generator=generator, sampler=sampler, steps=steps, eta=eta,
                                      levels=levels)
+        if dither > 0:  # after the chain's draws, from the same per-trial generators
+            chain_sample = sample
+
+            def sample(obs, mode, generator):
+                out = chain_sample(obs, mode, generator)
+                z = _randn((out.shape[0], 2), out.device, generator).to(out.dtype)
+                return torch.cat([out[:, :2] + dither * z, out[:, 2:]], dim=1)
         seed, tick_dt = per_trial
         module = PerTrialSampling(policy, seed, tick_dt, sample)
         if not policy.cfg.use_mode:
             module = _NoMode(module)
         return TensorDictModule(module, in_keys=in_keys + ["trial", "time"], out_keys=["action"])
     if compile:
-        return TensorDictModule(_Compiled(policy), in_keys=in_keys, out_keys=["action"])
-    plain = own and (steps, eta, levels) == (None, 0.0, None)
-    module = policy if plain else _Sampling(policy, sampler, steps, eta, levels)
+        module = _Compiled(policy)
+    else:
+        plain = own and (steps, eta, levels) == (None, 0.0, None)
+        module = policy if plain else _Sampling(policy, sampler, steps, eta, levels)
+    if dither > 0:
+        module = _Dither(module, dither)
     return TensorDictModule(module, in_keys=in_keys, out_keys=["action"])
 
 

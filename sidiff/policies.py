@@ -162,11 +162,12 @@ def checkpoint_sampling(name: str | Path, sampling: dict | None = None) -> dict 
     cfg = read_config(name)
     steps, eta, levels = s.get("steps"), s.get("eta", 0.0), s.get("levels")
     sampler = check_sampling(s.get("sampler"), steps, eta, cfg.objective, levels, cfg.steps)
+    dither = {"dither": float(s["dither"])} if s.get("dither") else {}
     if sampler == "consistency":
-        return {"sampler": sampler, "levels": consistency_levels(cfg, steps, levels)}
+        return {"sampler": sampler, "levels": consistency_levels(cfg, steps, levels), **dither}
     if sampler == "ddim":
-        return {"sampler": sampler, "steps": steps or DDIM_STEPS, "eta": eta}
-    return {"sampler": sampler, "steps": cfg.steps}
+        return {"sampler": sampler, "steps": steps or DDIM_STEPS, "eta": eta, **dither}
+    return {"sampler": sampler, "steps": cfg.steps, **dither}
 
 
 def make_policy(name: str | Path, env, *, seed: int = 0, sampling: dict | None = None,

@@ -411,3 +411,33 @@ def test_training_from_a_buffer_needs_no_simulator_packages(tmp_path):
     probe = subprocess.run([sys.executable, "-c", _HIDE_SIM + "import warp"],
                            capture_output=True, text=True, timeout=60)
     assert probe.returncode != 0 and "hidden: warp" in probe.stderr  # the packages really were hidden
+
+
+def test_dither_adds_white_noise_to_the_lateral_forces_only():
+    from tensordict import TensorDict
+
+    from sidiff.diffusion import check_dither
+
+    pol = ForceDiffusionPolicy(DiffusionConfig(hidden_dim=32)).eval()
+    n = 512
+    obs = torch.randn(n, 36)
+    mode = torch.zeros(n, 1, dtype=torch.long)
+    trial = torch.arange(n).reshape(n, 1)
+    time = torch.zeros(n, 1)
+    td = TensorDict({"observation": obs, "mode": mode, "trial": trial, "time": time}, [n])
+    # per trial (CPU): the chain's draws come first from the trial's generator, the dither's after them
+    plain = make_actor(pol, per_trial=(3, 0.01))(td.clone())["action"]
+    dithered = make_actor(pol, per_trial=(3, 0.01), dither=2.0)(td.clone())["action"]
+    assert torch.equal(plain[:, 2:], dithered[:, 2:])
+    diff = dithered[:, :2] - plain[:, :2]
+    assert 1.8 < float(diff.std()) < 2.2 and abs(float(diff.mean())) < 0.2
+    # from torch's RNG: the same chain draws under the same seed, the noise after them
+    outs = []
+    for d in (0.0, 2.0):
+        torch.manual_seed(5)
+        outs.append(make_actor(pol, dither=d)(td.select("observation", "mode").clone())["action"])
+    assert torch.equal(outs[0][:, 2:], outs[1][:, 2:])
+    assert 1.8 < float((outs[1][:, :2] - outs[0][:, :2]).std()) < 2.2
+    for bad in (-1.0, float("nan"), True, "2"):
+        with pytest.raises(ValueError, match="dither must be a finite number of newtons >= 0"):
+            check_dither(bad)

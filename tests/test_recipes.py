@@ -542,3 +542,9 @@ def test_train_rl_refuses_fused_off_cuda(capsys):
     with pytest.raises(SystemExit):
         _load("train_rl").main(["--out", "unused", "--fused"])
     assert "--fused runs on MuJoCo Warp on CUDA: give --device cuda, got --device cpu" in capsys.readouterr().err
+
+
+def test_evaluate_refuses_a_negative_dither(capsys):
+    with pytest.raises(SystemExit):
+        _load("evaluate").main(["--dither", "-1", "--out", "unused"])
+    assert "--dither: dither must be a finite number of newtons >= 0, got -1.0" in capsys.readouterr().err

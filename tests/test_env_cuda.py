@@ -37,6 +37,16 @@ def _no_pose_errors():
     return dataclasses.replace(load_scene_config(), pose_error=PoseErrorConfig())
 
 
+def _half_pressed(n: int):
+    """Offsets (n, 2) [m] with the even worlds 3 mm off the hole, and an action (n, 6) pushing down and along x."""
+    off = torch.zeros(n, 2, dtype=torch.float64)
+    off[::2, 0] = 3e-3
+    act = torch.zeros(n, 6, device="cuda")
+    act[:, 2] = -5.0
+    act[:, 0] = 1.0
+    return off, act
+
+
 def test_cuda_env_specs():
     from torchrl.envs.utils import check_env_specs
 
@@ -48,11 +58,7 @@ def test_cuda_env_specs():
 def test_graph_env_matches_eager_env_through_a_partial_reset():
     n = 8
     envs = [_env("auto", n, scene_cfg=_rigid_grasp()), _env("off", n, scene_cfg=_rigid_grasp())]
-    off = torch.zeros(n, 2, dtype=torch.float64)
-    off[::2, 0] = 3e-3
-    act = torch.zeros(n, 6, device="cuda")
-    act[:, 2] = -5.0
-    act[:, 0] = 1.0
+    off, act = _half_pressed(n)
     tds = [e.reset(TensorDict({"offset": off}, [n])) for e in envs]
     for t in range(30):
         if t == 15:  # reset the odd worlds only, at another offset
@@ -81,11 +87,7 @@ def test_fused_step_on_cuda_matches_the_torch_step(graph):
     """The fused step (sidiff.sim.fused) replayed from each kind of capture, against the torch step eager."""
     n = 8
     envs = [_env(graph, n, scene_cfg=_rigid_grasp(), fused=True), _env("off", n, scene_cfg=_rigid_grasp())]
-    off = torch.zeros(n, 2, dtype=torch.float64)
-    off[::2, 0] = 3e-3
-    act = torch.zeros(n, 6, device="cuda")
-    act[:, 2] = -5.0
-    act[:, 0] = 1.0
+    off, act = _half_pressed(n)
     tds = [e.reset(TensorDict({"offset": off}, [n])) for e in envs]
     for _ in range(20):
         tds = [e.step(td.set("action", act))["next"] for e, td in zip(envs, tds, strict=True)]

@@ -66,6 +66,16 @@ def _kernels(wp):
             x[r] = s / lmat[r, r]
         return x
 
+    @wp.func
+    def jac_times(jac: mat67, v: vec7) -> wp.spatial_vector:
+        out = wp.spatial_vector()
+        for k in range(6):
+            acc = float(0.0)
+            for j in range(7):
+                acc += jac[k, j] * v[j]
+            out[k] = acc
+        return out
+
     @wp.kernel(enable_backward=False)
     def pre(q: a2, qd: a2, bias: a2, start_q: a2, vmax: f32, blown: wp.array(dtype=wp.bool),
             bad_code: wp.array(dtype=wp.int32),
@@ -160,12 +170,7 @@ def _kernels(wp):
                 jac[k, j] = jv[k]
                 jac[3 + k, j] = jw[k]
         # -- twist, pose error and Eq. 2's wrench (controller.ee_twist, pose_error, impedance_wrench)
-        twist = wp.spatial_vector()
-        for k in range(6):
-            acc = float(0.0)
-            for j in range(7):
-                acc += jac[k, j] * qda[j]
-            twist[k] = acc
+        twist = jac_times(jac, qda)
         pd = wp.vec3(p_des[i, 0], p_des[i, 1], p_des[i, 2])
         e_p = wp.mul(rt, pd - p)
         e_ob = wp.vec3(0.0, 0.0, 0.0)
@@ -194,13 +199,7 @@ def _kernels(wp):
         posture = vec7()
         for j in range(7):
             posture[j] = ns_k * (q_home[j] - qa[j]) - ns_d * qda[j]
-        jp = wp.spatial_vector()
-        for k in range(6):
-            acc = float(0.0)
-            for j in range(7):
-                acc += jac[k, j] * posture[j]
-            jp[k] = acc
-        xs = chol_solve(lmat, jp)
+        xs = chol_solve(lmat, jac_times(jac, posture))
         tq = vec7()
         for j in range(7):
             task = float(0.0)
@@ -211,13 +210,10 @@ def _kernels(wp):
             v = task + (posture[j] - back) + bias[i, j]
             tq[j] = wp.clamp(v, -effort[j], effort[j])
         # -- f_in of Eq. 4: (J J^T)^-1 J (tau - bias) (controller.wrench_from_joint_torques)
-        jt = wp.spatial_vector()
-        for k in range(6):
-            acc = float(0.0)
-            for j in range(7):
-                acc += jac[k, j] * (tq[j] - bias[i, j])
-            jt[k] = acc
-        f_in = chol_solve(lmat, jt)
+        tau_net = vec7()
+        for j in range(7):
+            tau_net[j] = tq[j] - bias[i, j]
+        f_in = chol_solve(lmat, jac_times(jac, tau_net))
         for j in range(7):
             v = tq[j]
             if fric_on != 0:  # the joints' own friction: in the torque, not in f_in or f_ext

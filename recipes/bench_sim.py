@@ -67,18 +67,18 @@ def main(argv: list[str] | None = None) -> None:
     torch.set_num_threads(args.threads)
     cuda = args.device.startswith("cuda")
     modes = args.graph if cuda else ["off"]
+    fused = args.fused and cuda
     print(f"machine: {machine_name(args.device)}, torch {torch.__version__}, device {args.device}, "
           f"{'MuJoCo Warp' if cuda else 'MuJoCo C'}, placement {args.placement}"
-          + (", fused step" if args.fused and cuda else ""))
+          + (", fused step" if fused else ""))
     print("| worlds | mode | steps/s per world | env-steps/s total | real-time factor | max depth diff to eager [m] |")
     print("|---:|---|---:|---:|---:|---:|")
     sync = torch.cuda.synchronize if cuda else (lambda: None)
     for n in args.num_envs:
         for mode in modes:
             try:
-                sim = _make(args.shape, n, args.device, mode, args.placement, args.fused and cuda)
-                twin = (_make(args.shape, n, args.device, "off", args.placement)
-                        if mode != "off" or (args.fused and cuda) else None)
+                sim = _make(args.shape, n, args.device, mode, args.placement, fused)
+                twin = _make(args.shape, n, args.device, "off", args.placement) if mode != "off" or fused else None
             except Exception as exc:  # noqa: BLE001 - a benchmark reports and goes on with the next size
                 print(f"| {n} | {mode} | failed: {type(exc).__name__}: {str(exc)[:100]} | | | |")
                 continue

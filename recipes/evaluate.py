@@ -177,6 +177,7 @@ def main(argv: list[str] | None = None) -> dict:
             sampling["dither"] = args.dither
     except ValueError as exc:
         ap.error(f"--dither: {exc}")
+    cuda = str(args.device).startswith("cuda")
     own_chain = (args.sampler in (None, "ddpm") and args.sampler_steps is None and args.eta == 0.0
                  and args.sampler_levels is None)
     for flag, on in (("--compile", args.compile), ("--triton", args.triton is not None)):
@@ -188,10 +189,9 @@ def main(argv: list[str] | None = None) -> dict:
     if args.triton is not None:
         if args.compile:
             ap.error("--triton and --compile are two ways to run the 50-step chain: give one")
-        if not str(args.device).startswith("cuda"):
+        if not cuda:
             ap.error(f"--triton runs on CUDA, got --device {args.device}")
         sampling["triton"] = args.triton
-    cuda = str(args.device).startswith("cuda")
     if args.fused and (args.backend == "mujoco" or (args.backend == "auto" and not cuda)):
         ap.error(f"--fused runs on MuJoCo Warp: give --device cuda or --backend warp, got --device {args.device} "
                  f"--backend {args.backend}")

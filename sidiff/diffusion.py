@@ -617,6 +617,11 @@ def check_dither(dither: float) -> float:
     return float(dither)
 
 
+def _dithered(f_ff: torch.Tensor, z: torch.Tensor, sigma: float) -> torch.Tensor:
+    """F_ff (B, 6) with ``sigma * z`` ((B, 2) standard normal) added to f_x and f_y."""
+    return torch.cat([f_ff[:, :2] + sigma * z.to(f_ff.dtype), f_ff[:, 2:]], dim=1)
+
+
 class _Dither(nn.Module):
     """An actor's F_ff plus white noise of std ``sigma`` [N] on f_x and f_y (E frame), from torch's RNG."""
 
@@ -626,7 +631,7 @@ class _Dither(nn.Module):
 
     def forward(self, *args: torch.Tensor) -> torch.Tensor:
         out = self.inner(*args)
-        return torch.cat([out[:, :2] + self.sigma * torch.randn_like(out[:, :2]), out[:, 2:]], dim=1)
+        return _dithered(out, torch.randn_like(out[:, :2]), self.sigma)
 
 
 def make_actor(policy: ForceDiffusionPolicy, *, sampler: str | None = None, steps: int | None = None,
@@ -681,8 +686,7 @@ def make_actor(policy: ForceDiffusionPolicy, *, sampler: str | None = None, step
 
             def sample(obs, mode, generator):
                 out = chain_sample(obs, mode, generator)
-                z = _randn((out.shape[0], 2), out.device, generator).to(out.dtype)
-                return torch.cat([out[:, :2] + dither * z, out[:, 2:]], dim=1)
+                return _dithered(out, _randn((out.shape[0], 2), out.device, generator), dither)
         seed, tick_dt = per_trial
         module = PerTrialSampling(policy, seed, tick_dt, sample)
         if not policy.cfg.use_mode:

@@ -494,12 +494,7 @@ class PegInHoleSim:
             if idx.numel() == 0:
                 return
             for i in idx.tolist():
-                finite = bool(torch.isfinite(q[i]).all() & torch.isfinite(qd[i]).all())
-                why = "non-finite state" if not finite else f"arm or finger joint speed above {vmax} rad/s"
-                t = float(self.time[i])
-                self.blowup_events.append((i, t, why))
-                warnings.warn(f"world {i} blew up at t={t:.3f} s ({why}); reset to its start state",
-                              SimulationBlowUp, stacklevel=4)
+                self._record_blowup(i, finite=bool(torch.isfinite(q[i]).all() & torch.isfinite(qd[i]).all()))
         b.restore(bad)  # masked: a no-op for the worlds that are fine, graph-safe on the device
         self.blown_up |= bad
 
@@ -581,11 +576,25 @@ class PegInHoleSim:
         new = (over_f | over_v) & ~self.reflexed
         if self._host and bool(new.any()):
             for i in torch.nonzero(new).flatten().tolist():
-                qd = [round(v, 2) for v in self.backend.qd_arm[i].tolist()]
-                why = (f"external wrench {[round(v, 1) for v in f_ext[i].tolist()]} beyond its limits" if over_f[i]
-                       else f"arm joint speed {qd} beyond its limits")
-                self.reflex_events.append((i, float(self.time[i]), why))
+                self._record_reflex(i, f_ext[i], force=bool(over_f[i]), t=float(self.time[i]))
         self.reflexed |= new
+
+    def _record_blowup(self, i: int, *, finite: bool, stacklevel: int = 5) -> None:
+        """Host bookkeeping of world ``i``'s blow-up at its current time: the event and the warning."""
+        why = ("non-finite state" if not finite
+               else f"arm or finger joint speed above {self.cfg.safety.max_joint_velocity} rad/s")
+        t = float(self.time[i])
+        self.blowup_events.append((i, t, why))
+        warnings.warn(f"world {i} blew up at t={t:.3f} s ({why}); reset to its start state", SimulationBlowUp,
+                      stacklevel=stacklevel)
+
+    def _record_reflex(self, i: int, f_ext: torch.Tensor, *, force: bool, t: float) -> None:
+        """Host bookkeeping of world ``i``'s reflex at time ``t`` [s]: over its wrench limit (``force``,
+        ``f_ext`` (6,) the sensed wrench) or its joint-speed limit."""
+        qd = [round(v, 2) for v in self.backend.qd_arm[i].tolist()]
+        why = (f"external wrench {[round(v, 1) for v in f_ext.tolist()]} beyond its limits" if force
+               else f"arm joint speed {qd} beyond its limits")
+        self.reflex_events.append((i, t, why))
 
     def _step(self, f_ff: torch.Tensor) -> Signals:
         """One 1 kHz control + physics step with an already validated ``f_ff`` of the sim's dtype."""
@@ -634,21 +643,18 @@ class PegInHoleSim:
     def eager_tick(self, f_ff: torch.Tensor, steps: int) -> Signals:
         """``steps`` filtered 1 kHz steps holding a validated ``f_ff``, without graphs; state updated in place
         only (so that a capture of it replays)."""
+        self.f_ext_mean.zero_()
         if self.fused is not None:
             hold = self.fused.f_hold
             if f_ff.data_ptr() != hold.data_ptr():
                 hold.copy_(f_ff)
-            self.f_ext_mean.zero_()
             for _ in range(steps):
                 self.fused.step()  # the tick's sum of the sensed wrench accumulates in the kernel
-            self.f_ext_mean /= steps
-            return self.signals
-        self.f_ext_mean.zero_()
-        for _ in range(steps):
-            sig = self._step(self.filter(f_ff))
-            self.f_ext_mean += sig.f_ext
+        else:
+            for _ in range(steps):
+                self.f_ext_mean += self._step(self.filter(f_ff)).f_ext
         self.f_ext_mean /= steps
-        return sig
+        return self.signals
 
     # -- observations -----------------------------------------------------------------------------
     def observation(self) -> torch.Tensor:

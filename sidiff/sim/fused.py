@@ -23,8 +23,7 @@ fixed buffers that every step writes in place.
 """
 
 # ruff: noqa: UP018 - Warp kernels declare a variable that a loop changes as float(0.0), int(0), bool(True)
-import math
-import warnings
+import dataclasses
 from typing import TYPE_CHECKING
 
 import torch
@@ -65,6 +64,16 @@ def _kernels(wp):
                 s -= lmat[k, r] * x[k]
             x[r] = s / lmat[r, r]
         return x
+
+    @wp.func
+    def lowpass(x_in: f32, xs: a3, ys: a3, i: int, k: int, b0: f32, b1: f32, b2: f32, a1: f32, a2c: f32) -> f32:
+        """One step of controller.LowPassFilter for world i, axis k; its taps (2, n, 6) updated in place."""
+        y = b0 * x_in + b1 * xs[0, i, k] + b2 * xs[1, i, k] - a1 * ys[0, i, k] - a2c * ys[1, i, k]
+        xs[1, i, k] = xs[0, i, k]
+        xs[0, i, k] = x_in
+        ys[1, i, k] = ys[0, i, k]
+        ys[0, i, k] = y
+        return y
 
     @wp.func
     def jac_times(jac: mat67, v: vec7) -> wp.spatial_vector:
@@ -120,12 +129,7 @@ def _kernels(wp):
         # -- the low-pass from the policy's F_ff to 1 kHz (controller.LowPassFilter)
         u = wp.spatial_vector()
         for k in range(6):
-            x_in = f_hold[i, k]
-            y = b0 * x_in + b1 * fx[0, i, k] + b2 * fx[1, i, k] - a1 * fy[0, i, k] - a2c * fy[1, i, k]
-            fx[1, i, k] = fx[0, i, k]
-            fx[0, i, k] = x_in
-            fy[1, i, k] = fy[0, i, k]
-            fy[0, i, k] = y
+            y = lowpass(f_hold[i, k], fx, fy, i, k, b0, b1, b2, a1, a2c)
             u[k] = y
             u_out[i, k] = y
         # -- forward kinematics and the geometric Jacobian (kinematics.ArmKinematics.forward)
@@ -274,12 +278,7 @@ def _kernels(wp):
         for k in range(6):
             v = f_raw[k]
             if sensor_on != 0:
-                y = b0 * v + b1 * sx[0, i, k] + b2 * sx[1, i, k] - a1 * sy[0, i, k] - a2c * sy[1, i, k]
-                sx[1, i, k] = sx[0, i, k]
-                sx[0, i, k] = v
-                sy[1, i, k] = sy[0, i, k]
-                sy[0, i, k] = y
-                v = y
+                v = lowpass(v, sx, sy, i, k, b0, b1, b2, a1, a2c)
             if noise_on != 0:
                 v += noise[i, k] * noise_std[k]
             f[k] = v
@@ -340,15 +339,10 @@ class FusedStep:
         def z(*shape):
             return torch.zeros(*shape, dtype=dt, device=dev)
 
-        old = sim.signals
-        # fixed signal buffers (every step writes them in place); the current values carried over
-        self.buffers = {"f_ext": z(n, 6), "f_ext_raw": z(n, 6), "f_in": z(n, 6), "twist": z(n, 6), "command": z(n, 6),
-                        "f_ff": z(n, 6), "error": z(n, 6), "tcp_pos": z(n, 3), "rot": z(n, 3, 3)}
-        for name, buf in self.buffers.items():
-            buf.copy_(getattr(old, name))
-        from sidiff.sim.core import Signals  # noqa: PLC0415
-
-        sim.signals = Signals(**self.buffers)
+        # fixed contiguous signal buffers (every step writes them in place), holding the current values
+        self.buffers = {f.name: getattr(sim.signals, f.name).clone(memory_format=torch.contiguous_format)
+                        for f in dataclasses.fields(sim.signals)}
+        sim.signals = type(sim.signals)(**self.buffers)
         self.jac = z(n, 6, 7)
         self.chol = z(n, 6, 6)
         self.noise = z(n, 6)
@@ -400,8 +394,6 @@ class FusedStep:
             float(sim.dt), a(sim.f_ext_mean),
         ]
         self._host = dev.type == "cpu"
-        if not math.isfinite(float(sf.max_joint_velocity)):  # pragma: no cover - the config refuses it
-            raise ValueError("safety.max_joint_velocity must be finite")
 
     def pre(self) -> None:
         """Blow-up check, filter and controller: the joint torques of the step (before the physics)."""
@@ -432,25 +424,13 @@ class FusedStep:
         codes = self.bad_code.numpy()
         if not codes.any():
             return
-        sim = self.sim
-        vmax = sim.cfg.safety.max_joint_velocity
         for i in codes.nonzero()[0].tolist():
-            why = "non-finite state" if codes[i] == 1 else f"arm or finger joint speed above {vmax} rad/s"
-            t = float(sim.time[i])
-            sim.blowup_events.append((i, t, why))
-            from sidiff.sim.core import SimulationBlowUp  # noqa: PLC0415
-
-            warnings.warn(f"world {i} blew up at t={t:.3f} s ({why}); reset to its start state",
-                          SimulationBlowUp, stacklevel=5)
+            self.sim._record_blowup(i, finite=codes[i] != 1, stacklevel=6)
 
     def _host_reflexes(self) -> None:
         codes = self.reflex_new.numpy()
         if not codes.any():
             return
         sim = self.sim
-        for i in codes.nonzero()[0].tolist():
-            f = [round(v, 1) for v in sim.signals.f_ext[i].tolist()]
-            qd = [round(v, 2) for v in sim.backend.qd_arm[i].tolist()]
-            why = (f"external wrench {f} beyond its limits" if codes[i] == 1
-                   else f"arm joint speed {qd} beyond its limits")
-            sim.reflex_events.append((i, float(sim.time[i]) - sim.dt, why))
+        for i in codes.nonzero()[0].tolist():  # checked before the kernel advanced the clock
+            sim._record_reflex(i, sim.signals.f_ext[i], force=codes[i] == 1, t=float(sim.time[i]) - sim.dt)

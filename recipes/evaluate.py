@@ -153,9 +153,9 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--fused", action="store_true",
                     help="MuJoCo Warp only: the controller and sensing as two Warp kernels a physics step "
                          "(sidiff.sim.fused)")
-    ap.add_argument("--dither", type=float, default=0.0, metavar="N",
+    ap.add_argument("--dither", type=float, default=None, metavar="N",
                     help="diffusion checkpoints: white noise of this std [N] on F_ff's f_x, f_y every tick "
-                         "(docs/policy.md, \"Dither\"; default 0)")
+                         "(docs/policy.md, \"Dither\"; default: the checkpoint's own; 0: none)")
     ap.add_argument("--out", default="outputs/eval", help="output folder (default outputs/eval)")
     ap.add_argument("--record", type=non_negative_int, default=0, metavar="K",
                     help="save a Rerun recording of the first K trials per method and shape")
@@ -173,8 +173,8 @@ def main(argv: list[str] | None = None) -> dict:
     if args.sampler_levels is not None:
         sampling["levels"] = list(args.sampler_levels)
     try:
-        if check_dither(args.dither) > 0:
-            sampling["dither"] = args.dither
+        if args.dither is not None:
+            sampling["dither"] = check_dither(args.dither)
     except ValueError as exc:
         ap.error(f"--dither: {exc}")
     cuda = str(args.device).startswith("cuda")
@@ -222,8 +222,9 @@ def main(argv: list[str] | None = None) -> dict:
                         "num_envs": args.num_envs, "device": args.device, "backend": args.backend,
                         "code_revision": revision, **({"fused": True} if args.fused else {})}
             old = previous.get(key)
+            run = checkpoint_sampling(method, sampling)  # resolved: a checkpoint's own levels and dither count
             if old is not None and all(old.get(k) == v for k, v in settings.items()) \
-                    and old.get("offsets_m") == offsets.tolist():
+                    and old.get("offsets_m") == offsets.tolist() and old.get("sampler_run") == run:
                 print(f"{key}: kept from {out / 'results.json'} (--resume)")
                 results[key] = old
                 table = _write_results(results, out)
@@ -244,7 +245,6 @@ def main(argv: list[str] | None = None) -> dict:
                             "overflowed_trials": int((res.overflow != 0).sum()), "overflow": res.overflow.tolist(),
                             "engine_flags": res.engine_flags, "engine_overflow": res.engine_overflow.tolist(),
                             "pose_error_rad": res.pose_error.tolist()}
-            run = checkpoint_sampling(method, sampling)
             if run is not None:  # the sampler a diffusion checkpoint ran, its own settings resolved
                 results[key]["sampler_run"] = run
             if res.params is not None:  # a staged teacher's Algorithm 1 draws, trial by trial

@@ -1,7 +1,9 @@
-"""Choose a distilled policy's consistency-sampler levels by evaluation (sidiff.levels; docs/policy.md).
+"""Choose a diffusion checkpoint's execution settings by evaluation: a distilled policy's consistency-sampler
+levels, or (``--dither``) any diffusion policy's dither (sidiff.levels; docs/policy.md).
 
     python recipes/tune_levels.py --checkpoint outputs/runs/cm/last --out outputs/levels_cm            # scan, report
     python recipes/tune_levels.py --checkpoint outputs/runs/cm/last --out outputs/levels_cm --write    # and keep it
+    python recipes/tune_levels.py --checkpoint outputs/runs/ddpm/last --out outputs/dither --dither    # dither 0-4 N
 
 Runs the evaluation protocol with the sampler's levels [top, K] for each candidate K (default 3 6 9 12 18 24
 36 for a 50-step schedule), on a validation seed (default 1000, apart from the seeds 0, 1, 2, ... that
@@ -9,7 +11,9 @@ evaluations use: the choice is not made on the trials that report it), keeps the
 around the best K and prints it. Writes OUT/level_<K>.json per candidate (a re-run resumes: finished
 candidates are read back), OUT/levels.md|csv and OUT/levels.png; ``--write`` sets the checkpoint's own levels
 (``sample_levels`` in its config.json; the weights stay untouched). A scan costs one evaluation per candidate
-(about 4 min per 288 trials on one CPU core).
+(about 4 min per 288 trials on one CPU core for a 2-step student, 8 for the DDPM-50). With ``--dither`` the
+candidates are dithers [N] (default 0 1 2 3 4) run with the checkpoint's own sampler, the files
+OUT/dither_<N>.json, OUT/dither.md|csv|png, and ``--write`` sets the checkpoint's ``dither``.
 """
 
 from __future__ import annotations
@@ -25,17 +29,29 @@ from sidiff.placement import evaluation_grid
 VALIDATION_SEED = 1000
 
 
-def _on_disk(out: Path) -> list[int]:
-    """The levels K of the ``level_<K>.json`` files in ``out``."""
+def _on_disk(out: Path, dither: bool) -> list:
+    """The candidates of the ``level_<K>.json`` (or ``dither_<N>.json``) files in ``out``."""
+    if dither:
+        found = []
+        for p in out.glob("dither_*.json"):
+            try:
+                found.append(float(p.stem.removeprefix("dither_")))
+            except ValueError:
+                continue
+        return found
     names = (p.stem.removeprefix("level_") for p in out.glob("level_*.json"))
     return [int(n) for n in names if n.isdigit()]
 
 
 def main(argv: list[str] | None = None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--checkpoint", required=True, help="a distilled (consistency) checkpoint folder")
+    ap.add_argument("--checkpoint", required=True,
+                    help="a distilled (consistency) checkpoint folder; with --dither any diffusion checkpoint")
     ap.add_argument("--levels", type=non_negative_int, nargs="+", default=None, metavar="K",
                     help="candidate second levels (default: sidiff.levels.default_candidates of the schedule)")
+    ap.add_argument("--dither", type=float, nargs="*", default=None, metavar="N",
+                    help="scan the dither [N] instead of the levels: these candidates (none given: "
+                         "sidiff.levels.DEFAULT_DITHERS, 0 1 2 3 4)")
     ap.add_argument("--seed", type=int, default=VALIDATION_SEED,
                     help=f"seed of the validation trials (default {VALIDATION_SEED}; keep it apart from the "
                          "evaluation's)")
@@ -52,16 +68,38 @@ def main(argv: list[str] | None = None) -> dict:
                          "separates rates about 5 points apart)")
     ap.add_argument("--out", required=True, help="output folder (per-candidate results, table, plot)")
     ap.add_argument("--write", action="store_true",
-                    help="set the chosen levels as the checkpoint's own (its config.json's sample_levels)")
+                    help="set the choice as the checkpoint's own (its config.json's sample_levels, or dither)")
     ap.add_argument("--no-progress", action="store_true", help="no progress bars")
     args = ap.parse_args(argv)
+    dither = args.dither is not None
+    if dither and args.levels is not None:
+        ap.error("--levels and --dither scan two settings: give one")
 
     from sidiff.checkpoint import read_config  # noqa: PLC0415
+    from sidiff.diffusion import check_dither  # noqa: PLC0415
     from sidiff.figures import plot_level_scan  # noqa: PLC0415
-    from sidiff.levels import choose_level, default_candidates, plateau, scan_levels, write_sample_levels  # noqa: PLC0415
+    from sidiff.levels import (  # noqa: PLC0415
+        DEFAULT_DITHERS,
+        choose_level,
+        default_candidates,
+        plateau,
+        scan_dither,
+        scan_levels,
+        write_dither,
+        write_sample_levels,
+    )
 
     cfg = read_config(args.checkpoint)
-    cands = args.levels if args.levels is not None else default_candidates(cfg.steps)
+    top = cfg.steps - 1
+    if dither:
+        try:
+            cands = [check_dither(n) for n in (args.dither or DEFAULT_DITHERS)]
+        except ValueError as exc:
+            ap.error(f"--dither: {exc}")
+        scanner, defaults, name = scan_dither, list(DEFAULT_DITHERS), "dither"
+    else:
+        cands = args.levels if args.levels is not None else default_candidates(cfg.steps)
+        scanner, defaults, name = scan_levels, default_candidates(cfg.steps), "levels"
     extra = {"trials": args.trials}
     if args.distances_mm is not None:
         extra["distances"] = tuple(d * 1e-3 for d in args.distances_mm)
@@ -69,44 +107,57 @@ def main(argv: list[str] | None = None) -> dict:
     offsets = evaluation_grid(protocol=protocol)
     task = config_from_args(TaskConfig, args, base=load_task_config())
     out = Path(args.out)
-    print(f"scanning {len(cands)} second levels {cands} of {args.checkpoint} on {len(offsets)} trials "
+    what = "dithers [N]" if dither else "second levels"
+    print(f"scanning {len(cands)} {what} {cands} of {args.checkpoint} on {len(offsets)} trials "
           f"(seed {args.seed}, {args.shape})", flush=True)
     scan = dict(out=out, seed=args.seed, shape=args.shape, clearance=args.clearance, num_envs=args.num_envs,
                 progress=not args.no_progress, device=args.device, task=task)
-    found = scan_levels(args.checkpoint, cands, offsets, **scan)
-    others = sorted(set(_on_disk(out)) - set(found))  # written by another process (other --levels): read back
+    found = scanner(args.checkpoint, cands, offsets, **scan)
+    others = sorted(set(_on_disk(out, dither)) - set(found))  # written by another process: read back
     if others:
-        found.update(scan_levels(args.checkpoint, others, offsets, **scan))
-    missing = [k for k in default_candidates(cfg.steps) if k not in found]
+        found.update(scanner(args.checkpoint, others, offsets, **scan))
+    missing = [k for k in defaults if k not in found]
     if missing:
         print(f"not scanned yet (default candidates): {missing}", flush=True)
     rates = {k: (r["successes"], r["trials"]) for k, r in found.items()}
     run, chosen = plateau(rates), choose_level(rates)
-    top = cfg.steps - 1
-    lines = ["| levels | success | 95 % interval | avg time, all [s] | reflexes | plateau |",
+    head = "dither [N]" if dither else "levels"
+    lines = [f"| {head} | success | 95 % interval | avg time, all [s] | reflexes | plateau |",
              "|---|---:|---|---:|---:|---|"]
-    csv = ["level,successes,trials,success_rate,ci_low,ci_high,mean_time_s,reflexes,plateau,chosen"]
+    csv = [f"{'dither' if dither else 'level'},successes,trials,success_rate,ci_low,ci_high,mean_time_s,reflexes,"
+           "plateau,chosen"]
     for k in sorted(found):
         r = found[k]
         lo, hi = r["ci95"]
         mark = "chosen" if k == chosen else ("yes" if k in run else "")
-        lines.append(f"| {top}, {k} | {100 * r['success_rate']:.1f} % | [{100 * lo:.1f}, {100 * hi:.1f}] % | "
+        cell = f"{k:g}" if dither else f"{top}, {k}"
+        lines.append(f"| {cell} | {100 * r['success_rate']:.1f} % | [{100 * lo:.1f}, {100 * hi:.1f}] % | "
                      f"{r['mean_time']:.2f} | {r['outcomes'].get('reflex', 0)} | {mark} |")
-        csv.append(f"{k},{r['successes']},{r['trials']},{r['success_rate']:.6f},{lo:.6f},{hi:.6f},"
+        csv.append(f"{k:g},{r['successes']},{r['trials']},{r['success_rate']:.6f},{lo:.6f},{hi:.6f},"
                    f"{r['mean_time']:.4f},{r['outcomes'].get('reflex', 0)},{int(k in run)},{int(k == chosen)}")
     table = "\n".join(lines) + "\n"
-    write_text_atomic(out / "levels.md", table)  # parallel processes may finish together
-    write_text_atomic(out / "levels.csv", "\n".join(csv) + "\n")
-    png = plot_level_scan(rates, chosen, run, out / "levels.png", f"{args.checkpoint}: second level, seed {args.seed}")
-    choice = {"levels": [top, chosen], "plateau": run, "seed": args.seed, "shape": args.shape,
-              "trials": len(offsets), "rates": {str(k): list(v) for k, v in sorted(rates.items())}}
+    write_text_atomic(out / f"{name}.md", table)  # parallel processes may finish together
+    write_text_atomic(out / f"{name}.csv", "\n".join(csv) + "\n")
+    if dither:
+        png = plot_level_scan(rates, chosen, run, out / "dither.png", f"{args.checkpoint}: dither, seed {args.seed}",
+                              xlabel="dither std [N] on f_x, f_y")
+        choice = {"dither": chosen}
+    else:
+        png = plot_level_scan(rates, chosen, run, out / "levels.png",
+                              f"{args.checkpoint}: second level, seed {args.seed}")
+        choice = {"levels": [top, chosen]}
+    choice.update({"plateau": run, "seed": args.seed, "shape": args.shape, "trials": len(offsets),
+                   "rates": {f"{k:g}": list(v) for k, v in sorted(rates.items())}})
     write_json_atomic(out / "choice.json", choice, indent=1)  # parallel processes may finish together
     print(table)
-    print(f"plateau {run}, chosen levels {[top, chosen]}")
-    print(f"table: {out / 'levels.md'}\nplot: {png}\nchoice: {out / 'choice.json'}")
+    print(f"plateau {run}, chosen {name} {choice[name]}")
+    print(f"table: {out / (name + '.md')}\nplot: {png}\nchoice: {out / 'choice.json'}")
     if args.write:
-        f = write_sample_levels(args.checkpoint, [top, chosen], choice)
-        print(f"wrote sample_levels {[top, chosen]} to {f}")
+        if dither:
+            f = write_dither(args.checkpoint, chosen, choice)
+        else:
+            f = write_sample_levels(args.checkpoint, [top, chosen], choice)
+        print(f"wrote {'dither' if dither else 'sample_levels'} {choice[name]} to {f}")
     return choice
 
 

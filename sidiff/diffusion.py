@@ -77,6 +77,10 @@ class DiffusionConfig:
             decreasing from ``steps - 1``, e.g. ``(49, 6)``), used when it is sampled without ``steps`` or
             ``levels``; ``None``: evenly spaced levels of a 2-step sampler, ``(49, 24)``
             (:meth:`ForceDiffusionPolicy.consistency_steps`). Needs ``objective = "consistency"``.
+        dither: the policy's own dither [N], used when it is run without one (:func:`make_actor`): the std
+            of white noise added to the sampled F_ff's f_x and f_y at every tick (docs/policy.md, "Dither");
+            0 (the default, and that of the checkpoints written before the field): none. An execution
+            setting like ``sample_levels``, chosen by evaluation (``recipes/tune_levels.py --dither``).
     """
 
     arch: str = "fc"
@@ -92,6 +96,7 @@ class DiffusionConfig:
     normalization: str = "global"
     objective: str = "ddpm"
     sample_levels: tuple[int, ...] | None = None
+    dither: float = 0.0
 
     def __post_init__(self) -> None:
         if self.arch not in ("fc", "transformer"):
@@ -115,6 +120,7 @@ class DiffusionConfig:
                 raise ValueError(f"sample_levels={self.sample_levels!r} needs objective 'consistency', "
                                  f"got {self.objective!r}")
             object.__setattr__(self, "sample_levels", check_levels(self.sample_levels, self.steps, "sample_levels"))
+        object.__setattr__(self, "dither", check_dither(self.dither))
 
     def to_dict(self) -> dict:
         d = asdict(self)
@@ -122,6 +128,8 @@ class DiffusionConfig:
             del d["sample_levels"]
         else:
             d["sample_levels"] = list(d["sample_levels"])
+        if d["dither"] == 0.0:  # absent, as in the checkpoints written before the field
+            del d["dither"]
         return d
 
 
@@ -636,7 +644,7 @@ class _Dither(nn.Module):
 
 def make_actor(policy: ForceDiffusionPolicy, *, sampler: str | None = None, steps: int | None = None,
                eta: float = 0.0, compile: bool = False, per_trial: tuple[int, float] | None = None, levels=None,
-               triton: str | None = None, dither: float = 0.0):
+               triton: str | None = None, dither: float | None = None):
     """Wrap the policy as a ``TensorDictModule``: in_keys (``observation``, ``mode``) -> ``action``,
     usable as the policy of a ``torchrl.collectors.Collector``. ``sampler``, ``steps``, ``eta`` and
     ``levels`` are those of :meth:`ForceDiffusionPolicy.sample` (default: the policy's own, for a DDPM the
@@ -648,11 +656,12 @@ def make_actor(policy: ForceDiffusionPolicy, *, sampler: str | None = None, step
     only; the same draws from torch's RNG) with the trunk operands in ``"bf16"``, ``"tf32"`` or ``"ieee"``
     float32 (outputs equal to float rounding). ``dither``: the std [N] of white noise added to the sampled
     F_ff's f_x and f_y (E frame) at every call, after the clip to the demonstrated range; drawn from the
-    trial's generator under ``per_trial``, else from torch's RNG (docs/policy.md, "Dither")."""
+    trial's generator under ``per_trial``, else from torch's RNG (docs/policy.md, "Dither"); ``None``: the
+    policy's own (``DiffusionConfig.dither``), 0: none."""
     from tensordict.nn import TensorDictModule  # noqa: PLC0415
 
     check_sampling(sampler, steps, eta, policy.cfg.objective, levels, policy.cfg.steps)  # now, not at a tick
-    dither = check_dither(dither)
+    dither = policy.cfg.dither if dither is None else check_dither(dither)
     in_keys = ["observation", "mode"] if policy.cfg.use_mode else ["observation"]
     own = sampler is None or (sampler == "ddpm" and policy.cfg.objective == "ddpm")
     own_fc_chain = (own and (steps, eta, levels) == (None, 0.0, None) and policy.cfg.objective == "ddpm"

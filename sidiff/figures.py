@@ -174,10 +174,12 @@ def plot_training_curve(rows: list[dict], path: str | Path, curriculum=(), title
     return _save(plt, fig, title, path)
 
 
-def plot_level_scan(rates: dict[int, tuple[int, int]], chosen: int, plateau: list[int], path: str | Path,
-                    title: str = "consistency sampler: second level") -> Path:
-    """Success rate against the consistency sampler's second level K with 95 % Wilson intervals, the plateau
-    (:func:`sidiff.levels.plateau`) shaded and the chosen K marked. ``rates``: {K: (successes, trials)}."""
+def plot_level_scan(rates: dict[float, tuple[int, int]], chosen: float, plateau: list[float], path: str | Path,
+                    title: str = "consistency sampler: second level",
+                    xlabel: str = "second level K (DDPM step index)") -> Path:
+    """Success rate against a scanned setting (the consistency sampler's second level K, or a dither [N])
+    with 95 % Wilson intervals, the plateau (:func:`sidiff.levels.plateau`) shaded and the chosen value
+    marked. ``rates``: {value: (successes, trials)}."""
     from sidiff.evaluation import wilson_interval  # noqa: PLC0415
 
     plt = _plt()
@@ -187,11 +189,12 @@ def plot_level_scan(rates: dict[int, tuple[int, int]], chosen: int, plateau: lis
     lo = [r - 100.0 * c[0] for r, c in zip(rate, ci, strict=True)]
     hi = [100.0 * c[1] - r for r, c in zip(rate, ci, strict=True)]
     fig, ax = plt.subplots(figsize=(5.5, 3.2))
+    half = 0.5 * min((b - a for a, b in zip(ks[:-1], ks[1:], strict=True)), default=1.0)  # half the closest spacing
     if plateau:
-        ax.axvspan(min(plateau) - 0.5, max(plateau) + 0.5, color="tab:green", alpha=0.12, label="plateau")
+        ax.axvspan(min(plateau) - half, max(plateau) + half, color="tab:green", alpha=0.12, label="plateau")
     ax.errorbar(ks, rate, yerr=[lo, hi], fmt="o-", color="tab:blue", capsize=3, label="success (95 % interval)")
-    ax.axvline(chosen, color="tab:red", ls="--", lw=1, label=f"chosen K = {chosen}")
-    ax.set_xlabel("second level K (DDPM step index)")
+    ax.axvline(chosen, color="tab:red", ls="--", lw=1, label=f"chosen {chosen:g}")
+    ax.set_xlabel(xlabel)
     ax.set_ylabel("success rate [%]")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7, loc="lower left")

@@ -1,4 +1,5 @@
-"""Choosing a distilled policy's consistency-sampler levels by evaluation (docs/policy.md, "Choosing the levels").
+"""Choosing a diffusion checkpoint's execution settings by evaluation: a distilled policy's consistency-sampler
+levels (docs/policy.md, "Choosing the levels") and any diffusion policy's dither.
 
 A distilled (consistency) policy's 2-step sampler runs ``a_0 = f(a_top)``, re-noises that estimate to a
 second level ``K`` and returns ``f(a_K)`` (:meth:`sidiff.diffusion.ForceDiffusionPolicy.sample`). How well
@@ -15,27 +16,36 @@ each candidate and keeping the middle of the plateau around the best:
    that does not hang on the noise of one best point;
 3. :func:`write_sample_levels` records the choice in the checkpoint's ``config.json`` (the weights are not
    touched; the scan that chose it goes under ``provenance.sample_levels_scan``).
+
+A diffusion checkpoint's dither (``DiffusionConfig.dither``: white noise of that std [N] on the sampled
+F_ff's f_x and f_y every tick, docs/policy.md, "Dither") is chosen the same way: :func:`scan_dither` over
+the candidates (records ``out/dither_<N>.json``), the same plateau rule, and :func:`write_dither`
+(``provenance.dither_scan``).
 """
 
 from __future__ import annotations
 
 import dataclasses
 import json
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 
 import torch
 
 from sidiff.checkpoint import CheckpointError, read_config, read_meta, verify_weights
 from sidiff.data import write_json_atomic
-from sidiff.diffusion import DiffusionConfig, check_levels
+from sidiff.diffusion import DiffusionConfig, check_dither, check_levels
 from sidiff.evaluation import wilson_interval
 
-__all__ = ["DEFAULT_FRACTIONS", "default_candidates", "plateau", "choose_level", "scan_levels",
-           "write_sample_levels"]
+__all__ = ["DEFAULT_FRACTIONS", "DEFAULT_DITHERS", "default_candidates", "plateau", "choose_level", "scan_levels",
+           "scan_dither", "dither_file", "write_sample_levels", "write_dither"]
 
 #: The default candidates' second levels as fractions of the DDPM steps N (3, 6, 9, 12, 18, 24, 36 for N = 50).
 DEFAULT_FRACTIONS = (0.06, 0.12, 0.18, 0.24, 0.36, 0.48, 0.72)
+
+
+#: The default dither candidates [N] of ``recipes/tune_levels.py --dither`` (0: none, the baseline).
+DEFAULT_DITHERS = (0.0, 1.0, 2.0, 3.0, 4.0)
 
 
 def default_candidates(steps: int) -> list[int]:
@@ -84,6 +94,48 @@ def _verified_meta(path: Path) -> dict:
     return meta
 
 
+def _scan(path: Path, cands: list, sampling_of: Callable[[object], dict], file_of: Callable[[object], str],
+          offsets: torch.Tensor, out: str | Path, seed: int, shape: str, clearance: float | None, num_envs: int,
+          progress: bool, env_kwargs: dict) -> dict:
+    """Evaluate ``path`` under ``sampling_of(c)`` for each candidate ``c`` of ``cands``, each outcome kept in
+    ``out/file_of(c)`` and read back when it is there (from a scan of the same weights, seed, trials and env
+    settings; anything else raises ``ValueError``). Returns {c: record}."""
+    from sidiff.evaluation import run_trials  # noqa: PLC0415  (looked up per call: tests stand it in)
+
+    sha = _verified_meta(path).get("sha256", {}).get("model.safetensors", "unknown")
+    offsets = torch.as_tensor(offsets, dtype=torch.float64).reshape(-1, 2)
+    env = {k: (dataclasses.asdict(v) if dataclasses.is_dataclass(v) else v) for k, v in env_kwargs.items()}
+    env.setdefault("device", "cpu")
+    ident = json.loads(json.dumps({"checkpoint_sha256": sha, "seed": int(seed), "shape": shape,
+                                   "clearance": clearance, "env": env, "offsets_m": offsets.tolist()}, default=str))
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    found: dict = {}
+    for c in cands:
+        f = out / file_of(c)
+        if f.is_file():
+            try:
+                rec = json.loads(f.read_text())
+            except json.JSONDecodeError as exc:
+                raise ValueError(f"{f}: not valid JSON ({exc}); move it away to re-run candidate {c}") from exc
+            differ = [name for name, v in ident.items() if rec.get(name) != v]
+            if differ:
+                raise ValueError(f"{f} is from another scan (these differ: {', '.join(differ)}); give another out "
+                                 "folder or move it away")
+            found[c] = rec
+            continue
+        sampling = sampling_of(c)
+        with torch.no_grad():
+            res = run_trials(str(path), offsets, shape=shape, clearance=clearance, num_envs=num_envs, seed=seed,
+                             progress=progress, sampling=sampling, **env_kwargs)
+        rec = {**ident, **sampling, "successes": int(res.success.sum()), "trials": len(res.success),
+               "success_rate": res.success_rate, "ci95": list(res.interval), "mean_time": res.mean_time,
+               "outcomes": res.outcomes, "success": res.success.tolist()}
+        found[c] = rec
+        write_json_atomic(f, rec)
+    return found
+
+
 def scan_levels(checkpoint: str | Path, candidates: Sequence[int], offsets: torch.Tensor, *, out: str | Path,
                 seed: int, shape: str = "cuboid", clearance: float | None = None, num_envs: int = 16,
                 progress: bool = True, **env_kwargs) -> dict[int, dict]:
@@ -93,9 +145,8 @@ def scan_levels(checkpoint: str | Path, candidates: Sequence[int], offsets: torc
     instead of re-run when it is there (a scan of the same checkpoint weights, seed, trials and env settings
     ``env_kwargs``, :class:`~sidiff.env.PegInHoleEnv`'s ``device``, ``task``, ...: anything else raises
     ``ValueError``). Returns {K: that record}: ``successes``, ``trials``, ``success_rate``, ``ci95``,
-    ``mean_time`` [s], ``outcomes``, ``success`` (per trial), ``levels``."""
-    from sidiff.evaluation import run_trials  # noqa: PLC0415  (looked up per call: tests stand it in)
-
+    ``mean_time`` [s], ``outcomes``, ``success`` (per trial), ``levels``. The checkpoint's own dither
+    applies (:func:`scan_dither` scans that)."""
     path = Path(checkpoint)
     cfg: DiffusionConfig = read_config(path)
     if cfg.objective != "consistency":
@@ -109,37 +160,31 @@ def scan_levels(checkpoint: str | Path, candidates: Sequence[int], offsets: torc
         check_levels([top, k], cfg.steps, "candidate levels")
     if len(set(cands)) != len(cands):
         raise ValueError(f"candidate levels repeat: {cands}")
-    sha = _verified_meta(path).get("sha256", {}).get("model.safetensors", "unknown")
-    offsets = torch.as_tensor(offsets, dtype=torch.float64).reshape(-1, 2)
-    env = {k: (dataclasses.asdict(v) if dataclasses.is_dataclass(v) else v) for k, v in env_kwargs.items()}
-    env.setdefault("device", "cpu")
-    ident = json.loads(json.dumps({"checkpoint_sha256": sha, "seed": int(seed), "shape": shape,
-                                   "clearance": clearance, "env": env, "offsets_m": offsets.tolist()}, default=str))
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    found: dict[int, dict] = {}
-    for k in cands:
-        f = out / f"level_{k}.json"
-        if f.is_file():
-            try:
-                rec = json.loads(f.read_text())
-            except json.JSONDecodeError as exc:
-                raise ValueError(f"{f}: not valid JSON ({exc}); move it away to re-run level {k}") from exc
-            differ = [name for name, v in ident.items() if rec.get(name) != v]
-            if differ:
-                raise ValueError(f"{f} is from another scan (these differ: {', '.join(differ)}); give another out "
-                                 "folder or move it away")
-            found[k] = rec
-            continue
-        with torch.no_grad():
-            res = run_trials(str(path), offsets, shape=shape, clearance=clearance, num_envs=num_envs, seed=seed,
-                             progress=progress, sampling={"levels": [top, k]}, **env_kwargs)
-        rec = {**ident, "levels": [top, k], "successes": int(res.success.sum()), "trials": len(res.success),
-               "success_rate": res.success_rate, "ci95": list(res.interval), "mean_time": res.mean_time,
-               "outcomes": res.outcomes, "success": res.success.tolist()}
-        found[k] = rec
-        write_json_atomic(f, rec)
-    return found
+    return _scan(path, cands, lambda k: {"levels": [top, k]}, lambda k: f"level_{k}.json", offsets, out, seed,
+                 shape, clearance, num_envs, progress, env_kwargs)
+
+
+def dither_file(dither: float) -> str:
+    """The file name of one dither candidate's record: ``dither_<N>.json`` with N [N] in 3 decimals."""
+    return f"dither_{dither:.3f}.json"
+
+
+def scan_dither(checkpoint: str | Path, candidates: Sequence[float], offsets: torch.Tensor, *, out: str | Path,
+                seed: int, shape: str = "cuboid", clearance: float | None = None, num_envs: int = 16,
+                progress: bool = True, **env_kwargs) -> dict[float, dict]:
+    """Evaluate the diffusion checkpoint ``checkpoint`` (DDPM or distilled, each with its own sampler) with
+    each dither [N] of ``candidates`` (0 included: none) on the trials ``offsets`` (T, 2) [m], as
+    :func:`scan_levels` does (records in ``out/dither_<N>.json``, resumed and checked the same way).
+    Returns {N: record}, the record's ``dither`` the candidate."""
+    path = Path(checkpoint)
+    read_config(path)  # a diffusion checkpoint, else CheckpointError names the fault
+    cands = [check_dither(c) for c in candidates]
+    if not cands:
+        raise ValueError("no candidate dithers given")
+    if len({dither_file(c) for c in cands}) != len(cands):
+        raise ValueError(f"candidate dithers repeat (to 3 decimals): {cands}")
+    return _scan(path, cands, lambda n: {"dither": n}, dither_file, offsets, out, seed, shape, clearance, num_envs,
+                 progress, env_kwargs)
 
 
 def write_sample_levels(checkpoint: str | Path, levels: Sequence[int], scan: dict | None = None) -> Path:
@@ -159,4 +204,21 @@ def write_sample_levels(checkpoint: str | Path, levels: Sequence[int], scan: dic
     DiffusionConfig(**policy)  # the whole config still parses
     prov = dict(meta.get("provenance", {}))
     prov["sample_levels_scan"] = {**(scan or {}), "previous": previous}
+    return write_json_atomic(path / "config.json", {**meta, "policy": policy, "provenance": prov}, indent=2)
+
+
+def write_dither(checkpoint: str | Path, dither: float, scan: dict | None = None) -> Path:
+    """Set the diffusion checkpoint ``checkpoint``'s own dither [N] (``policy.dither`` in its
+    ``config.json``, written atomically; the weights and their checksum stay as they are; 0 removes it) and
+    record ``scan`` (what chose it) under ``provenance.dither_scan``, the dither it had before under that
+    record's ``previous``. Returns the config file."""
+    path = Path(checkpoint)
+    meta = _verified_meta(path)
+    policy = dict(meta.get("policy", {}))
+    previous = float(policy.get("dither", 0.0))
+    policy["dither"] = check_dither(dither)
+    cfg = DiffusionConfig(**{**policy, "sample_levels": policy.get("sample_levels")})  # the whole config parses
+    policy = cfg.to_dict()
+    prov = dict(meta.get("provenance", {}))
+    prov["dither_scan"] = {**(scan or {}), "previous": previous}
     return write_json_atomic(path / "config.json", {**meta, "policy": policy, "provenance": prov}, indent=2)

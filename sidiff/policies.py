@@ -162,7 +162,8 @@ def checkpoint_sampling(name: str | Path, sampling: dict | None = None) -> dict 
     cfg = read_config(name)
     steps, eta, levels = s.get("steps"), s.get("eta", 0.0), s.get("levels")
     sampler = check_sampling(s.get("sampler"), steps, eta, cfg.objective, levels, cfg.steps)
-    dither = {"dither": float(s["dither"])} if s.get("dither") else {}
+    own = cfg.dither if s.get("dither") is None else float(s["dither"])  # None: the checkpoint's own
+    dither = {"dither": own} if own > 0 else {}
     if sampler == "consistency":
         return {"sampler": sampler, "levels": consistency_levels(cfg, steps, levels), **dither}
     if sampler == "ddim":
@@ -208,7 +209,7 @@ def make_policy(name: str | Path, env, *, seed: int = 0, sampling: dict | None =
         if sampling.get("compile") or sampling.get("triton"):  # one built chain per checkpoint and device, reused
             # (a per-trial actor too: its generators restart at every numbered trial's first tick)
             key = (str(Path(name).resolve()), str(env.device), (Path(name) / "model.safetensors").stat().st_mtime_ns,
-                   per, repr(sorted(sampling.items())))
+                   (Path(name) / "config.json").stat().st_mtime_ns, per, repr(sorted(sampling.items())))
             if key not in _COMPILED:
                 policy, _ = load_checkpoint(name, device=env.device)
                 _COMPILED[key] = make_actor(policy.eval(), per_trial=per, **sampling)

@@ -1,5 +1,6 @@
-"""Choosing a distilled policy's consistency levels: the plateau rule, the scan's resume and its checks, and
-writing the choice into a checkpoint."""
+"""Choosing a diffusion checkpoint's execution settings (a distilled policy's consistency levels, any
+policy's dither): the plateau rule, the scan's resume and its checks, and writing the choice into a
+checkpoint."""
 
 from __future__ import annotations
 
@@ -12,7 +13,15 @@ import torch
 
 from sidiff.checkpoint import CheckpointError, load_checkpoint, read_meta, save_checkpoint
 from sidiff.diffusion import DiffusionConfig, ForceDiffusionPolicy
-from sidiff.levels import choose_level, default_candidates, plateau, scan_levels, write_sample_levels
+from sidiff.levels import (
+    choose_level,
+    default_candidates,
+    plateau,
+    scan_dither,
+    scan_levels,
+    write_dither,
+    write_sample_levels,
+)
 
 RECIPES = Path(__file__).resolve().parents[1] / "recipes"
 
@@ -133,3 +142,104 @@ def test_atomic_writes_leave_the_old_file_or_the_new_one(tmp_path):
         write_json_atomic(j, {"levels": object()})
     assert json.loads(j.read_text()) == {"levels": [49, 6]}
     assert sorted(p.name for p in tmp_path.iterdir()) == ["choice.json", "levels.md"]  # no temporary left
+
+
+def test_a_checkpoints_own_dither_is_written_read_and_used_unless_overridden(tmp_path):
+    """write_dither sets the config only; make_actor and checkpoint_sampling take it as the default, an
+    explicit dither (0 included) overrides it; a bad one is refused by name and the file left as it was."""
+    from tensordict import TensorDict
+
+    from sidiff.diffusion import make_actor
+    from sidiff.policies import checkpoint_sampling
+
+    torch.manual_seed(0)
+    ckpt = tmp_path / "ddpm"
+    save_checkpoint(ckpt, ForceDiffusionPolicy(DiffusionConfig(hidden_dim=32)))
+    assert "dither" not in read_meta(ckpt)["policy"]  # 0: absent, as in the checkpoints written before it
+    assert checkpoint_sampling(ckpt) == {"sampler": "ddpm", "steps": 50}
+    weights = (ckpt / "model.safetensors").read_bytes()
+    write_dither(ckpt, 2.0, {"seed": 1000, "plateau": [1.0, 2.0, 3.0]})
+    meta = read_meta(ckpt)
+    assert meta["policy"]["dither"] == 2.0 and (ckpt / "model.safetensors").read_bytes() == weights
+    assert meta["provenance"]["dither_scan"] == {"seed": 1000, "plateau": [1.0, 2.0, 3.0], "previous": 0.0}
+    pol = load_checkpoint(ckpt)[0].eval()
+    assert pol.cfg.dither == 2.0
+    assert checkpoint_sampling(ckpt) == {"sampler": "ddpm", "steps": 50, "dither": 2.0}
+    assert checkpoint_sampling(ckpt, {"dither": 0.0}) == {"sampler": "ddpm", "steps": 50}
+    assert checkpoint_sampling(ckpt, {"dither": 1.5})["dither"] == 1.5
+    n = 256
+    td = TensorDict({"observation": torch.randn(n, 36), "mode": torch.zeros(n, 1, dtype=torch.long),
+                     "trial": torch.arange(n).reshape(n, 1), "time": torch.zeros(n, 1)}, [n])
+    own = make_actor(pol, per_trial=(3, 0.01))(td.clone())["action"]
+    explicit = make_actor(pol, per_trial=(3, 0.01), dither=2.0)(td.clone())["action"]
+    off = make_actor(pol, per_trial=(3, 0.01), dither=0.0)(td.clone())["action"]
+    assert torch.equal(own, explicit) and not torch.equal(own, off)
+    assert 1.7 < float((own[:, :2] - off[:, :2]).std()) < 2.3 and torch.equal(own[:, 2:], off[:, 2:])
+    text = (ckpt / "config.json").read_text()
+    with pytest.raises(ValueError, match="dither must be a finite number of newtons >= 0, got -1.0"):
+        write_dither(ckpt, -1.0)
+    assert (ckpt / "config.json").read_text() == text
+    with pytest.raises(ValueError, match="dither must be .* got nan"):
+        DiffusionConfig(dither=float("nan"))
+    write_dither(ckpt, 0.0)
+    assert "dither" not in read_meta(ckpt)["policy"]
+    assert read_meta(ckpt)["provenance"]["dither_scan"]["previous"] == 2.0
+
+
+def test_dither_scan_runs_each_candidate_once_and_refuses_repeats(tmp_path, monkeypatch):
+    """scan_dither hands each candidate to run_trials as the sampling's dither, keeps its record and reads it
+    back on a re-run (run_trials stood in: what is scanned, not the simulation, is under test here)."""
+    import sidiff.evaluation as evaluation
+
+    ckpt = _student(tmp_path / "s")
+    offsets = torch.tensor([[0.002, 0.0], [0.0, 0.003]])
+    seen = []
+
+    class _Res:
+        def __init__(self, ok):
+            self.success = torch.tensor(ok)
+            self.success_rate = float(self.success.float().mean())
+            self.interval = (0.0, 1.0)
+            self.mean_time = 1.0
+            self.outcomes = {"success": int(self.success.sum())}
+
+    def fake(path, offs, *, sampling, **kw):
+        seen.append(sampling)
+        return _Res([True, sampling["dither"] > 0])
+
+    monkeypatch.setattr(evaluation, "run_trials", fake)
+    found = scan_dither(ckpt, [0, 2.0], offsets, out=tmp_path / "o", seed=1000)
+    assert seen == [{"dither": 0.0}, {"dither": 2.0}]
+    assert {k: v["successes"] for k, v in found.items()} == {0.0: 1, 2.0: 2}
+    assert json.loads((tmp_path / "o" / "dither_2.000.json").read_text())["dither"] == 2.0
+    scan_dither(ckpt, [2.0, 0.0], offsets, out=tmp_path / "o", seed=1000)
+    assert len(seen) == 2  # read back, not re-run
+    with pytest.raises(ValueError, match=r"repeat \(to 3 decimals\): \[1.0, 1.0\]"):
+        scan_dither(ckpt, [1.0, 1.0], offsets, out=tmp_path / "o", seed=0)
+    with pytest.raises(ValueError, match="dither must be a finite number of newtons >= 0, got -2"):
+        scan_dither(ckpt, [-2], offsets, out=tmp_path / "o", seed=0)
+    with pytest.raises(ValueError, match="dither_2.000.json is from another scan"):
+        scan_dither(ckpt, [2.0], offsets, out=tmp_path / "o", seed=7)
+
+
+@pytest.mark.slow
+def test_tune_levels_recipe_scans_the_dither_and_writes_it(tmp_path, capsys):
+    """--dither on a DDPM checkpoint, two candidates on one short trial each: the records, table and plot,
+    and --write setting the checkpoint's dither; --levels with --dither is refused."""
+    torch.manual_seed(0)
+    ckpt = tmp_path / "ddpm"
+    save_checkpoint(ckpt, ForceDiffusionPolicy(DiffusionConfig(hidden_dim=32)))
+    common = ["--checkpoint", str(ckpt), "--dither", "0", "2", "--regions", "1", "--distances-mm", "2",
+              "--trials", "1", "--max-time", "0.05", "--num-envs", "1", "--out", str(tmp_path / "scan"),
+              "--no-progress"]
+    choice = _recipe("tune_levels").main([*common, "--write"])
+    assert choice["dither"] in (0.0, 2.0) and choice["rates"].keys() == {"0", "2"}
+    for name in ("dither_0.000.json", "dither_2.000.json", "dither.md", "dither.csv", "choice.json"):
+        assert (tmp_path / "scan" / name).is_file(), name
+    assert (tmp_path / "scan" / "dither.png").stat().st_size > 1000
+    assert "| 2 |" in (tmp_path / "scan" / "dither.md").read_text()
+    assert read_meta(ckpt)["policy"].get("dither", 0.0) == choice["dither"]
+    assert "wrote dither" in capsys.readouterr().out
+    with pytest.raises(SystemExit):
+        _recipe("tune_levels").main([*common, "--levels", "6"])
+    assert "--levels and --dither scan two settings" in capsys.readouterr().err

@@ -337,6 +337,11 @@ def test_the_shipped_distilled_checkpoint_is_its_teachers_network_with_its_own_s
     own = student.pop("sample_levels", None)  # the student's own consistency levels, where chosen
     assert {**student, "objective": "ddpm"} == teacher.cfg.to_dict()
     assert own == ([49, 6] if teacher_name == "sidiff-cuboid-offaxis" else None)
+    # the off-axis pair's own dither, chosen for each on the validation seed (docs/policy.md, "Dither")
+    expected = 3.0 if teacher_name == "sidiff-cuboid-offaxis" else 0.0
+    assert pol.cfg.dither == teacher.cfg.dither == expected
+    if expected:
+        assert meta["provenance"]["dither_scan"]["seed"] == 1000 == teacher_meta["provenance"]["dither_scan"]["seed"]
     assert torch.equal(pol.act_mean, teacher.act_mean) and torch.equal(pol.obs_std, teacher.obs_std)
     assert policy_schedule(CHECKPOINTS / name) == "two_stage"
     td = TensorDict({"observation": torch.randn(2, 36), "mode": torch.tensor([[0], [1]])}, [2])

@@ -137,8 +137,8 @@ def test_main_job_evaluates_the_shipped_checkpoint(tmp_path):
                                   "--max-time", "0.3", "--num-envs", "1", "--record", "1", "--out", str(tmp_path),
                                   "--no-progress"])
     assert res["ours/cuboid"]["trials"] == 1 and res["ours/cuboid"]["source"] == str(ckpt)
-    # its own sampler: two consistency steps at levels 49 and 6 (its config's sample_levels)
-    assert res["ours/cuboid"]["sampler_run"] == {"sampler": "consistency", "levels": [49, 6]}
+    # its own sampler: two consistency steps at levels 49 and 6 (its config's sample_levels), dithered at 3 N
+    assert res["ours/cuboid"]["sampler_run"] == {"sampler": "consistency", "levels": [49, 6], "dither": 3.0}
     paper_row = "| cuboid | 0.1 | ours | paper | 24/24 | 23/24 | 23/24 | 22/24 | 95.8 |"
     assert paper_row in (tmp_path / "table1.md").read_text()
     assert (tmp_path / "heatmap_ours_cuboid.png").stat().st_size > 1000

@@ -97,12 +97,15 @@ def _table2(out: Path, demos: Path, demos_d: Path) -> list[Step]:
                                                 "60", "--seed", "2", *distill_flags, "--device", "cuda",
                                                 "--no-progress"),
                          f"Table II, {name}: its 2-step student, distilled as the shipped one"))
-    for kind, suffix, extra in (("ddpm", "", ()), ("student", "_cm", ("--sampler-levels", "49", "6"))):
+    for kind, suffix, extra in (("ddpm", "", ()), ("student", "_cm", ("--sampler-levels", "49", "6")),
+                                ("ddpm-dither", "", ("--dither", "3")),
+                                ("student-dither", "_cm", ("--sampler-levels", "49", "6", "--dither", "3"))):
         methods = [a for name, *_ in _TABLE2 for a in ("--method", f"{name}={runs / f't2_{name}{suffix}' / 'last'}")]
         plan.append(Step(f"t2-eval-{kind}", ("recipes/evaluate.py", "--device", "cuda", "--num-envs", "288",
                                              "--trials", "9", *methods, *extra, "--out", str(out / f"eval_t2_{kind}"),
                                              "--no-progress"),
-                         f"Table II: the four {kind} variants on the cuboid, 288 trials each"))
+                         f"Table II: the four {kind} variants on the cuboid, 288 trials each (-dither: at the "
+                         "shipped pair's 3 N, docs/policy.md)"))
     return plan
 
 

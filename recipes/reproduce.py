@@ -34,6 +34,7 @@ from pathlib import Path
 
 from sidiff.cli import positive_int, run_recipe
 from sidiff.data import write_json_atomic, write_text_atomic
+from sidiff.diffusion import check_dither
 
 HERE = Path(__file__).resolve().parent
 
@@ -121,8 +122,17 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--tune-levels", action="store_true",
                     help="with --distill: choose the distilled sampler's second level on validation trials "
                          "(recipes/tune_levels.py, seed SEED + 1000) and write it into its checkpoint")
+    ap.add_argument("--dither", type=float, default=0.0, metavar="N",
+                    help="train 'ours' and the Table II variants with this dither [N] as their own (train.py "
+                         "--dither; 'ours-distilled' inherits it; docs/policy.md, \"Dither\"): every evaluation "
+                         "of them runs dithered. The TacDiffusion baseline keeps none. Default 0; the shipped "
+                         "pair's, chosen on validation trials, is 3")
     ap.add_argument("--no-progress", action="store_true", help="no progress bars in any stage")
     args = ap.parse_args(argv)
+    try:
+        check_dither(args.dither)
+    except ValueError as exc:
+        ap.error(f"--dither: {exc}")
     if args.tune_levels and not args.distill:
         ap.error("--tune-levels chooses the levels of the distilled policy: add --distill")
     p = PRESETS[args.preset]
@@ -144,6 +154,7 @@ def main(argv: list[str] | None = None) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     write_json_atomic(out / "preset.json", {"preset": args.preset, "seed": args.seed, "device": args.device,
                                                  "regions": args.regions, "distances_mm": args.distances_mm,
+                                                 "dither": args.dither,
                                                  **dataclasses.asdict(p)}, indent=1)
     learned = [m for m in (*p.methods, *p.ablations) if m in _TRAINING]
     buffers = {_TRAINING[m][0] for m in learned}
@@ -161,9 +172,10 @@ def main(argv: list[str] | None = None) -> dict:
         if "train" in args.stages:
             for m in learned:
                 buf, extra = _TRAINING[m]
+                dither = ["--dither", f"{args.dither:g}"] if args.dither > 0 and m != "tacdiffusion" else []
                 _run([str(HERE / "train.py"), "--data", str(out / buf), "--out", str(out / "runs" / m),
                       "--epochs", str(epochs), "--batch-size", str(p.batch_size), "--seed", str(args.seed),
-                      "--device", args.device, *extra, *quiet], log)
+                      "--device", args.device, *extra, *dither, *quiet], log)
             if DISTILLED in p.methods:
                 _run([str(HERE / "distill.py"), "--teacher", str(out / "runs" / "ours" / "last"), "--data",
                       str(out / "demos_r"), "--out", str(out / "runs" / DISTILLED), "--epochs", str(p.distill_epochs),

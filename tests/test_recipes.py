@@ -99,11 +99,19 @@ def test_evaluate_recipe_keeps_what_a_cut_run_finished_and_resumes(tmp_path):
         ev.main([*argv, "--resume"])
 
 
+def test_reproduce_refuses_a_bad_dither(capsys):
+    with pytest.raises(SystemExit) as e:
+        _load("reproduce").main(["--dither", "nan", "--stages", "report"])
+    assert e.value.code == 2 and "--dither: dither must be a finite number of newtons >= 0, got nan" in \
+        capsys.readouterr().err
+
+
 @pytest.mark.slow
 def test_reproduce_recipe_chains_and_resumes(tmp_path, capfd):
     argv = ["--preset", "quick", "--out", str(tmp_path), "--search-trials", "4", "--insertion-trials", "2",
             "--epochs", "1", "--trials", "1", "--regions", "1", "--distances-mm", "2", "--max-time", "2.0",
-            "--forge", "--rl-iterations", "2", "--distill", "--distill-epochs", "1", "--tune-levels", "--no-progress"]
+            "--forge", "--rl-iterations", "2", "--distill", "--distill-epochs", "1", "--tune-levels", "--dither", "3",
+            "--no-progress"]
     written = _load("reproduce").main(argv)
     err = capfd.readouterr().err
     assert "%|" not in err  # --no-progress reached every stage: no tqdm bar anywhere
@@ -115,6 +123,10 @@ def test_reproduce_recipe_chains_and_resumes(tmp_path, capfd):
     assert chosen["seed"] == 1000 and distilled["policy"]["sample_levels"] == chosen["levels"]
     ev = json.loads((tmp_path / "eval" / "ours-distilled_cuboid_0.1" / "results.json").read_text())
     assert ev["ours-distilled/cuboid"]["sampler_run"]["levels"] == chosen["levels"]  # evaluated at its levels
+    # --dither 3: "ours" trained with it as its own, the student inherits it, both evaluations run dithered
+    assert distilled["policy"]["dither"] == 3.0 and ev["ours-distilled/cuboid"]["sampler_run"]["dither"] == 3.0
+    ours = json.loads((tmp_path / "eval" / "ours_cuboid_0.1" / "results.json").read_text())["ours/cuboid"]
+    assert ours["sampler_run"] == {"sampler": "ddpm", "steps": 50, "dither": 3.0}
     assert "| cuboid | 0.1 | forge | sim |" in table  # the FORGE baseline trained (PPO) and evaluated
     assert "| cuboid | 0.1 | forge | paper | 23/24 | 23/24 | 23/24 | 19/24 | 91.7 |" in table
     assert json.loads((tmp_path / "runs" / "forge" / "last" / "config.json").read_text())["train"]["iteration"] == 2
@@ -401,7 +413,7 @@ def test_gpu_rows_steps_name_flags_their_recipes_accept_and_resume_by_step(tmp_p
     data, data_d = tmp_path / "demos", tmp_path / "demos_d"
     data.mkdir()
     plan = rows.steps(tmp_path / "out", data, data_d)
-    assert len({s.name for s in plan}) == len(plan) == 46
+    assert len({s.name for s in plan}) == len(plan) == 48
     real = argparse.ArgumentParser.parse_args
 
     def parse_only(self, args=None, namespace=None):
@@ -415,8 +427,10 @@ def test_gpu_rows_steps_name_flags_their_recipes_accept_and_resume_by_step(tmp_p
                 _load(Path(s.argv[0]).stem).main(list(s.argv[1:]))
             checked.append((s.name, got.value.args[0]))
     monkeypatch.setattr(argparse.ArgumentParser, "parse_args", real)
-    assert len(checked) == 42
+    assert len(checked) == 44
     ns = dict(checked)
+    assert ns["t2-eval-ddpm-dither"].dither == 3.0 and ns["t2-eval-ddpm"].dither is None  # the checkpoint's own
+    assert ns["t2-eval-student-dither"].sampler_levels == [49, 6] and ns["t2-eval-student-dither"].dither == 3.0
     assert ns["forge-train"].device == "cuda" and ns["forge-train"].num_envs == 4096
     assert ns["forge-eval-01"].method == [f"forge={ns['forge-train'].out}/last"] and ns["forge-eval-02"].resume
     assert ns["forge-eval-01"].shape == ns["blowups-01"].shape and ns["forge-eval-02"].clearance == 0.0002

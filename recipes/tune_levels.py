@@ -31,16 +31,14 @@ VALIDATION_SEED = 1000
 
 def _on_disk(out: Path, dither: bool) -> list:
     """The candidates of the ``level_<K>.json`` (or ``dither_<N>.json``) files in ``out``."""
-    if dither:
-        found = []
-        for p in out.glob("dither_*.json"):
-            try:
-                found.append(float(p.stem.removeprefix("dither_")))
-            except ValueError:
-                continue
-        return found
-    names = (p.stem.removeprefix("level_") for p in out.glob("level_*.json"))
-    return [int(n) for n in names if n.isdigit()]
+    prefix, parse = ("dither_", float) if dither else ("level_", int)
+    found = []
+    for p in out.glob(f"{prefix}*.json"):
+        try:
+            found.append(parse(p.stem.removeprefix(prefix)))
+        except ValueError:  # another file of that prefix
+            continue
+    return found
 
 
 def main(argv: list[str] | None = None) -> dict:

@@ -187,6 +187,14 @@ def scan_dither(checkpoint: str | Path, candidates: Sequence[float], offsets: to
                  progress, env_kwargs)
 
 
+def _write_policy(path: Path, meta: dict, policy: dict, scan_key: str, scan: dict | None, previous) -> Path:
+    """Write ``path/config.json`` atomically with ``meta``'s policy section replaced by ``policy`` (checked:
+    the whole config must still parse) and ``scan`` plus ``previous`` under ``provenance.<scan_key>``."""
+    DiffusionConfig(**policy)  # the whole config still parses
+    prov = {**meta.get("provenance", {}), scan_key: {**(scan or {}), "previous": previous}}
+    return write_json_atomic(path / "config.json", {**meta, "policy": policy, "provenance": prov}, indent=2)
+
+
 def write_sample_levels(checkpoint: str | Path, levels: Sequence[int], scan: dict | None = None) -> Path:
     """Set the consistency checkpoint ``checkpoint``'s own levels (``policy.sample_levels`` in its
     ``config.json``, written atomically; the weights and their checksum stay as they are) and record ``scan``
@@ -201,10 +209,7 @@ def write_sample_levels(checkpoint: str | Path, levels: Sequence[int], scan: dic
     checked = check_levels([int(k) for k in levels], int(policy.get("steps", 0)), "sample_levels")
     previous = policy.get("sample_levels")
     policy["sample_levels"] = list(checked)
-    DiffusionConfig(**policy)  # the whole config still parses
-    prov = dict(meta.get("provenance", {}))
-    prov["sample_levels_scan"] = {**(scan or {}), "previous": previous}
-    return write_json_atomic(path / "config.json", {**meta, "policy": policy, "provenance": prov}, indent=2)
+    return _write_policy(path, meta, policy, "sample_levels_scan", scan, previous)
 
 
 def write_dither(checkpoint: str | Path, dither: float, scan: dict | None = None) -> Path:
@@ -215,10 +220,7 @@ def write_dither(checkpoint: str | Path, dither: float, scan: dict | None = None
     path = Path(checkpoint)
     meta = _verified_meta(path)
     policy = dict(meta.get("policy", {}))
-    previous = float(policy.get("dither", 0.0))
-    policy["dither"] = check_dither(dither)
-    cfg = DiffusionConfig(**{**policy, "sample_levels": policy.get("sample_levels")})  # the whole config parses
-    policy = cfg.to_dict()
-    prov = dict(meta.get("provenance", {}))
-    prov["dither_scan"] = {**(scan or {}), "previous": previous}
-    return write_json_atomic(path / "config.json", {**meta, "policy": policy, "provenance": prov}, indent=2)
+    previous = float(policy.pop("dither", 0.0))
+    if check_dither(dither) > 0:
+        policy["dither"] = float(dither)
+    return _write_policy(path, meta, policy, "dither_scan", scan, previous)

@@ -15,16 +15,21 @@ def _env(graph: str, n: int = 8, **kwargs):
 
 
 def _rigid_grasp():
-    """The scene with the peg rigid in the hand and no pose errors: fewer contact modes, so float32
-    reorderings between a graph and an eager run stay at their own size instead of being amplified by the
-    peg's tilt (a grasp tilt error needs the compliant grasp: refused otherwise)."""
+    """The scene with the peg rigid in the hand, no pose errors and no sensor noise: fewer contact modes, so
+    float32 reorderings between a graph and an eager run stay at their own size instead of being amplified
+    by the peg's tilt (a grasp tilt error needs the compliant grasp: refused otherwise).
+
+    The noise is off because on CUDA it is drawn from the device's one RNG (docs/physics.md): two envs
+    stepped in turn draw different samples, which alone puts 0.6-0.8 N between their observations
+    (0.2 N std a sample; measured on an H200, 2026-12-24)."""
     import dataclasses
 
     from sidiff.config import PoseErrorConfig, load_scene_config
 
     cfg = load_scene_config()
     return dataclasses.replace(cfg, robot=dataclasses.replace(cfg.robot, grasp_stiffness=0.0),
-                               pose_error=PoseErrorConfig())
+                               pose_error=PoseErrorConfig(),
+                               sensor=dataclasses.replace(cfg.sensor, force_noise=0.0, torque_noise=0.0))
 
 
 def _no_pose_errors():

@@ -110,6 +110,24 @@ def test_blow_up_is_flagged_and_restored(sim):
     assert sim.blowup_events[-1][0] == 1 if sim.device.type == "cpu" else not sim.blowup_events
 
 
+def test_a_turned_hole_jams_an_aligned_push(sim):
+    """The hole's yaw reaches the collision on every backend: a peg pushed straight down enters the square
+    hole and jams in one turned 0.5 deg (about 0.1 deg fits the cuboid at 0.1 mm). On MuJoCo Warp the world
+    body's geoms keep the world poses of the first forward pass, so the reset writes them (until
+    2026-12-24 it wrote only the model's, and every turned or tilted hole there collided as if square)."""
+    err = torch.zeros(2, 5, dtype=torch.float64)
+    err[1, 4] = np.radians(0.5)
+    sim.reset(torch.zeros(2, 2, dtype=torch.float64), pose_error=err.to(sim.dtype))
+    f = torch.zeros(2, 6, dtype=sim.dtype)
+    f[:, 2] = -7.0
+    for _ in range(60):  # 0.6 s: Eq. 2's spring (K_z 524 N/m about the start) and the joint friction
+        sim.policy_step(f)  # hold the square world's peg about 8 mm deep on both backends
+    depth = sim.depth().double()
+    assert float(depth[0]) > 7e-3, depth             # square: in [m]
+    assert 2e-3 < float(depth[1]) < 5.5e-3, depth    # turned: stuck in the chamfer, about 4 mm
+    sim.reset(OFFSETS)                             # the module's sim back to square holes
+
+
 def test_trajectories_agree_across_backends():
     """The same trial on both backends: float32 vs float64 and MuJoCo Warp's 1 ms old bias torque keep
     them apart by a fraction of a millimetre, not by a contact mode."""

@@ -40,7 +40,7 @@ import numpy as np
 import torch
 
 __all__ = ["PhysicsBackend", "BACKENDS", "make_mujoco_solver", "mj_dof_indices", "finger_slice",
-           "canonical_dof_order", "quat_multiply", "quat_rotate", "hole_geom_poses", "hole_geom_ids",
+           "canonical_dof_order", "quat_multiply", "quat_rotate", "quat_to_matrix", "hole_geom_poses", "hole_geom_ids",
            "warp_capacities"]
 
 #: Names of the implemented backends.
@@ -185,6 +185,15 @@ def quat_rotate(q: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
     w, u = q[..., :1], q[..., 1:]
     t = 2.0 * torch.cross(u, v, dim=-1)
     return v + w * t + torch.cross(u, t, dim=-1)
+
+
+def quat_to_matrix(q: torch.Tensor) -> torch.Tensor:
+    """Rotation matrices (..., 3, 3) of unit quaternions ``q`` (..., 4) (w, x, y, z)."""
+    w, x, y, z = q.unbind(-1)
+    return torch.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
+                        2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
+                        2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+                       dim=-1).reshape(*q.shape[:-1], 3, 3)
 
 
 def hole_geom_poses(pos0: torch.Tensor, quat0: torch.Tensor, quat: torch.Tensor,

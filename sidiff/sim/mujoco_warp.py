@@ -29,6 +29,7 @@ from sidiff.sim.backend import (
     hole_geom_poses,
     make_mujoco_solver,
     mj_dof_indices,
+    quat_to_matrix,
     raise_epa_horizon,
     warp_capacities,
     warp_epa_horizon,
@@ -131,6 +132,11 @@ class MujocoWarpBackend(PhysicsBackend):
         self._hole = torch.tensor(hole_geom_ids(self.mj_model), dtype=torch.long, device=self.device)
         self._t_geom_pos = to_t(mjw.geom_pos).view(n, -1, 3)
         self._t_geom_quat = to_t(mjw.geom_quat).view(n, -1, 4)
+        # ... and the world-frame poses the collision reads: MuJoCo Warp's kinematics does not recompute the
+        # world body's geoms (they keep the poses of the first forward pass), so a turned hole is written into
+        # the data too (world body at the origin: world pose = model pose)
+        self._t_geom_xpos = to_t(data.geom_xpos).view(n, -1, 3)
+        self._t_geom_xmat = to_t(data.geom_xmat).view(n, -1, 3, 3)
         self._hole_pos0 = self._t_geom_pos[0, self._hole].to(torch.float64).clone()
         self._hole_quat0 = self._t_geom_quat[0, self._hole].to(torch.float64).clone()
         self._pivot = torch.tensor(cfg.hole.position, dtype=torch.float64, device=self.device)
@@ -230,6 +236,9 @@ class MujocoWarpBackend(PhysicsBackend):
         idx = self._hole
         self._t_geom_pos[:, idx] = torch.where(m, pos.to(self.dtype), self._t_geom_pos[:, idx])
         self._t_geom_quat[:, idx] = torch.where(m, qq.to(self.dtype), self._t_geom_quat[:, idx])
+        self._t_geom_xpos[:, idx] = torch.where(m, pos.to(self.dtype), self._t_geom_xpos[:, idx])
+        self._t_geom_xmat[:, idx] = torch.where(m[..., None], quat_to_matrix(qq).to(self.dtype),
+                                                self._t_geom_xmat[:, idx])
 
     def qpos(self) -> np.ndarray:
         return self._t_q.detach().cpu().numpy().astype(np.float64)

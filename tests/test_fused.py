@@ -1,5 +1,5 @@
 """The fused step (two Warp kernels a physics step, sidiff.sim.fused) against the torch step, on Warp's CPU
-device (slow: four worlds). Same equations in float32: eight ticks agree to round-off; blow-ups and reflexes are
+device (slow: four worlds). Same equations in float32: seven ticks agree to round-off; blow-ups and reflexes are
 flagged and recorded as the torch step does."""
 
 import pytest
@@ -11,7 +11,9 @@ pytestmark = pytest.mark.slow
 
 OFFSETS = torch.tensor([[0.002, 0.0], [0.0, -0.003], [0.001, 0.001], [0.0, 0.0]])
 POSE_ERROR = torch.tensor([[0.005, -0.004, 0.002, 0.001, 0.003]] * 4)
-#: float32 round-off allowed over eight 10-step ticks: wrenches [N, N m], twists, poses [m, rad]
+#: float32 round-off allowed over seven 10-step ticks: wrenches [N, N m], twists, poses [m, rad]. Later a contact
+#: event amplifies the round-off into a different contact mode (the turned hole's wedging at tick 7, a square
+#: hole's at tick 4: up to 7 N of raw wrench apart), so the comparison ends before it
 TOL = {"f_ext": 2e-3, "f_ext_raw": 2e-2, "f_in": 2e-3, "command": 2e-3, "f_ff": 1e-6, "twist": 1e-5,
        "error": 1e-6, "tcp_pos": 1e-6, "rot": 1e-6}
 
@@ -37,7 +39,7 @@ def test_fused_step_agrees_with_the_torch_step():
     f = _push()
     buffers = {name: getattr(fused_sim.signals, name) for name in TOL}
     touched = 0.0
-    for tick in range(8):  # a peg reaches the board in the third tick
+    for tick in range(7):  # a peg reaches the board in the fourth tick
         a, b = torch_sim.policy_step(f), fused_sim.policy_step(f)
         touched = max(touched, float(a.f_ext_raw[:, 2].max()))
         for name, tol in TOL.items():

@@ -30,7 +30,7 @@ from torchrl.envs import Transform
 from sidiff import layout as L
 from sidiff.kinematics import panda_urdf_path
 from sidiff.shapes import convex_hull_triangles, hole_wall_pieces, peg_polygon
-from sidiff.sim.backend import quat_rotate
+from sidiff.sim.backend import quat_to_matrix
 
 __all__ = ["EpisodeRecorder", "RerunRecorder"]
 
@@ -40,8 +40,7 @@ _VEL6 = ("x", "y", "z", "wx", "wy", "wz")
 
 def _quat_matrix(q) -> np.ndarray:
     """Rotation matrix (3, 3) of a unit quaternion ``q`` (w, x, y, z): its columns are the turned axes."""
-    q = torch.as_tensor(np.asarray(q, dtype=np.float64))
-    return quat_rotate(q.expand(3, 4), torch.eye(3, dtype=torch.float64)).T.numpy()
+    return quat_to_matrix(torch.as_tensor(np.asarray(q, dtype=np.float64))).numpy()
 
 
 def _urdf_visuals() -> dict[str, tuple[Path, np.ndarray]]:

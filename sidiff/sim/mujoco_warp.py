@@ -232,13 +232,12 @@ class MujocoWarpBackend(PhysicsBackend):
     def set_hole_pose(self, quat: torch.Tensor, mask: torch.Tensor) -> None:
         pos, qq = hole_geom_poses(self._hole_pos0, self._hole_quat0, quat.to(self.device, torch.float64),
                                   self._pivot)
-        m = mask.reshape(-1, 1, 1).to(self.device)
+        m = mask.reshape(-1).to(self.device)
         idx = self._hole
-        self._t_geom_pos[:, idx] = torch.where(m, pos.to(self.dtype), self._t_geom_pos[:, idx])
-        self._t_geom_quat[:, idx] = torch.where(m, qq.to(self.dtype), self._t_geom_quat[:, idx])
-        self._t_geom_xpos[:, idx] = torch.where(m, pos.to(self.dtype), self._t_geom_xpos[:, idx])
-        self._t_geom_xmat[:, idx] = torch.where(m[..., None], quat_to_matrix(qq).to(self.dtype),
-                                                self._t_geom_xmat[:, idx])
+        rot = quat_to_matrix(qq)
+        for dst, val in ((self._t_geom_pos, pos), (self._t_geom_quat, qq), (self._t_geom_xpos, pos),
+                         (self._t_geom_xmat, rot)):
+            dst[:, idx] = torch.where(m.view(-1, *[1] * (val.dim() - 1)), val.to(self.dtype), dst[:, idx])
 
     def qpos(self) -> np.ndarray:
         return self._t_q.detach().cpu().numpy().astype(np.float64)

@@ -10,7 +10,11 @@ also gives the largest depth difference to an eager twin stepped alongside with 
 
 ``--placement half`` (default): half the worlds 3 mm off the hole on the surface, half over it, the desired pose
 20 mm below the start and F_ff,z = -5 N. ``press``: every world 3 mm off along x, the desired pose at the start,
-F_ff,z = -7 N (contact-loaded). ``--fused`` times the fused step; the eager twin is the torch step.
+F_ff,z = -7 N (contact-loaded). ``protocol``: the placements the env draws for a trial (uniform over the
+task's 5 mm disk, seed 0) with the scene's per-trial pose errors, the desired pose at the start, F_ff,z =
+-7 N: what ``bench_env.py --policy push-down`` simulates, without the env layer (TensorDicts, sensing,
+termination), so the two rows at one world count separate the env's own cost from the contact work.
+``--fused`` times the fused step; the eager twin is the torch step.
 """
 
 from __future__ import annotations
@@ -21,7 +25,9 @@ import time
 import torch
 
 from sidiff.cli import run_recipe
+from sidiff.config import load_task_config
 from sidiff.machine import machine_name
+from sidiff.placement import sample_offsets, sample_pose_errors
 from sidiff.sim import PegInHoleSim
 
 
@@ -36,6 +42,11 @@ def _make(shape: str, n: int, device: str, graph: str, placement: str = "half", 
     if placement == "press":  # every peg on the surface
         off[:, 0] = 3e-3
         sim.reset(off)
+    elif placement == "protocol":  # the env's draws for a trial, seed 0
+        g = torch.Generator().manual_seed(0)
+        off = sample_offsets(n, load_task_config().max_offset, g)
+        err = sample_pose_errors(n, sim.cfg.pose_error, g)
+        sim.reset(off, pose_error=err.to(sim.p_des.device, sim.p_des.dtype))
     else:
         off[1::2, 0] = 3e-3  # half the worlds in contact on the surface, half inserting
         sim.reset(off)
@@ -54,8 +65,9 @@ def main(argv: list[str] | None = None) -> None:
                     help="time this many runs of --ticks in a row and report the fastest (robust to a busy machine)")
     ap.add_argument("--graph", nargs="+", default=["off"], choices=["off", "whole", "split", "auto"],
                     help="CUDA: PegInHoleSimWarp graph modes to time")
-    ap.add_argument("--placement", choices=("half", "press"), default="half",
-                    help="half: half the worlds on the surface, half inserting (default); press: all on the surface")
+    ap.add_argument("--placement", choices=("half", "press", "protocol"), default="half",
+                    help="half: half the worlds on the surface, half inserting (default); press: all on the "
+                    "surface; protocol: the env's trial draws with pose errors, pushed down")
     ap.add_argument("--warmup", type=int, default=5, help="untimed ticks first (kernel loads, capture; default 5)")
     ap.add_argument("--fused", action="store_true",
                     help="CUDA: time the fused step (sidiff.sim.fused); the eager twin keeps the torch step")
@@ -83,7 +95,7 @@ def main(argv: list[str] | None = None) -> None:
                 print(f"| {n} | {mode} | failed: {type(exc).__name__}: {str(exc)[:100]} | | | |")
                 continue
             f = torch.zeros(n, 6, dtype=sim.p_des.dtype, device=sim.p_des.device)
-            f[:, 2] = -7.0 if args.placement == "press" else -5.0
+            f[:, 2] = -5.0 if args.placement == "half" else -7.0
             dec = sim.cfg.controller.decimation
             for _ in range(args.warmup):  # the first ticks load kernels and capture the graph
                 sim.policy_step(f)

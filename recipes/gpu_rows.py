@@ -167,6 +167,10 @@ def steps(out: Path, data: Path | None, data_d: Path | None = None) -> list[Step
         Step("env-press", press,
              "the env with every peg pressed onto the board (push-down, 7 N): the contact-loaded rate to set "
              "beside mjw-anchor's contact-rich scene (the zero-action rows have no peg contact)"),
+        Step("sim-protocol", ("recipes/bench_sim.py", "--device", "cuda", "--num-envs", "4096", "16384", "--graph",
+                              "whole", "--placement", "protocol", "--warmup", "30", "--ticks", "20"),
+             "the physics of env-press without the env layer (the env's trial draws with pose errors, 7 N down): "
+             "env-press over sim-protocol is the env's own share, sim-protocol over the press placement the contact's"),
         Step("env-press-it8", (*press, *it8),
              "env-press with the solver's Newton iterations capped at 8 (default 50): MuJoCo Warp iterates until the "
              "batch's slowest world converges (about 13 a step against 2.3 a world on MuJoCo C)"),

@@ -413,7 +413,7 @@ def test_gpu_rows_steps_name_flags_their_recipes_accept_and_resume_by_step(tmp_p
     data, data_d = tmp_path / "demos", tmp_path / "demos_d"
     data.mkdir()
     plan = rows.steps(tmp_path / "out", data, data_d)
-    assert len({s.name for s in plan}) == len(plan) == 48
+    assert len({s.name for s in plan}) == len(plan) == 49
     real = argparse.ArgumentParser.parse_args
 
     def parse_only(self, args=None, namespace=None):
@@ -427,7 +427,7 @@ def test_gpu_rows_steps_name_flags_their_recipes_accept_and_resume_by_step(tmp_p
                 _load(Path(s.argv[0]).stem).main(list(s.argv[1:]))
             checked.append((s.name, got.value.args[0]))
     monkeypatch.setattr(argparse.ArgumentParser, "parse_args", real)
-    assert len(checked) == 44
+    assert len(checked) == 45
     ns = dict(checked)
     assert ns["t2-eval-ddpm-dither"].dither == 3.0 and ns["t2-eval-ddpm"].dither is None  # the checkpoint's own
     assert ns["t2-eval-student-dither"].sampler_levels == [49, 6] and ns["t2-eval-student-dither"].dither == 3.0
@@ -436,6 +436,7 @@ def test_gpu_rows_steps_name_flags_their_recipes_accept_and_resume_by_step(tmp_p
     assert ns["forge-eval-01"].shape == ns["blowups-01"].shape and ns["forge-eval-02"].clearance == 0.0002
     assert not rows.forge_finished(tmp_path / "no_run")
     assert ns["env-press"].policy == "push-down" and ns["env-press"].num_envs == [4096, 16384]
+    assert ns["sim-protocol"].placement == "protocol" and ns["sim-protocol"].num_envs == ns["env-press"].num_envs
     assert ns["env-press-it8"].scene_set == ["contact.iterations=8"] and ns["env-press-it8"].policy == "push-down"
     it8 = ns["env-ddpm-triton-it8"]
     assert it8.scene_set == ["contact.iterations=8"] and it8.policy == ns["env-ddpm-triton"].policy
@@ -550,6 +551,21 @@ def test_bench_sim_presses_every_peg_and_refuses_a_bad_warmup(capsys):
     assert "placement press" in out and "| 2 | off |" in out
     with pytest.raises(ValueError, match="--warmup must be >= 1, got 0"):
         bench.main(["--num-envs", "1", "--warmup", "0"])
+
+
+def test_bench_sim_protocol_placement_is_the_envs_trial_draws():
+    import torch
+
+    from sidiff.config import load_task_config
+    from sidiff.placement import sample_offsets, sample_pose_errors
+
+    sim = _load("bench_sim")._make("cuboid", 3, "cpu", "off", "protocol")
+    g = torch.Generator().manual_seed(0)
+    off = sample_offsets(3, load_task_config().max_offset, g)
+    err = sample_pose_errors(3, sim.cfg.pose_error, g)
+    assert torch.equal(sim.pose_error, err) and float(err.abs().max()) > 0.0  # tilts and yaws, as a trial's
+    assert torch.allclose(sim.tip_pose()[:, :2], off, atol=2e-4)  # each peg over its drawn misalignment
+    assert torch.allclose(sim.p_des, sim.tcp_pose()[0], atol=1e-6)  # desired pose at the start: pushed by F_ff
 
 
 def test_train_rl_refuses_fused_off_cuda(capsys):

@@ -237,16 +237,18 @@ def test_train_rl_recipe_names_bad_flags(tmp_path, capsys):
     assert "--max-minutes must be positive, got -1.0" in capsys.readouterr().err
 
 
-def test_the_shipped_forge_checkpoint_loads_and_acts():
-    """checkpoints/forge-cuboid-cpu: strict load, the registry runs it single-stage, its F_ff within 10 N."""
+@pytest.mark.parametrize(("name", "frames"), [("forge-cuboid-cpu", 512_000), ("forge-cuboid-gpu", 19_660_800)])
+def test_the_shipped_forge_checkpoint_loads_and_acts(name, frames):
+    """checkpoints/forge-cuboid-{cpu,gpu}: strict load (checksums), the registry runs it single-stage, its F_ff
+    within the 10 N evaluation threshold."""
     from pathlib import Path
 
     from sidiff.env import PegInHoleEnv
     from sidiff.policies import make_policy, policy_schedule
 
-    ckpt = Path(__file__).resolve().parent.parent / "checkpoints" / "forge-cuboid-cpu"
+    ckpt = Path(__file__).resolve().parent.parent / "checkpoints" / name
     actor, critic, cfg, meta = load_forge(ckpt)
-    assert meta["train"]["frames"] == 512_000 and meta["train"]["stage"] == 2
+    assert meta["train"]["frames"] == frames and meta["train"]["stage"] == 2
     assert policy_schedule(str(ckpt)) == "single_stage"
     env = PegInHoleEnv("cuboid", num_envs=2, schedule="single_stage")
     pol = make_policy(str(ckpt), env)

@@ -45,6 +45,7 @@ from torchrl.envs import Transform, TransformedEnv
 from sidiff import layout as L
 
 __all__ = ["ForgeConfig", "ForgeObserver", "ForgeTransform", "ForgeNet", "ValueNet", "ForgePolicy", "FORGE_OBS",
+           "forge_estimate_seed",
            "FORGE_OBS_DIM", "make_forge_env", "save_forge", "load_forge", "is_forge_checkpoint",
            "FORMAT_VERSION"]
 
@@ -129,13 +130,19 @@ class ForgeObserver:
         cfg: the interface. num_envs, device: the env's. max_time: the trial cut-off [s].
         train: draw F_th per trial from ``cfg.force_threshold`` (else ``cfg.eval_force_threshold``).
         seed: seeds the noise generator (on ``device``).
+        per_world: (CPU) one noise generator per world instead of one for the batch, so that a world's draws
+            do not depend on the worlds beside it; :meth:`reset` restarts a world's from its trial's seed.
     """
 
     def __init__(self, cfg: ForgeConfig, num_envs: int, device: torch.device | str, max_time: float, *,
-                 train: bool, seed: int = 0) -> None:
+                 train: bool, seed: int = 0, per_world: bool = False) -> None:
         self.cfg, self.n, self.device = cfg, num_envs, torch.device(device)
         self.max_time, self.train = float(max_time), train
         self.gen = torch.Generator(device=self.device).manual_seed(int(seed))
+        if per_world and self.device.type != "cpu":
+            raise ValueError(f"per-world noise generators run on the CPU, got {self.device}")
+        self.row_gens = ([torch.Generator().manual_seed(forge_estimate_seed(seed, -1 - i)) for i in range(num_envs)]
+                         if per_world else None)
         f32 = torch.float32
         self.force_threshold = torch.full((num_envs,), cfg.eval_force_threshold, dtype=f32, device=self.device)
         self.estimate_error = torch.zeros(num_envs, 6, dtype=f32, device=self.device)
@@ -147,15 +154,31 @@ class ForgeObserver:
     def _randn(self, *shape: int) -> torch.Tensor:
         return torch.randn(*shape, generator=self.gen, device=self.device)
 
-    def reset(self, tip_pose: torch.Tensor, mask: torch.Tensor) -> None:
+    def reset(self, tip_pose: torch.Tensor, mask: torch.Tensor, trial_seeds: list[int | None] | None = None) -> None:
         """New trials in the worlds of ``mask`` (n,) bool: the estimate error is the start misalignment (the
-        tip's x-y at the start) plus noise; a fresh F_th in training; the previous action zero."""
+        tip's x-y at the start) plus noise; a fresh F_th in training; the previous action zero.
+
+        ``trial_seeds`` (n,) (with ``per_world``): a new trial's world whose entry is an int restarts its
+        generator from that seed before drawing the trial's estimate noise."""
         n, cfg = self.n, self.cfg
         m = mask.reshape(n).to(self.device, torch.bool)
         err = torch.zeros(n, 6, device=self.device)
         err[:, :2] = tip_pose[:, :2].to(self.device, torch.float32)
-        err[:, :3] += cfg.hole_position_noise * self._randn(n, 3)
-        err[:, 3:] = cfg.hole_rotation_noise * self._randn(n, 3)
+        if self.row_gens is None:
+            if trial_seeds is not None:
+                raise ValueError("trial_seeds need an observer with per_world noise generators")
+            noise = torch.cat([cfg.hole_position_noise * self._randn(n, 3),
+                               cfg.hole_rotation_noise * self._randn(n, 3)], dim=1)
+        else:
+            scale = torch.tensor([cfg.hole_position_noise] * 3 + [cfg.hole_rotation_noise] * 3)
+            noise = torch.zeros(n, 6)
+            for i, new in enumerate(m.tolist()):
+                if new:
+                    if trial_seeds is not None and trial_seeds[i] is not None:
+                        self.row_gens[i].manual_seed(int(trial_seeds[i]))
+                    noise[i] = scale * torch.randn(6, generator=self.row_gens[i])
+        err[:, :3] += noise[:, :3]
+        err[:, 3:] = noise[:, 3:]
         self.estimate_error = torch.where(m[:, None], err, self.estimate_error)
         if self.train:
             lo, hi = cfg.force_threshold
@@ -169,7 +192,10 @@ class ForgeObserver:
         tip = td["tip_pose"].to(self.device, f32)
         obs36 = td[L.OBSERVATION].to(self.device, f32)
         wrench = td[L.WRENCH_EXT].to(self.device, f32)
-        noise = self.cfg.force_noise * self._randn(self.n, 6)
+        if self.row_gens is None:
+            noise = self.cfg.force_noise * self._randn(self.n, 6)
+        else:  # each world's force noise from its own generator
+            noise = self.cfg.force_noise * torch.stack([torch.randn(6, generator=g) for g in self.row_gens])
         noise[:, 3:] /= 10.0
         rel = tip - self.estimate_error
         parts = [rel[:, :3] / 5e-3, rel[:, 3:] / 0.05,
@@ -345,13 +371,21 @@ class ForgePolicy:
 
     ``stop_threshold``: FORGE's early termination: once the predicted success probability passes it, the agent
     stops (F_ff = 0 for the rest of the trial); ``None`` (default) never stops.
+
+    ``per_trial`` (CPU): each world draws its noise (the hole-pose estimate's, the sensed wrench's) from its own
+    generator, restarted for a new trial numbered k (the env's ``trial`` key, k >= 0) from
+    :func:`forge_estimate_seed` of ``(seed, k)``, so that trial k is the same at any number of worlds;
+    otherwise (and on CUDA) the noise is one stream for the batch, seeded with ``seed``.
     """
 
     def __init__(self, net: ForgeNet, cfg: ForgeConfig, env, *, seed: int = 0,
-                 stop_threshold: float | None = None) -> None:
+                 stop_threshold: float | None = None, per_trial: bool = False) -> None:
         self.net, self.cfg, self.env = net.eval(), cfg, env
         n, dev = env.num_envs, env.device
-        self.observer = ForgeObserver(cfg, n, dev, env.max_time, train=False, seed=seed)
+        if per_trial and torch.device(dev).type != "cpu":
+            raise ValueError(f"per_trial estimate noise runs on the CPU, got an env on {dev}")
+        self.seed, self.per_trial = int(seed), per_trial
+        self.observer = ForgeObserver(cfg, n, dev, env.max_time, train=False, seed=seed, per_world=per_trial)
         self.stop_threshold = stop_threshold
         self._held = torch.zeros(n, L.ACT_DIM, device=dev)
         self._ticks = torch.zeros(n, dtype=torch.long, device=dev)
@@ -361,7 +395,12 @@ class ForgePolicy:
     @torch.no_grad()
     def __call__(self, td: TensorDictBase) -> TensorDictBase:
         new = (td[L.TIME].reshape(-1) < 1e-9).to(self._ticks.device)
-        self.observer.reset(td["tip_pose"], new)
+        seeds = None
+        if self.per_trial and L.TRIAL in td.keys():
+            ids, starting = td[L.TRIAL].reshape(-1).tolist(), new.tolist()
+            seeds = [forge_estimate_seed(self.seed, k) if go and k >= 0 else None
+                     for k, go in zip(ids, starting, strict=True)]
+        self.observer.reset(td["tip_pose"], new, seeds)
         self.env.zero_z_stiffness(new.to(self.env.sim.device))
         self._ticks = torch.where(new, 0, self._ticks)
         self._stopped &= ~new
@@ -378,6 +417,14 @@ class ForgePolicy:
         td.set("action", wrench.to(td.device))
         td.set("success_prob", prob.to(td.device))
         return td
+
+
+def forge_estimate_seed(seed: int, trial: int) -> int:
+    """The seed of trial ``trial``'s hole-pose estimate noise under ``seed`` (:class:`ForgePolicy` with
+    ``per_trial``): a 64-bit mix of the pair, apart from the trial's other seeds."""
+    from sidiff.placement import mix_seed  # noqa: PLC0415
+
+    return mix_seed(int(seed) * 2_000_003 + int(trial) + 0x3C6EF372FE94F82B)
 
 
 # -- checkpoints ----------------------------------------------------------------------------------------

@@ -178,8 +178,9 @@ def make_policy(name: str | Path, env, *, seed: int = 0, sampling: dict | None =
     the env numbers its trials) and, unless ``sampling_seed`` is given, the generator of a FORGE or ONNX
     policy's sampling noise. ``per_trial``: a diffusion checkpoint draws each trial's sampling noise from its
     own generator, seeded by ``(seed, trial)`` (:class:`sidiff.diffusion.PerTrialSampling`; on the CPU, for
-    an env that numbers its trials), instead of from torch's RNG. ``sampling``: the DDPM
-    checkpoints' sampler settings (``sampler``, ``steps``, ``eta``, ``compile``, ``triton`` of
+    an env that numbers its trials), instead of from torch's RNG; a FORGE checkpoint each trial's hole-pose
+    estimate noise likewise (:class:`sidiff.forge.ForgePolicy`), instead of one stream for the batch.
+    ``sampling``: the DDPM checkpoints' sampler settings (``sampler``, ``steps``, ``eta``, ``compile``, ``triton`` of
     :func:`sidiff.diffusion.make_actor`; ignored by the other methods). A compiled chain is built once per
     checkpoint and device in a process and handed out again (the DDPM actor keeps no state)."""
     name = _canonical(name)
@@ -200,7 +201,9 @@ def make_policy(name: str | Path, env, *, seed: int = 0, sampling: dict | None =
 
         if is_forge_checkpoint(name):
             net, _, cfg, _ = load_forge(name, device=env.device)
-            return ForgePolicy(net, cfg, env, seed=sample_seed)
+            if per_trial and str(env.device).split(":")[0] != "cpu":
+                raise ValueError(f"per_trial sampling runs on the CPU, got an env on {env.device}")
+            return ForgePolicy(net, cfg, env, seed=seed if per_trial else sample_seed, per_trial=per_trial)
 
         sampling = dict(sampling or {})
         if per_trial and str(env.device).split(":")[0] != "cpu":

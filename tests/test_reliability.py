@@ -420,6 +420,30 @@ def test_a_checkpoints_trials_do_not_depend_on_num_envs():
         assert not torch.equal(actions[3][0], actions[3][1])
 
 
+def test_a_forge_checkpoints_trials_do_not_depend_on_num_envs():
+    """A FORGE agent's hole-pose estimate noise is drawn per trial on the CPU (ForgePolicy's per_trial, which
+    run_trials sets): its trial k gives the same actions at 1, 2 or 3 worlds, to the network's rounding; two
+    trials at the same offset draw different estimates."""
+    from sidiff.evaluation import run_trials
+
+    ckpt = Path(__file__).resolve().parent.parent / "checkpoints" / "forge-cuboid-gpu"
+    offsets = torch.tensor([[0.004, 0.0], [0.004, 0.0], [0.0, -0.003]], dtype=torch.float64)
+    actions = {}
+    for n in (1, 2, 3):
+        seen: dict[int, list[torch.Tensor]] = {}
+
+        def keep(td, first, seen=seen):
+            for i in range(td["action"].shape[0]):
+                seen.setdefault(first + i, []).append(td["action"][i].clone())
+
+        run_trials(str(ckpt), offsets, num_envs=n, max_time=0.12, progress=False, seed=3, on_step=keep)
+        actions[n] = torch.stack([torch.stack(seen[k]) for k in range(3)])
+    assert actions[3].shape[:2] == (3, 12)
+    for n in (1, 2):
+        assert torch.allclose(actions[n], actions[3], atol=1e-4, rtol=0), n
+    assert float((actions[3][0] - actions[3][1]).abs().max()) > 1e-3  # same offset, another estimate draw
+
+
 def test_row_generators_draw_each_row_from_its_own_generator():
     from sidiff.diffusion import RowGenerators
 

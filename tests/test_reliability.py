@@ -393,27 +393,30 @@ def test_a_worlds_sensor_noise_is_its_own_stream():
         a.seed_noise(torch.tensor([1, 2, 3]))
 
 
+def _actions_by_trial(policy, offsets: torch.Tensor, num_envs: int, **kwargs) -> torch.Tensor:
+    """The actions (trials, ticks, 6) of ``run_trials(policy, offsets, num_envs=num_envs, **kwargs)``, by trial."""
+    from sidiff.evaluation import run_trials
+
+    seen: dict[int, list[torch.Tensor]] = {}
+
+    def keep(td, first):
+        for i in range(td["action"].shape[0]):
+            seen.setdefault(first + i, []).append(td["action"][i].clone())
+
+    run_trials(policy, offsets, num_envs=num_envs, progress=False, on_step=keep, **kwargs)
+    return torch.stack([torch.stack(seen[k]) for k in range(len(offsets))])
+
+
 def test_a_checkpoints_trials_do_not_depend_on_num_envs():
     """A diffusion checkpoint's sampling noise is drawn per trial on the CPU (PerTrialSampling): its trial k
     gives the same actions at 1, 2 or 3 worlds, for the DDPM chain and for DDIM with noise, to the float32
     network's rounding (a GEMM rounds differently at another batch size: about 1e-6 N; another noise draw
     would differ by newtons)."""
-    from sidiff.evaluation import run_trials
-
     ckpt = Path(__file__).parent / "data" / "tiny_fc"
     offsets = torch.tensor([[0.002, 0.0], [0.0, 0.003], [-0.002, 0.0]], dtype=torch.float64)
     for sampling in (None, {"sampler": "ddim", "steps": 4, "eta": 1.0}):
-        actions = {}
-        for n in (1, 2, 3):
-            seen: dict[int, list[torch.Tensor]] = {}
-
-            def keep(td, first, seen=seen):
-                for i in range(td["action"].shape[0]):
-                    seen.setdefault(first + i, []).append(td["action"][i].clone())
-
-            run_trials(ckpt, offsets, num_envs=n, max_time=0.05, progress=False, seed=2, on_step=keep,
-                       sampling=sampling)
-            actions[n] = torch.stack([torch.stack(seen[k]) for k in range(3)])
+        actions = {n: _actions_by_trial(ckpt, offsets, n, max_time=0.05, seed=2, sampling=sampling)
+                   for n in (1, 2, 3)}
         assert actions[3].shape == (3, 5, 6)
         for n in (1, 2):
             assert torch.allclose(actions[n], actions[3], atol=1e-4, rtol=0), (sampling, n)
@@ -421,23 +424,12 @@ def test_a_checkpoints_trials_do_not_depend_on_num_envs():
 
 
 def test_a_forge_checkpoints_trials_do_not_depend_on_num_envs():
-    """A FORGE agent's hole-pose estimate noise is drawn per trial on the CPU (ForgePolicy's per_trial, which
-    run_trials sets): its trial k gives the same actions at 1, 2 or 3 worlds, to the network's rounding; two
-    trials at the same offset draw different estimates."""
-    from sidiff.evaluation import run_trials
-
+    """A FORGE agent's noise (its hole-pose estimate's and sensed wrench's) is drawn per trial on the CPU
+    (ForgePolicy's per_trial, which run_trials sets): its trial k gives the same actions at 1, 2 or 3 worlds,
+    to the network's rounding; two trials at the same offset draw different estimates."""
     ckpt = Path(__file__).resolve().parent.parent / "checkpoints" / "forge-cuboid-gpu"
     offsets = torch.tensor([[0.004, 0.0], [0.004, 0.0], [0.0, -0.003]], dtype=torch.float64)
-    actions = {}
-    for n in (1, 2, 3):
-        seen: dict[int, list[torch.Tensor]] = {}
-
-        def keep(td, first, seen=seen):
-            for i in range(td["action"].shape[0]):
-                seen.setdefault(first + i, []).append(td["action"][i].clone())
-
-        run_trials(str(ckpt), offsets, num_envs=n, max_time=0.12, progress=False, seed=3, on_step=keep)
-        actions[n] = torch.stack([torch.stack(seen[k]) for k in range(3)])
+    actions = {n: _actions_by_trial(str(ckpt), offsets, n, max_time=0.12, seed=3) for n in (1, 2, 3)}
     assert actions[3].shape[:2] == (3, 12)
     for n in (1, 2):
         assert torch.allclose(actions[n], actions[3], atol=1e-4, rtol=0), n

@@ -43,6 +43,7 @@ from torchrl.data import Bounded, Unbounded
 from torchrl.envs import Transform, TransformedEnv
 
 from sidiff import layout as L
+from sidiff.diffusion import RowGenerators
 
 __all__ = ["ForgeConfig", "ForgeObserver", "ForgeTransform", "ForgeNet", "ValueNet", "ForgePolicy", "FORGE_OBS",
            "forge_estimate_seed",
@@ -131,13 +132,14 @@ class ForgeObserver:
         train: draw F_th per trial from ``cfg.force_threshold`` (else ``cfg.eval_force_threshold``).
         seed: seeds the noise generator (on ``device``).
         per_world: (CPU) one noise generator per world instead of one for the batch, so that a world's draws
-            do not depend on the worlds beside it; :meth:`reset` restarts a world's from its trial's seed.
+            do not depend on the worlds beside it; :meth:`reset` restarts a world's for a numbered trial k from
+            :func:`forge_estimate_seed` of ``(seed, k)``.
     """
 
     def __init__(self, cfg: ForgeConfig, num_envs: int, device: torch.device | str, max_time: float, *,
                  train: bool, seed: int = 0, per_world: bool = False) -> None:
         self.cfg, self.n, self.device = cfg, num_envs, torch.device(device)
-        self.max_time, self.train = float(max_time), train
+        self.max_time, self.train, self.seed = float(max_time), train, int(seed)
         self.gen = torch.Generator(device=self.device).manual_seed(int(seed))
         if per_world and self.device.type != "cpu":
             raise ValueError(f"per-world noise generators run on the CPU, got {self.device}")
@@ -154,28 +156,30 @@ class ForgeObserver:
     def _randn(self, *shape: int) -> torch.Tensor:
         return torch.randn(*shape, generator=self.gen, device=self.device)
 
-    def reset(self, tip_pose: torch.Tensor, mask: torch.Tensor, trial_seeds: list[int | None] | None = None) -> None:
+    def reset(self, tip_pose: torch.Tensor, mask: torch.Tensor, trials: torch.Tensor | None = None) -> None:
         """New trials in the worlds of ``mask`` (n,) bool: the estimate error is the start misalignment (the
         tip's x-y at the start) plus noise; a fresh F_th in training; the previous action zero.
 
-        ``trial_seeds`` (n,) (with ``per_world``): a new trial's world whose entry is an int restarts its
-        generator from that seed before drawing the trial's estimate noise."""
+        ``trials`` (n,) int (with ``per_world``): each world's trial number (the env's ``trial`` key); a new
+        trial numbered k >= 0 restarts its world's generator from :func:`forge_estimate_seed` of ``(seed, k)``
+        before drawing its estimate noise."""
         n, cfg = self.n, self.cfg
         m = mask.reshape(n).to(self.device, torch.bool)
         err = torch.zeros(n, 6, device=self.device)
         err[:, :2] = tip_pose[:, :2].to(self.device, torch.float32)
         if self.row_gens is None:
-            if trial_seeds is not None:
-                raise ValueError("trial_seeds need an observer with per_world noise generators")
+            if trials is not None:
+                raise ValueError("trials need an observer with per_world noise generators")
             noise = torch.cat([cfg.hole_position_noise * self._randn(n, 3),
                                cfg.hole_rotation_noise * self._randn(n, 3)], dim=1)
         else:
             scale = torch.tensor([cfg.hole_position_noise] * 3 + [cfg.hole_rotation_noise] * 3)
+            ids = [-1] * n if trials is None else trials.reshape(n).tolist()
             noise = torch.zeros(n, 6)
-            for i, new in enumerate(m.tolist()):
+            for i, (new, k) in enumerate(zip(m.tolist(), ids, strict=True)):
                 if new:
-                    if trial_seeds is not None and trial_seeds[i] is not None:
-                        self.row_gens[i].manual_seed(int(trial_seeds[i]))
+                    if k >= 0:
+                        self.row_gens[i].manual_seed(forge_estimate_seed(self.seed, int(k)))
                     noise[i] = scale * torch.randn(6, generator=self.row_gens[i])
         err[:, :3] += noise[:, :3]
         err[:, 3:] = noise[:, 3:]
@@ -195,7 +199,7 @@ class ForgeObserver:
         if self.row_gens is None:
             noise = self.cfg.force_noise * self._randn(self.n, 6)
         else:  # each world's force noise from its own generator
-            noise = self.cfg.force_noise * torch.stack([torch.randn(6, generator=g) for g in self.row_gens])
+            noise = self.cfg.force_noise * RowGenerators(self.row_gens).randn((self.n, 6), 0)
         noise[:, 3:] /= 10.0
         rel = tip - self.estimate_error
         parts = [rel[:, :3] / 5e-3, rel[:, 3:] / 0.05,
@@ -382,9 +386,7 @@ class ForgePolicy:
                  stop_threshold: float | None = None, per_trial: bool = False) -> None:
         self.net, self.cfg, self.env = net.eval(), cfg, env
         n, dev = env.num_envs, env.device
-        if per_trial and torch.device(dev).type != "cpu":
-            raise ValueError(f"per_trial estimate noise runs on the CPU, got an env on {dev}")
-        self.seed, self.per_trial = int(seed), per_trial
+        self.per_trial = per_trial
         self.observer = ForgeObserver(cfg, n, dev, env.max_time, train=False, seed=seed, per_world=per_trial)
         self.stop_threshold = stop_threshold
         self._held = torch.zeros(n, L.ACT_DIM, device=dev)
@@ -395,12 +397,8 @@ class ForgePolicy:
     @torch.no_grad()
     def __call__(self, td: TensorDictBase) -> TensorDictBase:
         new = (td[L.TIME].reshape(-1) < 1e-9).to(self._ticks.device)
-        seeds = None
-        if self.per_trial and L.TRIAL in td.keys():
-            ids, starting = td[L.TRIAL].reshape(-1).tolist(), new.tolist()
-            seeds = [forge_estimate_seed(self.seed, k) if go and k >= 0 else None
-                     for k, go in zip(ids, starting, strict=True)]
-        self.observer.reset(td["tip_pose"], new, seeds)
+        trials = td[L.TRIAL] if self.per_trial and L.TRIAL in td.keys() else None
+        self.observer.reset(td["tip_pose"], new, trials)
         self.env.zero_z_stiffness(new.to(self.env.sim.device))
         self._ticks = torch.where(new, 0, self._ticks)
         self._stopped &= ~new

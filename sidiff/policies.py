@@ -199,15 +199,13 @@ def make_policy(name: str | Path, env, *, seed: int = 0, sampling: dict | None =
         from sidiff.diffusion import make_actor  # noqa: PLC0415
         from sidiff.forge import ForgePolicy, is_forge_checkpoint, load_forge  # noqa: PLC0415
 
+        if per_trial and str(env.device).split(":")[0] != "cpu":
+            raise ValueError(f"per_trial sampling runs on the CPU, got an env on {env.device}")
         if is_forge_checkpoint(name):
             net, _, cfg, _ = load_forge(name, device=env.device)
-            if per_trial and str(env.device).split(":")[0] != "cpu":
-                raise ValueError(f"per_trial sampling runs on the CPU, got an env on {env.device}")
             return ForgePolicy(net, cfg, env, seed=seed if per_trial else sample_seed, per_trial=per_trial)
 
         sampling = dict(sampling or {})
-        if per_trial and str(env.device).split(":")[0] != "cpu":
-            raise ValueError(f"per_trial sampling runs on the CPU, got an env on {env.device}")
         per = (seed, env.tick_dt) if per_trial else None
         if sampling.get("compile") or sampling.get("triton"):  # one built chain per checkpoint and device, reused
             # (a per-trial actor too: its generators restart at every numbered trial's first tick)

@@ -33,7 +33,7 @@ from sidiff.diffusion import TRITON_PRECISIONS
 from sidiff.env import PegInHoleEnv
 from sidiff.machine import machine_name
 from sidiff.policies import make_policy, policy_schedule
-from sidiff.sim import GRAPH_MODES
+from sidiff.sim import GRAPH_MODES, resolve_fused
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -52,8 +52,9 @@ def main(argv: list[str] | None = None) -> None:
                          "apart (a device sync between them) and print the milliseconds of each per tick")
     ap.add_argument("--graph", choices=GRAPH_MODES, default="auto",
                     help="how a tick uses CUDA graphs on MuJoCo Warp (default auto; off: eager launches)")
-    ap.add_argument("--fused", action="store_true",
-                    help="the controller and sensing as two Warp kernels a physics step (sidiff.sim.fused; cuda)")
+    ap.add_argument("--fused", action=argparse.BooleanOptionalAction, default=None,
+                    help="the controller and sensing as two Warp kernels a physics step (sidiff.sim.fused); "
+                         "default: on with MuJoCo Warp on CUDA; --no-fused: the torch step")
     ap.add_argument("--profile", type=non_negative_int, default=0, metavar="K",
                     help="after the timed ticks, profile K env steps and print the device time by kind of kernel")
     add_scene_args(ap)
@@ -68,9 +69,14 @@ def main(argv: list[str] | None = None) -> None:
     torch.set_num_threads(1)
     cuda = args.device.startswith("cuda")
     sync = torch.cuda.synchronize if cuda else (lambda: None)
+    backend = "warp" if args.fused else "auto"  # --fused on the CPU: MuJoCo Warp on Warp's CPU device
+    try:
+        fused = resolve_fused(args.fused, backend, args.device)
+    except ValueError as exc:
+        ap.error(str(exc))
     print(f"machine: {machine_name(args.device)}, torch {torch.__version__}, device {args.device}")
     print(f"policy: {args.policy or 'zero actions'}" + (f", one Triton kernel ({args.triton})" if args.triton else "")
-          + (", fused controller and sensing (two Warp kernels a step)" if args.fused else ""))
+          + (", fused controller and sensing (two Warp kernels a step)" if fused else ", the torch step"))
     if scene is not None:
         print(f"scene: {scene_label(scene_info(args))}")
     print("| worlds | policy ticks/s | env-steps/s (1 ms) | CUDA graph | peak CUDA memory per world [kB] |")
@@ -80,7 +86,7 @@ def main(argv: list[str] | None = None) -> None:
         if cuda:
             torch.cuda.reset_peak_memory_stats()
         env = PegInHoleEnv(args.shape, num_envs=n, seed=0, device=args.device, schedule=schedule, graph=args.graph,
-                           scene_cfg=scene, **({"backend": "warp", "fused": True} if args.fused else {}))
+                           scene_cfg=scene, backend=backend, fused=fused)
         td = env.reset()
         if args.policy is None:
             act = TensorDict({"action": torch.zeros(n, 6, device=args.device)}, [n], device=args.device)

@@ -6,7 +6,7 @@ also gives the largest depth difference to an eager twin stepped alongside with 
     python recipes/bench_sim.py --num-envs 1 8 64 --ticks 100
     python recipes/bench_sim.py --device cuda --num-envs 1 4096 16384 --graph off whole split
     python recipes/bench_sim.py --device cuda --num-envs 4096 16384 --graph whole --placement press --warmup 30 \
-        --ticks 20 --fused     # every peg pressed onto the board, the fused step (sidiff.sim.fused)
+        --ticks 20 --no-fused  # every peg pressed onto the board, the torch step (default: sidiff.sim.fused)
 
 ``--placement half`` (default): half the worlds 3 mm off the hole on the surface, half over it, the desired pose
 20 mm below the start and F_ff,z = -5 N. ``press``: every world 3 mm off along x, the desired pose at the start,
@@ -14,7 +14,8 @@ F_ff,z = -7 N (contact-loaded). ``protocol``: the placements the env draws for a
 task's 5 mm disk, seed 0) with the scene's per-trial pose errors, the desired pose at the start, F_ff,z =
 -7 N: what ``bench_env.py --policy push-down`` simulates, without the env layer (TensorDicts, sensing,
 termination), so the two rows at one world count separate the env's own cost from the contact work.
-``--fused`` times the fused step; the eager twin is the torch step.
+On CUDA the fused step (the default there) is timed; ``--no-fused`` times the torch step. The eager twin
+is always the torch step.
 """
 
 from __future__ import annotations
@@ -69,8 +70,9 @@ def main(argv: list[str] | None = None) -> None:
                     help="half: half the worlds on the surface, half inserting (default); press: all on the "
                     "surface; protocol: the env's trial draws with pose errors, pushed down")
     ap.add_argument("--warmup", type=int, default=5, help="untimed ticks first (kernel loads, capture; default 5)")
-    ap.add_argument("--fused", action="store_true",
-                    help="CUDA: time the fused step (sidiff.sim.fused); the eager twin keeps the torch step")
+    ap.add_argument("--fused", action=argparse.BooleanOptionalAction, default=None,
+                    help="CUDA: time the fused step (sidiff.sim.fused; the default there) or, with --no-fused, the "
+                         "torch step; the eager twin keeps the torch step")
     args = ap.parse_args(argv)
     if args.warmup < 1:
         raise ValueError(f"--warmup must be >= 1, got {args.warmup}")
@@ -79,10 +81,10 @@ def main(argv: list[str] | None = None) -> None:
     torch.set_num_threads(args.threads)
     cuda = args.device.startswith("cuda")
     modes = args.graph if cuda else ["off"]
-    fused = args.fused and cuda
+    fused = cuda and args.fused is not False  # the fused step is MuJoCo Warp's default on CUDA
     print(f"machine: {machine_name(args.device)}, torch {torch.__version__}, device {args.device}, "
           f"{'MuJoCo Warp' if cuda else 'MuJoCo C'}, placement {args.placement}"
-          + (", fused step" if fused else ""))
+          + ((", fused step" if fused else ", the torch step") if cuda else ""))
     print("| worlds | mode | steps/s per world | env-steps/s total | real-time factor | max depth diff to eager [m] |")
     print("|---:|---|---:|---:|---:|---:|")
     sync = torch.cuda.synchronize if cuda else (lambda: None)

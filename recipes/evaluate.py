@@ -52,7 +52,7 @@ from sidiff.placement import evaluation_grid
 from sidiff.policies import available_policies, checkpoint_sampling, is_checkpoint, split_staged
 from sidiff.report import write_tables
 from sidiff.shapes import load_shape
-from sidiff.sim import BACKENDS
+from sidiff.sim import BACKENDS, resolve_fused
 
 
 def _key(method: str) -> str:
@@ -150,9 +150,9 @@ def main(argv: list[str] | None = None) -> dict:
                          "decreasing from the top one, e.g. 49 6 (default: the checkpoint's own, docs/policy.md)")
     ap.add_argument("--eta", type=float, default=0.0,
                     help="ddim noise in [0, 1]: 0 deterministic, 1 the DDPM posterior's (default 0)")
-    ap.add_argument("--fused", action="store_true",
+    ap.add_argument("--fused", action=argparse.BooleanOptionalAction, default=None,
                     help="MuJoCo Warp only: the controller and sensing as two Warp kernels a physics step "
-                         "(sidiff.sim.fused)")
+                         "(sidiff.sim.fused); default: on with MuJoCo Warp on CUDA, --no-fused the torch step")
     ap.add_argument("--dither", type=float, default=None, metavar="N",
                     help="diffusion checkpoints: white noise of this std [N] on F_ff's f_x, f_y every tick "
                          "(docs/policy.md, \"Dither\"; default: the checkpoint's own; 0: none)")
@@ -195,6 +195,10 @@ def main(argv: list[str] | None = None) -> dict:
     if args.fused and (args.backend == "mujoco" or (args.backend == "auto" and not cuda)):
         ap.error(f"--fused runs on MuJoCo Warp: give --device cuda or --backend warp, got --device {args.device} "
                  f"--backend {args.backend}")
+    try:
+        fused = resolve_fused(args.fused, args.backend, args.device)
+    except ValueError as exc:
+        ap.error(str(exc))
     extra = {} if args.distances_mm is None else {"distances": tuple(d * 1e-3 for d in args.distances_mm)}
     protocol = config_from_args(ProtocolConfig, args, base=load_protocol_config(), **extra)
     task = config_from_args(TaskConfig, args, base=load_task_config())
@@ -220,7 +224,7 @@ def main(argv: list[str] | None = None) -> dict:
             settings = {"method": label, "source": method, "shape": shape, "clearance_mm": clearance_mm,
                         "seed": args.seed, "sampling": sampling, "scene": scene_entry,
                         "num_envs": args.num_envs, "device": args.device, "backend": args.backend,
-                        "code_revision": revision, **({"fused": True} if args.fused else {})}
+                        "code_revision": revision, **({"fused": True} if fused else {})}
             old = previous.get(key)
             run = checkpoint_sampling(method, sampling)  # resolved: a checkpoint's own levels and dither count
             if old is not None and all(old.get(k) == v for k, v in settings.items()) \
@@ -235,7 +239,7 @@ def main(argv: list[str] | None = None) -> dict:
                                  task=task, device=args.device, record=rrd, record_worlds=args.record,
                                  seed=args.seed, progress=not args.no_progress, schedule=args.schedule,
                                  sampling=sampling, scene_cfg=scene, backend=args.backend,
-                                 **({"fused": True} if args.fused else {}))
+                                 fused=fused)
             results[key] = {**settings, "success_rate": res.success_rate,
                             "mean_time": res.mean_time, "mean_success_time": res.mean_success_time,
                             "trials": len(res.success), "success": res.success.tolist(), "time": res.time.tolist(),

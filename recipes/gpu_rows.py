@@ -121,7 +121,8 @@ def steps(out: Path, data: Path | None, data_d: Path | None = None) -> list[Step
     ddpm_triton = ("recipes/bench_env.py", "--device", "cuda", "--num-envs", "4096", "--ticks", "20", "--policy", ddpm,
                    "--triton", "bf16", "--split")
     it8 = ("--set", "contact.iterations=8")  # the solver's Newton iterations capped (docs/physics.md, [contact])
-    fused = ("--fused",)  # the controller and sensing as two Warp kernels a step (sidiff.sim.fused)
+    fused = ("--fused",)  # the controller and sensing as two Warp kernels a step (sidiff.sim.fused; CUDA's default)
+    torch_step = ("--no-fused",)  # the torch step instead: the baselines of the fused rows
     teacher_r = ("recipes/evaluate.py", "--method", "teacher-r", "--device", "cuda", "--num-envs", "288", "--trials",
                  "9", "--shape", "cuboid", "--no-progress")
     rows = [a for s in SHAPES for a in ("--shape", s)]  # the six shapes at their 0.1 mm clearance
@@ -164,14 +165,14 @@ def steps(out: Path, data: Path | None, data_d: Path | None = None) -> list[Step
         Step("env-scaling", ("recipes/bench_env.py", "--device", "cuda", "--num-envs", "4096", "16384", "32768",
                              "--ticks", "20"),
              "env-steps/s and CUDA memory per world at 4,096 / 16,384 / 32,768 worlds"),
-        Step("env-press", press,
+        Step("env-press", (*press, *torch_step),
              "the env with every peg pressed onto the board (push-down, 7 N): the contact-loaded rate to set "
              "beside mjw-anchor's contact-rich scene (the zero-action rows have no peg contact)"),
         Step("sim-protocol", ("recipes/bench_sim.py", "--device", "cuda", "--num-envs", "4096", "16384", "--graph",
-                              "whole", "--placement", "protocol", "--warmup", "30", "--ticks", "20"),
+                              "whole", "--placement", "protocol", "--warmup", "5", "--ticks", "20", *torch_step),
              "the physics of env-press without the env layer (the env's trial draws with pose errors, 7 N down): "
              "env-press over sim-protocol is the env's own share, sim-protocol over the press placement the contact's"),
-        Step("env-press-it8", (*press, *it8),
+        Step("env-press-it8", (*press, *torch_step, *it8),
              "env-press with the solver's Newton iterations capped at 8 (default 50): MuJoCo Warp iterates until the "
              "batch's slowest world converges (about 13 a step against 2.3 a world on MuJoCo C)"),
         Step("fused-tests", ("-m", "pytest", "-q", "-m", "gpu", "tests/test_env_cuda.py", "-k", "fused",
@@ -180,20 +181,20 @@ def steps(out: Path, data: Path | None, data_d: Path | None = None) -> list[Step
         Step("env-press-fused", (*press, *fused),
              "env-press with the fused step (two Warp kernels a physics step for the controller and sensing, against "
              "about 250 torch launches)"),
-        Step("fused-eval-base", (*teacher_r, "--out", str(out / "eval_fused_base")),
+        Step("fused-eval-base", (*teacher_r, *torch_step, "--out", str(out / "eval_fused_base")),
              "Teacher-R on 288 cuboid trials on the CUDA env with the torch step: the baseline of fused-eval"),
         Step("fused-eval", (*teacher_r, "--fused", "--out", str(out / "eval_fused")),
              "the same trials with the fused step: protocol success unchanged?"),
         Step("env-profile", ("recipes/bench_env.py", "--device", "cuda", "--num-envs", "4096", "16384", "--ticks",
-                             "10", "--policy", "push-down", "--graph", "off", "--profile", "5"),
+                             "10", "--policy", "push-down", "--graph", "off", "--profile", "5", *torch_step),
              "where the contact-loaded tick goes (issue 17's 10 M target): Warp's physics against torch's controller "
              "and sensing kernels, device milliseconds a tick and launches, eager so that every kernel is seen"),
         Step("env-ddpm", ("recipes/bench_env.py", "--device", "cuda", "--num-envs", "4096", "--ticks", "20",
-                          "--policy", ddpm, "--split"),
+                          "--policy", ddpm, "--split", *torch_step),
              "policy (DDPM-50) and env in the loop at 4,096 worlds"),
-        Step("env-ddpm-triton", ddpm_triton,
+        Step("env-ddpm-triton", (*ddpm_triton, *torch_step),
              "the same with the DDPM-50 chain as one Triton kernel for the batch (bf16)"),
-        Step("env-ddpm-triton-it8", (*ddpm_triton, *it8),
+        Step("env-ddpm-triton-it8", (*ddpm_triton, *torch_step, *it8),
              "env-ddpm-triton with the solver's Newton iterations capped at 8: the policy-and-env target at 4,096 "
              "worlds with both levers in"),
         Step("env-ddpm-triton-fused", (*ddpm_triton, *fused),

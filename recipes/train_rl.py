@@ -33,8 +33,9 @@ def main(argv: list[str] | None = None):
     ap.add_argument("--extend", action="store_true",
                     help="resume a run with a larger --iterations (stages kept; the added ones at the last clearance)")
     ap.add_argument("--no-progress", action="store_true", help="no progress bar")
-    ap.add_argument("--fused", action="store_true",
-                    help="the env's controller and sensing as two Warp kernels a step (sidiff.sim.fused; cuda only)")
+    ap.add_argument("--fused", action=argparse.BooleanOptionalAction, default=None,
+                    help="the env's controller and sensing as two Warp kernels a step (sidiff.sim.fused; cuda only; "
+                         "the default there); --no-fused: the torch step")
     add_config_args(ap, PPOConfig, group="ppo")
     add_config_args(ap, ForgeConfig, group="agent")
     args = ap.parse_args(argv)
@@ -44,7 +45,7 @@ def main(argv: list[str] | None = None):
         ap.error(f"--fused runs on MuJoCo Warp on CUDA: give --device cuda, got --device {args.device}")
     ppo = config_from_args(PPOConfig, args)
     cfg = config_from_args(ForgeConfig, args)
-    factory = functools.partial(make_forge_env, fused=True) if args.fused else None
+    factory = None if args.fused is None else functools.partial(make_forge_env, fused=args.fused)
     last = train_forge(args.out, cfg, ppo, device=args.device, resume=not args.no_resume,
                        max_minutes=args.max_minutes, progress=not args.no_progress, extend=args.extend,
                        env_factory=factory)

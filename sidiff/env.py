@@ -75,7 +75,8 @@ class PegInHoleEnv(EnvBase):
         graph: MuJoCo Warp on CUDA only: ``"auto"``, ``"whole"``, ``"split"`` or ``"off"``, how a step
             uses CUDA graphs (:mod:`sidiff.sim.graphs`).
         fused: MuJoCo Warp only: the controller and sensing as two Warp kernels a physics step
-            (:mod:`sidiff.sim.fused`) instead of the torch step; the same equations in float32.
+            (:mod:`sidiff.sim.fused`) instead of the torch step; the same equations in float32. ``None``
+            (the default): on MuJoCo Warp on CUDA, not elsewhere (:func:`sidiff.sim.core.resolve_fused`).
         schedule: ``"two_stage"`` (SI-Diff: search until the z displacement reaches ``task.switch_depth``
             and has stayed there ``task.switch_hold``, then mode 1 with the desired position moved to the
             TCP's position at the switch and shifted by ``-(insertion_depth - switch_depth)`` along z_E;
@@ -101,7 +102,7 @@ class PegInHoleEnv(EnvBase):
                  switch_depth: float | None = None, switch_hold: float | None = None,
                  max_time: float | None = None, max_offset: float | None = None,
                  success_tolerance: float | None = None, trial_seed: int | None = None, trial_offset: int = 0,
-                 trial_stride: int | None = None, trial_start: int = 0, fused: bool = False) -> None:
+                 trial_stride: int | None = None, trial_start: int = 0, fused: bool | None = None) -> None:
         backend = resolve_backend(backend, device)
         device = torch.device(device)
         if graph not in GRAPH_MODES:

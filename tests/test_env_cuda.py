@@ -91,7 +91,8 @@ def test_graph_env_matches_eager_env_through_a_partial_reset():
 def test_fused_step_on_cuda_matches_the_torch_step(graph):
     """The fused step (sidiff.sim.fused) replayed from each kind of capture, against the torch step eager."""
     n = 8
-    envs = [_env(graph, n, scene_cfg=_rigid_grasp(), fused=True), _env("off", n, scene_cfg=_rigid_grasp())]
+    envs = [_env(graph, n, scene_cfg=_rigid_grasp(), fused=True), _env("off", n, scene_cfg=_rigid_grasp(), fused=False)]
+    assert envs[0].sim.fused is not None and envs[1].sim.fused is None
     off, act = _half_pressed(n)
     tds = [e.reset(TensorDict({"offset": off}, [n])) for e in envs]
     for _ in range(20):

@@ -5,7 +5,7 @@ flagged and recorded as the torch step does."""
 import pytest
 import torch
 
-from sidiff.sim import PegInHoleSim, PegInHoleSimWarp, SimulationBlowUp
+from sidiff.sim import PegInHoleSim, PegInHoleSimWarp, SimulationBlowUp, resolve_fused
 
 pytestmark = pytest.mark.slow
 
@@ -111,8 +111,13 @@ def test_fused_step_flags_a_reflex_as_the_torch_step_does():
     assert fused_sim.reflexed.tolist() == [False, False]
 
 
-def test_fused_needs_the_warp_backend():
+def test_fused_needs_the_warp_backend_and_is_the_default_on_cuda_only():
     with pytest.raises(ValueError, match="fused=True needs the MuJoCo Warp backend"):
         PegInHoleSim("cuboid", num_envs=1, fused=True)
-    with pytest.raises(ValueError, match="fused must be True or False, got 'yes'"):
+    with pytest.raises(ValueError, match=r"fused must be True, False or None \(auto\), got 'yes'"):
         PegInHoleSimWarp("cuboid", num_envs=1, device="cpu", fused="yes")
+    # the default (None): the fused step on MuJoCo Warp on CUDA only; an explicit False is the torch step
+    assert resolve_fused(None, "auto", "cuda") and resolve_fused(None, "warp", "cuda:1")
+    assert not resolve_fused(None, "auto", "cpu") and not resolve_fused(None, "warp", "cpu")
+    assert not resolve_fused(False, "auto", "cuda") and resolve_fused(True, "warp", "cpu")
+    assert PegInHoleSimWarp("cuboid", num_envs=1, device="cpu").fused is None  # Warp's CPU device: the torch step

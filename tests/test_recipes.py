@@ -443,7 +443,9 @@ def test_gpu_rows_steps_name_flags_their_recipes_accept_and_resume_by_step(tmp_p
     assert it8.triton == "bf16" and it8.split
     assert ns["env-press-fused"].fused and ns["env-press-fused"].policy == "push-down"
     assert ns["env-ddpm-triton-fused"].fused and ns["env-ddpm-triton-fused"].triton == "bf16"
-    assert ns["fused-eval"].fused and not ns["fused-eval-base"].fused
+    assert ns["fused-eval"].fused and ns["fused-eval-base"].fused is False  # CUDA's default is the fused step
+    assert ns["env-press"].fused is False and ns["sim-protocol"].fused is False and ns["env-ddpm"].fused is False
+    assert ns["env-scaling"].fused is None  # the default env
     assert ns["fused-eval"].method == ns["fused-eval-base"].method == ["teacher-r"]
     assert ns["cylinder-flags"].shape == ["cylinder"] and ns["cylinder-flags"].num_envs == 1152
     assert ns["env-ddpm-triton"].split and ns["env-ddpm-triton"].triton == "bf16"

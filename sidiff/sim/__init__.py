@@ -3,7 +3,7 @@
 (:mod:`sidiff.sim.mujoco_warp`) side by side, and CUDA graphs of the policy tick (:mod:`sidiff.sim.graphs`).
 
     sim = make_sim("cuboid", num_envs=4)                       # MuJoCo C on the CPU
-    sim = make_sim("cuboid", num_envs=4096, device="cuda")     # MuJoCo Warp on the GPU
+    sim = make_sim("cuboid", num_envs=4096, device="cuda")     # MuJoCo Warp on the GPU (the fused step)
 """
 
 from sidiff.sim.backend import BACKENDS, PhysicsBackend
@@ -16,7 +16,8 @@ from sidiff.sim.core import (
     make_backend,
     make_sim,
     resolve_backend,
+    resolve_fused,
 )
 
 __all__ = ["BACKENDS", "GRAPH_MODES", "PegInHoleSim", "PegInHoleSimWarp", "PhysicsBackend", "Signals",
-           "SimulationBlowUp", "make_backend", "make_sim", "resolve_backend"]
+           "SimulationBlowUp", "make_backend", "make_sim", "resolve_backend", "resolve_fused"]

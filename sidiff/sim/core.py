@@ -57,7 +57,7 @@ from sidiff.shapes import ShapeSpec, resolve_spec
 from sidiff.sim.backend import BACKENDS, PhysicsBackend, quat_multiply
 
 __all__ = ["PegInHoleSim", "PegInHoleSimWarp", "Signals", "SimulationBlowUp", "GRAPH_MODES", "make_sim",
-           "make_backend", "resolve_backend", "rotation_vector"]
+           "make_backend", "resolve_backend", "resolve_fused", "rotation_vector"]
 
 #: Sensor-noise samples a host world draws at a time (per-world streams: :meth:`PegInHoleSim.seed_noise`).
 _NOISE_BLOCK = 64
@@ -108,6 +108,21 @@ class Signals:
     rot: torch.Tensor
 
 
+def resolve_fused(fused: bool | None, backend: str, device: str | torch.device) -> bool:
+    """Whether a sim runs the fused step (:mod:`sidiff.sim.fused`): ``fused`` as given, or for ``None`` (the
+    default) on MuJoCo Warp on a CUDA device only. A ValueError names the value for a non-bool, or for
+    ``True`` off MuJoCo Warp."""
+    if fused is not None and not isinstance(fused, bool):
+        raise ValueError(f"fused must be True, False or None (auto), got {fused!r}")
+    name = resolve_backend(backend, device)
+    if fused is None:
+        return name == "warp" and torch.device(device).type == "cuda"
+    if fused and name != "warp":
+        raise ValueError(f"fused=True needs the MuJoCo Warp backend (backend='warp'), got backend={backend!r} "
+                         f"on {device}")
+    return fused
+
+
 def resolve_backend(backend: str, device: str | torch.device) -> str:
     """The backend name for ``backend`` on ``device`` (``"auto"``: MuJoCo C on the CPU, MuJoCo Warp on CUDA);
     a ValueError naming the value for an unknown backend or device, or MuJoCo C off the CPU."""
@@ -153,17 +168,14 @@ class PegInHoleSim:
         graph: on a graph-capable backend, how :meth:`policy_step` uses CUDA graphs (:data:`GRAPH_MODES`).
         fused: MuJoCo Warp only: run the step's controller and sensing as two Warp kernels per step
             (:mod:`sidiff.sim.fused`) instead of about 170 torch launches; the same equations in float32.
+            ``None`` (the default): on MuJoCo Warp on CUDA, not elsewhere (:func:`resolve_fused`).
     """
 
     def __init__(self, shape: str | ShapeSpec = "cuboid", *, clearance: float | None = None,
                  chamfer: float | None = None, num_envs: int = 1, seed: int = 0,
                  scene_cfg: SceneConfig | None = None, backend: str = "mujoco",
-                 device: str | torch.device = "cpu", graph: str = "auto", fused: bool = False) -> None:
-        if not isinstance(fused, bool):
-            raise ValueError(f"fused must be True or False, got {fused!r}")
-        if fused and resolve_backend(backend, device) != "warp":
-            raise ValueError(f"fused=True needs the MuJoCo Warp backend (backend='warp'), got backend={backend!r} "
-                             f"on {device}")
+                 device: str | torch.device = "cpu", graph: str = "auto", fused: bool | None = None) -> None:
+        fused = resolve_fused(fused, backend, device)
         if isinstance(num_envs, bool) or not isinstance(num_envs, int) or num_envs < 1:
             raise ValueError(f"num_envs must be a positive int, got {num_envs!r}")
         if graph not in GRAPH_MODES:

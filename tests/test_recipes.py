@@ -210,15 +210,19 @@ def test_evaluate_recipe_runs_mujoco_warp_on_the_cpu(tmp_path, monkeypatch):
     real = evaluation.run_trials
 
     def spy(*a, **kw):
-        seen.append(kw.get("backend"))
+        seen.append((kw.get("backend"), kw.get("fused")))
         return real(*a, **kw)
 
     ev = _load("evaluate")
     monkeypatch.setattr(ev, "run_trials", spy)
-    res = ev.main(["--method", "push-down", "--trials", "1", "--regions", "1", "--distances-mm", "2", "--max-time",
-                   "0.05", "--num-envs", "1", "--backend", "warp", "--out", str(tmp_path), "--no-progress"])
-    assert seen == ["warp"] and res["push-down/cuboid"]["backend"] == "warp"
-    assert res["push-down/cuboid"]["trials"] == 1
+    args = ["--method", "push-down", "--trials", "1", "--regions", "1", "--distances-mm", "2", "--max-time", "0.05",
+            "--num-envs", "1", "--backend", "warp", "--out", str(tmp_path), "--no-progress"]
+    res = ev.main(args)
+    # Warp's CPU device runs the torch step unless --fused asks for the fused one, which results.json records
+    assert seen == [("warp", False)] and res["push-down/cuboid"]["backend"] == "warp"
+    assert res["push-down/cuboid"]["trials"] == 1 and "fused" not in res["push-down/cuboid"]
+    res = ev.main([*args, "--fused"])
+    assert seen[-1] == ("warp", True) and res["push-down/cuboid"]["fused"] is True
     with pytest.raises(SystemExit):
         ev.main(["--method", "push-down", "--backend", "bullet", "--out", str(tmp_path)])
 

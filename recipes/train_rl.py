@@ -11,6 +11,8 @@ with --extend and a larger --iterations (its curriculum stages kept, the added i
 clearance). Writes OUT/last (the
 checkpoint), OUT/train_log.jsonl and OUT/training_curve.png. The curriculum (--curriculum, clearances in m;
 --stage-fractions, the share of the iterations of each) defaults to FORGE's 1 -> 0.4 -> 0.1 mm on the cuboid.
+``--scene`` / ``--set SECTION.KEY=VALUE`` train on another scene (docs/evaluation.md, "Another scene"), e.g.
+``--set pose_error.hole_yaw=1.0``; the checkpoint records the scene, and a resume on another is refused.
 """
 
 from __future__ import annotations
@@ -18,7 +20,7 @@ from __future__ import annotations
 import argparse
 import functools
 
-from sidiff.cli import add_config_args, config_from_args, run_recipe
+from sidiff.cli import add_config_args, add_scene_args, config_from_args, run_recipe, scene_from_args
 from sidiff.forge import ForgeConfig, make_forge_env
 from sidiff.rl import PPOConfig, train_forge
 
@@ -38,7 +40,12 @@ def main(argv: list[str] | None = None):
                          "the default there); --no-fused: the torch step")
     add_config_args(ap, PPOConfig, group="ppo")
     add_config_args(ap, ForgeConfig, group="agent")
+    add_scene_args(ap)
     args = ap.parse_args(argv)
+    try:
+        scene = scene_from_args(args)
+    except ValueError as exc:
+        ap.error(str(exc))
     if args.max_minutes is not None and not args.max_minutes > 0:
         raise ValueError(f"--max-minutes must be positive, got {args.max_minutes!r}")
     if args.fused and not str(args.device).startswith("cuda"):
@@ -48,7 +55,7 @@ def main(argv: list[str] | None = None):
     factory = None if args.fused is None else functools.partial(make_forge_env, fused=args.fused)
     last = train_forge(args.out, cfg, ppo, device=args.device, resume=not args.no_resume,
                        max_minutes=args.max_minutes, progress=not args.no_progress, extend=args.extend,
-                       env_factory=factory)
+                       env_factory=factory, scene_cfg=scene)
     print(f"checkpoint: {last}")
     print(f"training curve: {last.parent / 'training_curve.png'}")
     return last

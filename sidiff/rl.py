@@ -22,6 +22,7 @@ import torch
 from tensordict.nn import TensorDictModule
 from tqdm import tqdm
 
+from sidiff.config import SceneConfig, load_scene_config
 from sidiff.data import write_text_atomic
 from sidiff.forge import FORGE_OBS, ForgeConfig, ForgeNet, ValueNet, load_forge, make_forge_env, save_forge
 
@@ -147,7 +148,7 @@ def _extended(last: Path, saved: PPOConfig, given: PPOConfig) -> PPOConfig:
 def train_forge(out: str | Path, cfg: ForgeConfig | None = None, ppo: PPOConfig | None = None, *,
                 device: str | torch.device = "cpu", resume: bool = True, max_minutes: float | None = None,
                 progress: bool = True, env_factory: Callable[..., Any] | None = None,
-                extend: bool = False) -> Path:
+                extend: bool = False, scene_cfg: SceneConfig | None = None) -> Path:
     """Train (or resume) the FORGE-style agent into ``out``; returns ``out / "last"``. On resume the saved
     interface and PPO configs are used (a different one given raises). ``extend`` lets a resumed run go on
     to the larger ``ppo.iterations`` given (every other PPO field as the run's): the curriculum keeps the
@@ -156,7 +157,9 @@ def train_forge(out: str | Path, cfg: ForgeConfig | None = None, ppo: PPOConfig 
 
     ``env_factory(cfg, shape=, clearance=, num_envs=, device=, seed=)`` builds a stage's env (default
     :func:`sidiff.forge.make_forge_env`): any batched TorchRL env with ``forge_obs`` (num_envs, 26), a 6-D
-    action in [-1, 1], ``reward``, ``done``, ``success`` and ``force_violation`` keys."""
+    action in [-1, 1], ``reward``, ``done``, ``success`` and ``force_violation`` keys. ``scene_cfg`` (default
+    the shipped ``envs/scene.toml``) is passed to it as ``scene_cfg=`` when given; the checkpoint records the
+    scene, and a resume on another scene is refused with the fields that differ."""
     from torchrl.collectors import Collector  # noqa: PLC0415
     from torchrl.objectives import ClipPPOLoss  # noqa: PLC0415
     from torchrl.objectives.value import GAE  # noqa: PLC0415
@@ -165,9 +168,17 @@ def train_forge(out: str | Path, cfg: ForgeConfig | None = None, ppo: PPOConfig 
     last = out / "last"
     device = torch.device(device)
     cfg, ppo = cfg or ForgeConfig(), ppo or PPOConfig()
+    scene = json.loads(json.dumps(asdict(scene_cfg or load_scene_config())))  # as config.json stores it
     state = None
     if resume and (last / "trainer.pt").is_file():
         net0, val0, saved_cfg, meta = load_forge(last, device)
+        saved_scene = meta["train"].get("scene")  # runs from before the scene was recorded: not checked
+        if saved_scene is not None and saved_scene != scene:
+            diff = sorted(f"{sec}.{key}" for sec, vals in scene.items() for key, v in vals.items()
+                          if saved_scene.get(sec, {}).get(key) != v)
+            raise ValueError(f"{last}: the run trained on another scene (it differs in "
+                             f"{', '.join(diff) or 'its keys'}): resume with the scene it started on (--scene / "
+                             "--set), or start over with another --out")
         saved_ppo = PPOConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in meta["train"]["ppo"].items()})
         checks = [("ForgeConfig", cfg, saved_cfg, ForgeConfig())]
         if extend:
@@ -224,7 +235,7 @@ def train_forge(out: str | Path, cfg: ForgeConfig | None = None, ppo: PPOConfig 
               "cuda_rng": torch.cuda.get_rng_state(device) if device.type == "cuda" else None}
         save_forge(last, net, value, cfg, train={"ppo": ppo.to_dict(), "iteration": it, "frames": frames,
                                                 "stage": stage, "device": str(device),
-                                                "code_revision_at_start": rev0}, state=st)
+                                                "code_revision_at_start": rev0, "scene": scene}, state=st)
         from sidiff.figures import plot_training_curve  # noqa: PLC0415
 
         plot_training_curve(_read_log(log_path, it), out / "training_curve.png", ppo.curriculum)
@@ -236,7 +247,8 @@ def train_forge(out: str | Path, cfg: ForgeConfig | None = None, ppo: PPOConfig 
                 if collector is not None:
                     collector.shutdown()
                 env = (env_factory or make_forge_env)(cfg, shape=ppo.shape, clearance=ppo.curriculum[stage],
-                                                      num_envs=ppo.num_envs, device=device, seed=ppo.seed + 7919 * it)
+                                                      num_envs=ppo.num_envs, device=device, seed=ppo.seed + 7919 * it,
+                                                      **({"scene_cfg": scene_cfg} if scene_cfg is not None else {}))
                 collector = Collector(env, actor, frames_per_batch=fpb, total_frames=-1,
                                       auto_register_policy_transforms=False)
                 stream = iter(collector)

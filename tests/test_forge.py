@@ -13,6 +13,7 @@ from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
 from sidiff.checkpoint import CheckpointError
+from sidiff.config import load_scene_config, override_scene
 from sidiff.forge import (
     FORGE_OBS,
     FORGE_OBS_DIM,
@@ -22,6 +23,7 @@ from sidiff.forge import (
     ForgePolicy,
     keypoint_distance,
     load_forge,
+    make_forge_env,
 )
 from sidiff.rl import PPOConfig, success_labels, train_forge
 
@@ -176,6 +178,21 @@ def test_train_saves_loads_resumes_and_evaluates(tmp_path):
     assert [(r["iteration"], r["clearance"]) for r in rows] == [(0, 1e-3), (1, 1e-4)]
     actor, critic, cfg2, meta = load_forge(out / "last")
     assert cfg2 == cfg and meta["train"]["iteration"] == 2 and meta["train"]["stage"] == 1
+    assert meta["train"]["scene"]["pose_error"]["hole_yaw"] == load_scene_config().pose_error.hole_yaw
+    turned = override_scene(load_scene_config(), ["pose_error.hole_yaw=0.6"])
+    with pytest.raises(ValueError, match=r"another scene \(it differs in pose_error.hole_yaw\)"):
+        train_forge(out, cfg, ppo, progress=False, scene_cfg=turned)
+    seen = []
+
+    def spy(*a, **kw):  # the env of each stage is built on the run's scene
+        seen.append(kw.get("scene_cfg"))
+        return make_forge_env(*a, **kw)
+
+    one = PPOConfig(**{**ppo.__dict__, "iterations": 1, "curriculum": (1e-4,), "stage_fractions": (1.0,)})
+    train_forge(tmp_path / "turned", cfg, one, progress=False, scene_cfg=turned, env_factory=spy)
+    assert seen == [turned]
+    assert json.loads((tmp_path / "turned" / "last" / "config.json").read_text())["train"]["scene"]["pose_error"][
+        "hole_yaw"] == 0.6
     with pytest.raises(ValueError, match=r"iterations 3 \(run: 2\) \(more iterations: pass extend=True"):
         train_forge(out, cfg, PPOConfig(**{**ppo.__dict__, "iterations": 3}), progress=False)
     with pytest.raises(ValueError, match="cannot extend a run of 2 iterations to 1"):

@@ -417,7 +417,7 @@ def test_gpu_rows_steps_name_flags_their_recipes_accept_and_resume_by_step(tmp_p
     data, data_d = tmp_path / "demos", tmp_path / "demos_d"
     data.mkdir()
     plan = rows.steps(tmp_path / "out", data, data_d)
-    assert len({s.name for s in plan}) == len(plan) == 49
+    assert len({s.name for s in plan}) == len(plan) == 51
     real = argparse.ArgumentParser.parse_args
 
     def parse_only(self, args=None, namespace=None):
@@ -431,7 +431,7 @@ def test_gpu_rows_steps_name_flags_their_recipes_accept_and_resume_by_step(tmp_p
                 _load(Path(s.argv[0]).stem).main(list(s.argv[1:]))
             checked.append((s.name, got.value.args[0]))
     monkeypatch.setattr(argparse.ArgumentParser, "parse_args", real)
-    assert len(checked) == 45
+    assert len(checked) == 47
     ns = dict(checked)
     assert ns["t2-eval-ddpm-dither"].dither == 3.0 and ns["t2-eval-ddpm"].dither is None  # the checkpoint's own
     assert ns["t2-eval-student-dither"].sampler_levels == [49, 6] and ns["t2-eval-student-dither"].dither == 3.0
@@ -439,6 +439,9 @@ def test_gpu_rows_steps_name_flags_their_recipes_accept_and_resume_by_step(tmp_p
     assert ns["forge-eval-01"].method == [f"forge={ns['forge-train'].out}/last"] and ns["forge-eval-02"].resume
     assert ns["forge-eval-01"].shape == ns["blowups-01"].shape and ns["forge-eval-02"].clearance == 0.0002
     assert not rows.forge_finished(tmp_path / "no_run")
+    assert ns["forge-train-yaw"].scene_set == ["pose_error.hole_yaw=1.0"] and ns["forge-train-yaw"].num_envs == 4096
+    assert ns["forge-eval-yaw"].method == [f"forge-yaw={ns['forge-train-yaw'].out}/last"]
+    assert ns["forge-eval-yaw"].shape == ns["forge-eval-01"].shape and ns["forge-eval-yaw"].scene_set is None
     assert ns["env-press"].policy == "push-down" and ns["env-press"].num_envs == [4096, 16384]
     assert ns["sim-protocol"].placement == "protocol" and ns["sim-protocol"].num_envs == ns["env-press"].num_envs
     assert ns["env-press-it8"].scene_set == ["contact.iterations=8"] and ns["env-press-it8"].policy == "push-down"

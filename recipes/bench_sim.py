@@ -29,7 +29,7 @@ from sidiff.cli import run_recipe
 from sidiff.config import load_task_config
 from sidiff.machine import machine_name
 from sidiff.placement import sample_offsets, sample_pose_errors
-from sidiff.sim import PegInHoleSim
+from sidiff.sim import PegInHoleSim, resolve_fused
 
 
 def _make(shape: str, n: int, device: str, graph: str, placement: str = "half", fused: bool = False):
@@ -81,7 +81,7 @@ def main(argv: list[str] | None = None) -> None:
     torch.set_num_threads(args.threads)
     cuda = args.device.startswith("cuda")
     modes = args.graph if cuda else ["off"]
-    fused = cuda and args.fused is not False  # the fused step is MuJoCo Warp's default on CUDA
+    fused = cuda and resolve_fused(args.fused, "warp", args.device)  # MuJoCo C on the CPU: the torch step
     print(f"machine: {machine_name(args.device)}, torch {torch.__version__}, device {args.device}, "
           f"{'MuJoCo Warp' if cuda else 'MuJoCo C'}, placement {args.placement}"
           + ((", fused step" if fused else ", the torch step") if cuda else ""))

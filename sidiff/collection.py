@@ -38,7 +38,7 @@ from torchrl.envs import TransformedEnv
 from tqdm import tqdm
 
 from sidiff import layout as L
-from sidiff.config import SceneConfig, TaskConfig, load_scene_config, load_task_config
+from sidiff.config import SceneConfig, TaskConfig, load_scene_config, load_task_config, scene_differences, scene_record
 from sidiff.data import DatasetError, load_buffer, make_buffer, save_buffer
 from sidiff.env import PegInHoleEnv
 from sidiff.teachers import InsertionTeacher, SearchTeacher, StagedPolicy
@@ -198,7 +198,7 @@ def collect(out_dir: str | Path, cfg: CollectConfig | None = None, *, progress: 
     out = Path(out_dir)
     max_ticks = int(round(cfg.task.max_time / _tick(cfg))) + 1
     capacity = max(1, (cfg.search_trials + cfg.insertion_trials + cfg.switch_trials) * max_ticks)
-    scene = json.loads(json.dumps(asdict(cfg.scene or load_scene_config())))  # as the sidecar stores it
+    scene = scene_record(cfg.scene)  # as the sidecar stores it
     state = {"config": asdict(cfg), "scene": scene, "episodes": [], "trials": {kind: 0 for kind in KINDS}}
     scratch = out.with_name(out.name + ".scratch")  # live memmaps; the saved buffer is ``out``
     if scratch.exists():
@@ -210,8 +210,7 @@ def collect(out_dir: str | Path, cfg: CollectConfig | None = None, *, progress: 
         if meta.get("config", {}).get("shape") != cfg.shape:
             raise DatasetError(f"{out} holds {meta.get('config', {}).get('shape')!r} demonstrations, not {cfg.shape!r}")
         if "scene" in meta and meta["scene"] != scene:  # buffers from before the scene was recorded: not checked
-            diff = sorted(f"{sec}.{key}" for sec, vals in scene.items() for key, v in vals.items()
-                          if meta["scene"].get(sec, {}).get(key) != v)
+            diff = scene_differences(meta["scene"], scene)
             raise DatasetError(f"{out} was collected on another scene (it differs in {', '.join(diff) or 'its keys'}): "
                                "resume with the scene it was started on, or collect into a new folder")
         state["episodes"] = meta.get("episodes", [])

@@ -27,6 +27,8 @@ __all__ = [
     "INSERTION_Z_MODES",
     "load_scene_config",
     "override_scene",
+    "scene_record",
+    "scene_differences",
     "load_task_config",
     "load_protocol_config",
 ]
@@ -338,6 +340,21 @@ def _load(path: str) -> SceneConfig:
 def load_scene_config(path: Path | None = None) -> SceneConfig:
     """Read the scene config (default: the shipped ``envs/scene.toml``)."""
     return _load(str(path or SCENE_FILE))
+
+
+def scene_record(cfg: SceneConfig | None) -> dict:
+    """``cfg`` (``None``: the shipped scene) as a run's files record it: ``{section: {key: value}}``, JSON
+    types only (tuples as lists), so that it compares equal to the record read back."""
+    import json  # noqa: PLC0415
+    from dataclasses import asdict  # noqa: PLC0415
+
+    return json.loads(json.dumps(asdict(cfg or load_scene_config())))
+
+
+def scene_differences(saved: dict, scene: dict) -> list[str]:
+    """The ``section.key`` names where the record ``scene`` differs from the record ``saved``, sorted."""
+    return sorted(f"{sec}.{key}" for sec, vals in scene.items() for key, v in vals.items()
+                  if saved.get(sec, {}).get(key) != v)
 
 
 def _override_value(current, raw, where: str):

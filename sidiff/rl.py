@@ -22,7 +22,7 @@ import torch
 from tensordict.nn import TensorDictModule
 from tqdm import tqdm
 
-from sidiff.config import SceneConfig, load_scene_config
+from sidiff.config import SceneConfig, scene_differences, scene_record
 from sidiff.data import write_text_atomic
 from sidiff.forge import FORGE_OBS, ForgeConfig, ForgeNet, ValueNet, load_forge, make_forge_env, save_forge
 
@@ -168,14 +168,13 @@ def train_forge(out: str | Path, cfg: ForgeConfig | None = None, ppo: PPOConfig 
     last = out / "last"
     device = torch.device(device)
     cfg, ppo = cfg or ForgeConfig(), ppo or PPOConfig()
-    scene = json.loads(json.dumps(asdict(scene_cfg or load_scene_config())))  # as config.json stores it
+    scene = scene_record(scene_cfg)  # as config.json stores it
     state = None
     if resume and (last / "trainer.pt").is_file():
         net0, val0, saved_cfg, meta = load_forge(last, device)
         saved_scene = meta["train"].get("scene")  # runs from before the scene was recorded: not checked
         if saved_scene is not None and saved_scene != scene:
-            diff = sorted(f"{sec}.{key}" for sec, vals in scene.items() for key, v in vals.items()
-                          if saved_scene.get(sec, {}).get(key) != v)
+            diff = scene_differences(saved_scene, scene)
             raise ValueError(f"{last}: the run trained on another scene (it differs in "
                              f"{', '.join(diff) or 'its keys'}): resume with the scene it started on (--scene / "
                              "--set), or start over with another --out")

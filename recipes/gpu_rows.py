@@ -36,6 +36,9 @@ from sidiff.machine import machine_name
 
 ROOT = Path(__file__).resolve().parent.parent
 FORGE_ITERATIONS = 300  #: forge-train's PPO iterations (4,096 x 16 actions each)
+#: seconds a resumable step's recipe spends outside its own --max-minutes clock (imports, env build, CUDA-graph
+#: capture before it, the last save after): taken off the budget it is given, so that it ends before the deadline
+RESUME_MARGIN_S = 45
 KEPT = range(250, 2001, 250)  #: the training step's kept epochs (--keep-every 250)
 SHAPES = ["cuboid", "cylinder", "usb_a", "hexagonal_prism", "pentagonal_prism", "triangular_prism"]
 
@@ -189,6 +192,10 @@ def steps(out: Path, data: Path | None, data_d: Path | None = None) -> list[Step
                              "10", "--policy", "push-down", "--graph", "off", "--profile", "5", *torch_step),
              "where the contact-loaded tick goes (issue 17's 10 M target): Warp's physics against torch's controller "
              "and sensing kernels, device milliseconds a tick and launches, eager so that every kernel is seen"),
+        Step("env-profile-zero", ("recipes/bench_env.py", "--device", "cuda", "--num-envs", "16384", "32768",
+                                  "--ticks", "10", "--graph", "off", "--profile", "5"),
+             "where the zero-action tick goes with the fused step (issue 17's 10 M at 16,384+ worlds): device "
+             "milliseconds a tick by kernel, eager"),
         Step("env-ddpm", ("recipes/bench_env.py", "--device", "cuda", "--num-envs", "4096", "--ticks", "20",
                           "--policy", ddpm, "--split", *torch_step),
              "policy (DDPM-50) and env in the loop at 4,096 worlds"),
@@ -323,7 +330,7 @@ def main(argv: list[str] | None = None) -> dict:
         t = time.monotonic()
         argv = list(s.argv)
         if s.resumable and args.budget_s is not None:  # end cleanly within the budget; the next job resumes
-            argv += ["--max-minutes", f"{max(0.5, (args.budget_s - (t - t0)) / 60):.2f}"]
+            argv += ["--max-minutes", f"{max(0.5, (args.budget_s - (t - t0) - RESUME_MARGIN_S) / 60):.2f}"]
         with open(logs / f"{s.name}.log", "a" if s.resumable else "w") as fh:
             try:
                 rc = subprocess.run([sys.executable, *argv], cwd=ROOT, stdout=fh, stderr=subprocess.STDOUT,

@@ -417,7 +417,7 @@ def test_gpu_rows_steps_name_flags_their_recipes_accept_and_resume_by_step(tmp_p
     data, data_d = tmp_path / "demos", tmp_path / "demos_d"
     data.mkdir()
     plan = rows.steps(tmp_path / "out", data, data_d)
-    assert len({s.name for s in plan}) == len(plan) == 51
+    assert len({s.name for s in plan}) == len(plan) == 52
     real = argparse.ArgumentParser.parse_args
 
     def parse_only(self, args=None, namespace=None):
@@ -431,7 +431,7 @@ def test_gpu_rows_steps_name_flags_their_recipes_accept_and_resume_by_step(tmp_p
                 _load(Path(s.argv[0]).stem).main(list(s.argv[1:]))
             checked.append((s.name, got.value.args[0]))
     monkeypatch.setattr(argparse.ArgumentParser, "parse_args", real)
-    assert len(checked) == 47
+    assert len(checked) == 48
     ns = dict(checked)
     assert ns["t2-eval-ddpm-dither"].dither == 3.0 and ns["t2-eval-ddpm"].dither is None  # the checkpoint's own
     assert ns["t2-eval-student-dither"].sampler_levels == [49, 6] and ns["t2-eval-student-dither"].dither == 3.0
@@ -453,6 +453,8 @@ def test_gpu_rows_steps_name_flags_their_recipes_accept_and_resume_by_step(tmp_p
     assert ns["fused-eval"].fused and ns["fused-eval-base"].fused is False  # CUDA's default is the fused step
     assert ns["env-press"].fused is False and ns["sim-protocol"].fused is False and ns["env-ddpm"].fused is False
     assert ns["env-scaling"].fused is None  # the default env
+    zero = ns["env-profile-zero"]  # the default env at zero actions, eager under the profiler
+    assert zero.policy is None and zero.fused is None and zero.graph == "off" and zero.profile == 5
     assert ns["fused-eval"].method == ns["fused-eval-base"].method == ["teacher-r"]
     assert ns["cylinder-flags"].shape == ["cylinder"] and ns["cylinder-flags"].num_envs == 1152
     assert ns["env-ddpm-triton"].split and ns["env-ddpm-triton"].triton == "bf16"
@@ -525,7 +527,7 @@ def test_gpu_rows_steps_name_flags_their_recipes_accept_and_resume_by_step(tmp_p
         names = sorted(tar.getnames())
     assert names == ["o2/eval_x/results.json", "o2/logs/one.done", "o2/logs/one.log", "o2/logs/slow.done",
                      "o2/logs/slow.log", "o2/logs/two.log"], names
-    # a resumable step gets the budget left as --max-minutes and stays unfinished (the next steps wait) until
+    # a resumable step gets the budget left (less a margin) as --max-minutes and stays unfinished (the next steps wait) until
     # its run says it is finished; the same command then resumes it
     state = {"finished": False}
     args_seen = tmp_path / "args.txt"
@@ -540,7 +542,9 @@ def test_gpu_rows_steps_name_flags_their_recipes_accept_and_resume_by_step(tmp_p
     again = rows.main(["--out", str(tmp_path / "o4"), "--budget-s", "120"])
     assert again["train"].startswith("rc 0") and "cut" not in again["train"] and marker.read_text() == "1"
     runs = [a.split() for a in args_seen.read_text().split(";") if a]
-    assert len(runs) == 2 and all(r[0] == "--max-minutes" and 0.5 <= float(r[1]) <= 2.0 for r in runs), runs
+    # less the recipe's own start-up and last save, which its --max-minutes clock does not count
+    top = (120 - rows.RESUME_MARGIN_S) / 60
+    assert len(runs) == 2 and all(r[0] == "--max-minutes" and top - 0.05 <= float(r[1]) <= top for r in runs), runs
     assert rows.main(["--out", str(tmp_path / "o4")])["train"].startswith("done before")
 
 

@@ -272,6 +272,25 @@ def steps(out: Path, data: Path | None, data_d: Path | None = None) -> list[Step
         Step("soak-random", ("recipes/soak_env.py", "--device", "cuda", "--num-envs", "4096", "--ticks", "2000",
                              "--policy", "random", "--reports", "5"),
              "8.2 M world-ticks of uniform random F_ff under a collector: NaNs, blow-ups, memory drift"),
+        Step("forge-train-yaw-m5", ("recipes/train_rl.py", "--out", str(runs / "forge_yaw_m5"), "--device", "cuda",
+                                    "--num-envs", "4096", "--iterations", str(FORGE_ITERATIONS), "--minibatches",
+                                    "8", "--epochs", "5", "--set", "pose_error.hole_yaw=1.0", "--torque-scale",
+                                    "5.0", "--no-progress"),
+             "forge-train-yaw with torques up to 5 N m an axis: the shipped 0.5 N m turns the hand by about 0.05 deg, "
+             "too little to enter a hole turned past 0.3 deg; a 5 N m yaw wiggle enters every hole to 0.6 deg "
+             "(docs/results.md)",
+             resumable=True, finished=lambda: forge_finished(runs / "forge_yaw_m5")),
+        Step("forge-eval-yaw-m5", ("recipes/evaluate.py", "--method",
+                                    f"forge-yaw-m5={runs / 'forge_yaw_m5' / 'last'}", "--device", "cuda",
+                                    "--num-envs", "288", "--trials", "9", *rows, "--out",
+                                    str(out / "eval_forge_yaw_m5"), "--resume", "--no-progress"),
+             "that agent on the six 0.1 mm rows at the shipped scene"),
+        Step("forge-eval-yaw-m5-06", ("recipes/evaluate.py", "--method",
+                                       f"forge-yaw-m5={runs / 'forge_yaw_m5' / 'last'}", "--device", "cuda",
+                                       "--num-envs", "288", "--trials", "9", *rows, "--set", "pose_error.hole_yaw=0.6",
+                                       "--out", str(out / "eval_forge_yaw_m5_06"), "--resume", "--no-progress"),
+             "the same with the hole's yaw in +-0.6 deg, beyond the cuboid's and the triangle's 0.3-0.45 deg cliff: "
+             "does a turning agent keep its training shape and lose the prisms (the paper's pattern)?"),
     ]
 
 

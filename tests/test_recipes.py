@@ -417,7 +417,7 @@ def test_gpu_rows_steps_name_flags_their_recipes_accept_and_resume_by_step(tmp_p
     data, data_d = tmp_path / "demos", tmp_path / "demos_d"
     data.mkdir()
     plan = rows.steps(tmp_path / "out", data, data_d)
-    assert len({s.name for s in plan}) == len(plan) == 52
+    assert len({s.name for s in plan}) == len(plan) == 55
     real = argparse.ArgumentParser.parse_args
 
     def parse_only(self, args=None, namespace=None):
@@ -431,7 +431,7 @@ def test_gpu_rows_steps_name_flags_their_recipes_accept_and_resume_by_step(tmp_p
                 _load(Path(s.argv[0]).stem).main(list(s.argv[1:]))
             checked.append((s.name, got.value.args[0]))
     monkeypatch.setattr(argparse.ArgumentParser, "parse_args", real)
-    assert len(checked) == 48
+    assert len(checked) == 51
     ns = dict(checked)
     assert ns["t2-eval-ddpm-dither"].dither == 3.0 and ns["t2-eval-ddpm"].dither is None  # the checkpoint's own
     assert ns["t2-eval-student-dither"].sampler_levels == [49, 6] and ns["t2-eval-student-dither"].dither == 3.0
@@ -442,6 +442,12 @@ def test_gpu_rows_steps_name_flags_their_recipes_accept_and_resume_by_step(tmp_p
     assert ns["forge-train-yaw"].scene_set == ["pose_error.hole_yaw=1.0"] and ns["forge-train-yaw"].num_envs == 4096
     assert ns["forge-eval-yaw"].method == [f"forge-yaw={ns['forge-train-yaw'].out}/last"]
     assert ns["forge-eval-yaw"].shape == ns["forge-eval-01"].shape and ns["forge-eval-yaw"].scene_set is None
+    m5 = ns["forge-train-yaw-m5"]
+    yaw = ns["forge-train-yaw"]
+    assert m5.torque_scale == 5.0 and m5.scene_set == yaw.scene_set and m5.out != yaw.out
+    m5_0, m5_6 = ns["forge-eval-yaw-m5"], ns["forge-eval-yaw-m5-06"]
+    assert m5_0.method == [f"forge-yaw-m5={m5.out}/last"] == m5_6.method and m5_0.scene_set is None
+    assert m5_6.scene_set == ["pose_error.hole_yaw=0.6"] and m5_6.shape == ns["forge-eval-01"].shape
     assert ns["env-press"].policy == "push-down" and ns["env-press"].num_envs == [4096, 16384]
     assert ns["sim-protocol"].placement == "protocol" and ns["sim-protocol"].num_envs == ns["env-press"].num_envs
     assert ns["env-press-it8"].scene_set == ["contact.iterations=8"] and ns["env-press-it8"].policy == "push-down"
@@ -527,8 +533,8 @@ def test_gpu_rows_steps_name_flags_their_recipes_accept_and_resume_by_step(tmp_p
         names = sorted(tar.getnames())
     assert names == ["o2/eval_x/results.json", "o2/logs/one.done", "o2/logs/one.log", "o2/logs/slow.done",
                      "o2/logs/slow.log", "o2/logs/two.log"], names
-    # a resumable step gets the budget left (less a margin) as --max-minutes and stays unfinished (the next steps wait) until
-    # its run says it is finished; the same command then resumes it
+    # a resumable step gets the budget left (less a margin) as --max-minutes and stays unfinished (the next
+    # steps wait) until its run says it is finished; the same command then resumes it
     state = {"finished": False}
     args_seen = tmp_path / "args.txt"
     code = f"import sys; open({str(args_seen)!r}, 'a').write(' '.join(sys.argv[1:]) + ';')"

@@ -14,10 +14,15 @@ Three measurements, each printed as a table with the machine named:
   1.0 mm x 8 directions by default) with the scene's pose errors: success (95 % Wilson interval),
   time over successes, outcomes, the share of trials in which the stuck detector fired, and the 99th
   percentile of |f_ext| (sensed) and of the raw contact force over the insertion ticks.
+* ``yaw``: how much torque a turned hole needs. Aligned starts, single stage, a 7 N push along -z_E plus a
+  yaw wiggle m_z = A sin(2 pi 1.2 t) for each A of ``--yaw-torques`` [N m], the same ``--trials`` trials for
+  every A, the hole's yaw uniform in +-``--hole-yaw`` deg (must be > 0): success overall and by |hole yaw| in
+  four equal bins.
 
     python recipes/probe_insertion.py jam contact
     python recipes/probe_insertion.py starts --distances 0 0.0005 0.001 --grasp-tilt 0.5
     python recipes/probe_insertion.py spectra --methods insertion-teacher checkpoints/sidiff-cuboid --repeats 2
+    python recipes/probe_insertion.py yaw --hole-yaw 0.6 --yaw-torques 0 0.5 2.6 5 --trials 64
 """
 
 from __future__ import annotations
@@ -29,7 +34,7 @@ from pathlib import Path
 
 import torch
 
-from sidiff.cli import add_config_args, config_from_args, run_recipe
+from sidiff.cli import add_config_args, config_from_args, positive_int, run_recipe
 from sidiff.config import (
     ContactConfig,
     PoseErrorConfig,
@@ -193,6 +198,36 @@ def spectra(scene, task, distances, methods, seed: int, repeats: int = 1, out: P
     return rows
 
 
+def yaw(scene, task, torques, trials: int, seed: int, max_time: float | None = None) -> list[dict]:
+    """Push-down with a yaw wiggle of each amplitude of ``torques`` [N m] on ``trials`` aligned starts (the
+    same trials, seeded by ``seed``, for every amplitude), the hole's yaw uniform in +-``scene.pose_error.
+    hole_yaw`` [deg]: one row per amplitude, successes overall and by |hole yaw| in four equal bins."""
+    from sidiff.evaluation import run_trials  # noqa: PLC0415
+    from sidiff.teachers import PushDown  # noqa: PLC0415
+
+    top = scene.pose_error.hole_yaw
+    if not top > 0:
+        raise ValueError(f"yaw needs a turned hole: --hole-yaw must be > 0 [deg], got {top!r}")
+    edges = [top * k / 4 for k in range(5)]
+    offs = torch.zeros(trials, 2, dtype=torch.float64)
+    kw = {"max_time": max_time} if max_time else {}
+    rows = []
+    for amp in torques:
+        res = run_trials(lambda n, a=amp: PushDown(n, yaw_amplitude=a), offs, num_envs=min(16, trials),
+                         schedule="single_stage", progress=False, seed=seed, scene_cfg=scene, task=task, **kw)
+        deg = res.pose_error[:, 4].abs() * (180.0 / math.pi)
+        k, lo_hi = int(res.success.sum()), res.interval
+        row = {"yaw_torque_Nm": amp, "successes": f"{k}/{trials}",
+               "ci95_%": f"[{100 * lo_hi[0]:.1f}, {100 * lo_hi[1]:.1f}]"}
+        for i in range(4):
+            inside = (deg >= edges[i]) & ((deg < edges[i + 1]) if i < 3 else (deg <= edges[4]))
+            won = int(res.success[inside].sum())
+            row[f"yaw {edges[i]:.2f}-{edges[i + 1]:.2f} deg"] = f"{won}/{int(inside.sum())}"
+        row["time_success_s"] = round(res.mean_success_time, 2) if k else None
+        rows.append(row)
+    return rows
+
+
 def _table(rows: list[dict]) -> str:
     if not rows:
         return ""
@@ -204,7 +239,10 @@ def _table(rows: list[dict]) -> str:
 
 def main(argv: list[str] | None = None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("what", nargs="+", choices=("jam", "contact", "starts", "spectra"))
+    ap.add_argument("what", nargs="+", choices=("jam", "contact", "starts", "spectra", "yaw"))
+    ap.add_argument("--yaw-torques", type=float, nargs="+", default=[0.0, 0.5, 2.6, 5.0], metavar="A",
+                    help="yaw: the wiggle amplitudes [N m] (default 0 0.5 2.6 5)")
+    ap.add_argument("--trials", type=positive_int, default=64, help="yaw: aligned trials per amplitude (default 64)")
     ap.add_argument("--distances", type=float, nargs="+", default=[0.0, 0.0005, 0.001], help="[m]")
     ap.add_argument("--methods", nargs="+", default=["push-down", "insertion-teacher"])
     ap.add_argument("--wiggle-amplitudes", type=float, nargs=6, default=None, metavar="A",
@@ -238,6 +276,7 @@ def main(argv: list[str] | None = None) -> dict:
         rows = (jam(scene) if what == "jam" else contact(scene) if what == "contact"
                 else spectra(scene, task, args.distances, args.methods, args.seed, args.repeats, args.out,
                              args.max_time) if what == "spectra"
+                else yaw(scene, task, args.yaw_torques, args.trials, args.seed, args.max_time) if what == "yaw"
                 else starts(scene, task, args.distances, args.methods, args.seed, wiggle={
                     k: v for k, v in (("amplitudes", args.wiggle_amplitudes),
                                       ("frequencies", args.wiggle_frequencies)) if v is not None},

@@ -361,22 +361,34 @@ def trial_params_of(policy) -> dict[str, torch.Tensor] | None:
 
 class PushDown(TensorDictModuleBase):
     """The no-search, no-wiggle baseline of the calibration (docs/results.md): a constant F_ff of
-    ``force`` [N] along -z_E (into the hole), whatever the observation. in_keys ``time``; out_key
-    ``action`` (num_envs, 6)."""
+    ``force`` [N] along -z_E (into the hole), whatever the observation. With ``yaw_amplitude`` A [N m] > 0
+    it adds a yaw wiggle about z_E, m_z = A sin(2 pi f t) with f = ``yaw_frequency`` [Hz] and t the trial's
+    time (the probe of how much torque a turned hole needs: ``recipes/probe_insertion.py yaw``). in_keys
+    ``time``; out_key ``action`` (num_envs, 6)."""
 
     in_keys = ["time"]
     out_keys = ["action"]
 
-    def __init__(self, num_envs: int, force: float = 7.0) -> None:
+    def __init__(self, num_envs: int, force: float = 7.0, yaw_amplitude: float = 0.0,
+                 yaw_frequency: float = 1.2) -> None:
         super().__init__()
         if not (math.isfinite(force) and force > 0):
             raise ValueError(f"force must be a positive number [N], got {force!r}")
+        if not (math.isfinite(yaw_amplitude) and yaw_amplitude >= 0):
+            raise ValueError(f"yaw_amplitude must be a finite number >= 0 [N m], got {yaw_amplitude!r}")
+        if not (math.isfinite(yaw_frequency) and yaw_frequency > 0):
+            raise ValueError(f"yaw_frequency must be a positive number [Hz], got {yaw_frequency!r}")
         self.num_envs = num_envs
         self.force = float(force)
+        self.yaw_amplitude, self.yaw_frequency = float(yaw_amplitude), float(yaw_frequency)
 
     def forward(self, td: TensorDictBase) -> TensorDictBase:
         n = td.batch_size[0]
-        act = torch.zeros(n, 6, dtype=torch.float32, device=td["time"].device)
+        t = td["time"]
+        act = torch.zeros(n, 6, dtype=torch.float32, device=t.device)
         act[:, 2] = -self.force
+        if self.yaw_amplitude > 0:
+            phase = (2.0 * math.pi * self.yaw_frequency) * t.reshape(n).to(torch.float32)
+            act[:, 5] = self.yaw_amplitude * torch.sin(phase)
         td.set("action", act)
         return td

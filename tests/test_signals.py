@@ -74,3 +74,27 @@ def test_probe_spectra_compares_the_wiggle_with_the_real_episodes(tmp_path):
     # the push: F_ff,z -8 N, the commanded f_in,z at or beyond it (impedance z adds K_z's pull)
     assert rows["F_ff,z"]["p50"] == pytest.approx(-8.0, abs=1e-3) and rows["f_in,z"]["p99"] < -5.0
     assert rows["f_ext,z"]["p50"] > 0.0        # pressing reads positive
+
+
+@pytest.mark.slow
+def test_probe_yaw_counts_successes_by_the_holes_yaw_for_each_torque(tmp_path):
+    """recipes/probe_insertion.py yaw: one row per wiggle amplitude over the same aligned trials, the
+    successes split into four |yaw| bins that hold every trial; a hole that does not turn is refused."""
+    path = Path(__file__).resolve().parents[1] / "recipes" / "probe_insertion.py"
+    spec = importlib.util.spec_from_file_location("recipe_probe_insertion_yaw", path)
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = mod
+    spec.loader.exec_module(mod)
+    out = mod.main(["yaw", "--hole-yaw", "0.6", "--yaw-torques", "0", "5", "--trials", "3", "--max-time", "0.4",
+                    "--out", str(tmp_path)])
+    rows = out["yaw"]
+    assert [r["yaw_torque_Nm"] for r in rows] == [0.0, 5.0]
+    bins = [k for k in rows[0] if k.startswith("yaw ")]
+    assert bins == ["yaw 0.00-0.15 deg", "yaw 0.15-0.30 deg", "yaw 0.30-0.45 deg", "yaw 0.45-0.60 deg"]
+    for r in rows:
+        won = sum(int(r[b].split("/")[0]) for b in bins)
+        assert sum(int(r[b].split("/")[1]) for b in bins) == 3 and f"{won}/3" == r["successes"]
+    assert [r[b].split("/")[1] for b in bins] == [rows[1][b].split("/")[1] for b in bins]  # the same trials
+    assert json.loads((tmp_path / "probe_insertion.json").read_text())["yaw"] == rows
+    with pytest.raises(ValueError, match="hole-yaw"):
+        mod.main(["yaw", "--hole-yaw", "0", "--trials", "1", "--out", str(tmp_path)])

@@ -4,7 +4,7 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from sidiff.teachers import InsertionTeacher, SearchParams, SearchTeacher, StagedPolicy
+from sidiff.teachers import InsertionTeacher, PushDown, SearchParams, SearchTeacher, StagedPolicy
 
 
 def _algorithm1(p: SearchParams, f_ext_z: list[float]) -> list[tuple[float, float, float]]:
@@ -154,3 +154,17 @@ def test_staged_policy_follows_mode():
     pol = StagedPolicy(C(1.0), C(2.0))
     td = TensorDict({"mode": torch.tensor([[0], [1], [0]])}, [3])
     assert pol(td)["action"][:, 0].tolist() == [1.0, 2.0, 1.0]
+
+
+def test_push_down_pushes_along_minus_z_and_adds_a_yaw_wiggle_only_when_asked():
+    t = torch.tensor([[0.0], [0.1], [0.25]])
+    plain = PushDown(3)(TensorDict({"time": t}, [3]))["action"]
+    assert torch.equal(plain, torch.tensor([[0.0, 0.0, -7.0, 0.0, 0.0, 0.0]] * 3))
+    act = PushDown(3, force=5.0, yaw_amplitude=2.6, yaw_frequency=1.2)(TensorDict({"time": t}, [3]))["action"]
+    want = 2.6 * torch.sin(2 * math.pi * 1.2 * t.reshape(3))
+    assert torch.allclose(act[:, 5], want, atol=1e-6) and act[1, 5] > 1.0  # m_z = A sin(2 pi f t), about z_E
+    assert torch.equal(act[:, :5], torch.tensor([[0.0, 0.0, -5.0, 0.0, 0.0]] * 3))  # only m_z moves
+    for kw, name in (({"force": 0.0}, "force"), ({"yaw_amplitude": -1.0}, "yaw_amplitude"),
+                     ({"yaw_amplitude": math.nan}, "yaw_amplitude"), ({"yaw_frequency": 0.0}, "yaw_frequency")):
+        with pytest.raises(ValueError, match=name):
+            PushDown(3, **kw)

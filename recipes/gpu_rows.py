@@ -130,6 +130,20 @@ def steps(out: Path, data: Path | None, data_d: Path | None = None) -> list[Step
                  "9", "--shape", "cuboid", "--no-progress")
     rows = [a for s in SHAPES for a in ("--shape", s)]  # the six shapes at their 0.1 mm clearance
     prisms = [a for s in SHAPES[3:] for a in ("--shape", s)]
+    yaw1 = ("--set", "pose_error.hole_yaw=1.0")  # the hole turned by up to 1 deg (shipped: 0.3)
+
+    def forge_train(name: str, run: str, what: str, *extra: str) -> Step:
+        """A FORGE training run into ``runs/run`` (the paper-sized PPO settings plus ``extra``), resumable."""
+        return Step(name, ("recipes/train_rl.py", "--out", str(runs / run), "--device", "cuda", "--num-envs", "4096",
+                           "--iterations", str(FORGE_ITERATIONS), "--minibatches", "8", "--epochs", "5", *extra,
+                           "--no-progress"), what, resumable=True, finished=lambda: forge_finished(runs / run))
+
+    def forge_eval(name: str, label: str, run: str, result: str, what: str, *args: str) -> Step:
+        """``runs/run``'s agent as method ``label`` on the protocol's rows given in ``args``, 288 trials each."""
+        return Step(name, ("recipes/evaluate.py", "--method", f"{label}={runs / run / 'last'}", "--device", "cuda",
+                           "--num-envs", "288", "--trials", "9", *args, "--out", str(out / result), "--resume",
+                           "--no-progress"), what)
+
     return [
         Step("policy-bench", ("recipes/bench_policy.py", "--device", "cuda", "--batch", "1", "4096", "--tf32", "--bf16",
                               "--triton-cols", "8", "16", "--compile", "--triton-rows"),
@@ -245,52 +259,33 @@ def steps(out: Path, data: Path | None, data_d: Path | None = None) -> list[Step
                              "--method", f"ddpm={ddpm}", "--shape", "cuboid", "--shape", "usb_a", "--triton",
                              "bf16", "--out", str(out / "eval_triton"), "--resume", "--no-progress"),
              "the same trials and draws with the chain as one Triton kernel in bf16: protocol success unchanged?"),
-        Step("forge-train", ("recipes/train_rl.py", "--out", str(runs / "forge"), "--device", "cuda", "--num-envs",
-                             "4096", "--iterations", str(FORGE_ITERATIONS), "--minibatches", "8", "--epochs", "5",
-                             "--no-progress"),
-             f"the FORGE-style PPO baseline (issue 18): 4,096 worlds x 16 actions, {FORGE_ITERATIONS} iterations "
-             "over the 1 -> 0.4 -> 0.1 mm curriculum, resumed across jobs; its curve and wall time",
-             resumable=True, finished=lambda: forge_finished(runs / "forge")),
-        Step("forge-eval-01", ("recipes/evaluate.py", "--method", f"forge={runs / 'forge' / 'last'}", "--device",
-                               "cuda", "--num-envs", "288", "--trials", "9", *rows, "--out", str(out / "eval_forge_01"),
-                               "--resume", "--no-progress"),
-             "the PPO agent on the six 0.1 mm rows of Table I, 288 trials each"),
-        Step("forge-eval-02", ("recipes/evaluate.py", "--method", f"forge={runs / 'forge' / 'last'}", "--device",
-                               "cuda", "--num-envs", "288", "--trials", "9", "--clearance", "0.0002", *prisms,
-                               "--out", str(out / "eval_forge_02"), "--resume", "--no-progress"),
-             "the same on the three prisms at 0.2 mm"),
-        Step("forge-train-yaw", ("recipes/train_rl.py", "--out", str(runs / "forge_yaw"), "--device", "cuda",
-                                 "--num-envs", "4096", "--iterations", str(FORGE_ITERATIONS), "--minibatches", "8",
-                                 "--epochs", "5", "--set", "pose_error.hole_yaw=1.0", "--no-progress"),
-             "forge-train with the hole's yaw error drawn in +-1 deg (the shipped +-0.3 deg is below every shape's "
-             "cliff, docs/results.md): an agent that must learn to turn the peg, for issue 18's prism pattern",
-             resumable=True, finished=lambda: forge_finished(runs / "forge_yaw")),
-        Step("forge-eval-yaw", ("recipes/evaluate.py", "--method", f"forge-yaw={runs / 'forge_yaw' / 'last'}",
-                                "--device", "cuda", "--num-envs", "288", "--trials", "9", *rows, "--out",
-                                str(out / "eval_forge_yaw"), "--resume", "--no-progress"),
-             "the yaw-trained agent on the six 0.1 mm rows of Table I at the shipped scene, beside forge-eval-01"),
+        forge_train("forge-train", "forge",
+                    f"the FORGE-style PPO baseline (issue 18): 4,096 worlds x 16 actions, {FORGE_ITERATIONS} "
+                    "iterations over the 1 -> 0.4 -> 0.1 mm curriculum, resumed across jobs; its curve and wall time"),
+        forge_eval("forge-eval-01", "forge", "forge", "eval_forge_01",
+                   "the PPO agent on the six 0.1 mm rows of Table I, 288 trials each", *rows),
+        forge_eval("forge-eval-02", "forge", "forge", "eval_forge_02", "the same on the three prisms at 0.2 mm",
+                   "--clearance", "0.0002", *prisms),
+        forge_train("forge-train-yaw", "forge_yaw",
+                    "forge-train with the hole's yaw error drawn in +-1 deg (the shipped +-0.3 deg is below every "
+                    "shape's cliff, docs/results.md): an agent that must learn to turn the peg, for issue 18's prism "
+                    "pattern", *yaw1),
+        forge_eval("forge-eval-yaw", "forge-yaw", "forge_yaw", "eval_forge_yaw",
+                   "the yaw-trained agent on the six 0.1 mm rows of Table I at the shipped scene, beside forge-eval-01",
+                   *rows),
         Step("soak-random", ("recipes/soak_env.py", "--device", "cuda", "--num-envs", "4096", "--ticks", "2000",
                              "--policy", "random", "--reports", "5"),
              "8.2 M world-ticks of uniform random F_ff under a collector: NaNs, blow-ups, memory drift"),
-        Step("forge-train-yaw-m5", ("recipes/train_rl.py", "--out", str(runs / "forge_yaw_m5"), "--device", "cuda",
-                                    "--num-envs", "4096", "--iterations", str(FORGE_ITERATIONS), "--minibatches",
-                                    "8", "--epochs", "5", "--set", "pose_error.hole_yaw=1.0", "--torque-scale",
-                                    "5.0", "--no-progress"),
-             "forge-train-yaw with torques up to 5 N m an axis: the shipped 0.5 N m turns the hand by about 0.05 deg, "
-             "too little to enter a hole turned past 0.3 deg; a 5 N m yaw wiggle enters every hole to 0.6 deg "
-             "(docs/results.md)",
-             resumable=True, finished=lambda: forge_finished(runs / "forge_yaw_m5")),
-        Step("forge-eval-yaw-m5", ("recipes/evaluate.py", "--method",
-                                    f"forge-yaw-m5={runs / 'forge_yaw_m5' / 'last'}", "--device", "cuda",
-                                    "--num-envs", "288", "--trials", "9", *rows, "--out",
-                                    str(out / "eval_forge_yaw_m5"), "--resume", "--no-progress"),
-             "that agent on the six 0.1 mm rows at the shipped scene"),
-        Step("forge-eval-yaw-m5-06", ("recipes/evaluate.py", "--method",
-                                       f"forge-yaw-m5={runs / 'forge_yaw_m5' / 'last'}", "--device", "cuda",
-                                       "--num-envs", "288", "--trials", "9", *rows, "--set", "pose_error.hole_yaw=0.6",
-                                       "--out", str(out / "eval_forge_yaw_m5_06"), "--resume", "--no-progress"),
-             "the same with the hole's yaw in +-0.6 deg, beyond the cuboid's and the triangle's 0.3-0.45 deg cliff: "
-             "does a turning agent keep its training shape and lose the prisms (the paper's pattern)?"),
+        forge_train("forge-train-yaw-m5", "forge_yaw_m5",
+                    "forge-train-yaw with torques up to 5 N m an axis: the shipped 0.5 N m turns the hand by about "
+                    "0.05 deg, too little to enter a hole turned past 0.3 deg; a 5 N m yaw wiggle enters every hole "
+                    "to 0.6 deg (docs/results.md)", *yaw1, "--torque-scale", "5.0"),
+        forge_eval("forge-eval-yaw-m5", "forge-yaw-m5", "forge_yaw_m5", "eval_forge_yaw_m5",
+                   "that agent on the six 0.1 mm rows at the shipped scene", *rows),
+        forge_eval("forge-eval-yaw-m5-06", "forge-yaw-m5", "forge_yaw_m5", "eval_forge_yaw_m5_06",
+                   "the same with the hole's yaw in +-0.6 deg, beyond the cuboid's and the triangle's 0.3-0.45 deg "
+                   "cliff: does a turning agent keep its training shape and lose the prisms (the paper's pattern)?",
+                   *rows, "--set", "pose_error.hole_yaw=0.6"),
     ]
 
 

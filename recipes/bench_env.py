@@ -12,6 +12,8 @@ loop rate, resets included, with the memory the card holds per world.
         --graph off --profile 5   # + where the env's tick goes: Warp (physics) against torch kernels
     python recipes/bench_env.py --device cuda --num-envs 16384 --ticks 20 --policy push-down \
         --set contact.iterations=8   # another scene: here the solver's Newton iterations capped at 8
+    python recipes/bench_env.py --device cuda --num-envs 16384 32768 --ticks 20 --newton-fk   # the A/B
+        # baseline: Newton's forward kinematics kept after every step (skipped by default)
 
 ``--profile K`` runs K more env steps under ``torch.profiler`` (the policy's call outside it) and prints the
 device time per tick by kind of kernel: Warp's (MuJoCo Warp's physics and collision, the backend's own), and
@@ -55,6 +57,9 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--fused", action=argparse.BooleanOptionalAction, default=None,
                     help="the controller and sensing as two Warp kernels a physics step (sidiff.sim.fused); "
                          "default: on with MuJoCo Warp on CUDA; --no-fused: the torch step")
+    ap.add_argument("--newton-fk", action="store_true",
+                    help="MuJoCo Warp: keep Newton's forward kinematics after every physics step (its body poses, "
+                         "which nothing reads; default: skipped, sidiff.sim.backend.skip_newton_fk): the A/B baseline")
     ap.add_argument("--profile", type=non_negative_int, default=0, metavar="K",
                     help="after the timed ticks, profile K env steps and print the device time by kind of kernel")
     add_scene_args(ap)
@@ -74,9 +79,13 @@ def main(argv: list[str] | None = None) -> None:
         fused = resolve_fused(args.fused, backend, args.device)
     except ValueError as exc:
         ap.error(str(exc))
+    if args.newton_fk and backend == "auto" and not cuda:
+        ap.error("--newton-fk needs MuJoCo Warp: a cuda --device, or --fused on the CPU")
     print(f"machine: {machine_name(args.device)}, torch {torch.__version__}, device {args.device}")
     print(f"policy: {args.policy or 'zero actions'}" + (f", one Triton kernel ({args.triton})" if args.triton else "")
-          + (", fused controller and sensing (two Warp kernels a step)" if fused else ", the torch step"))
+          + (", fused controller and sensing (two Warp kernels a step)" if fused else ", the torch step")
+          + ((", Newton's FK after each step" if args.newton_fk else ", Newton's FK skipped")
+             if cuda or backend == "warp" else ""))
     if scene is not None:
         print(f"scene: {scene_label(scene_info(args))}")
     print("| worlds | policy ticks/s | env-steps/s (1 ms) | CUDA graph | peak CUDA memory per world [kB] |")
@@ -86,7 +95,7 @@ def main(argv: list[str] | None = None) -> None:
         if cuda:
             torch.cuda.reset_peak_memory_stats()
         env = PegInHoleEnv(args.shape, num_envs=n, seed=0, device=args.device, schedule=schedule, graph=args.graph,
-                           scene_cfg=scene, backend=backend, fused=fused)
+                           scene_cfg=scene, backend=backend, fused=fused, newton_fk=args.newton_fk)
         td = env.reset()
         if args.policy is None:
             act = TensorDict({"action": torch.zeros(n, 6, device=args.device)}, [n], device=args.device)

@@ -182,6 +182,10 @@ def steps(out: Path, data: Path | None, data_d: Path | None = None) -> list[Step
         Step("env-scaling", ("recipes/bench_env.py", "--device", "cuda", "--num-envs", "4096", "16384", "32768",
                              "--ticks", "20"),
              "env-steps/s and CUDA memory per world at 4,096 / 16,384 / 32,768 worlds"),
+        Step("env-scaling-fk", ("recipes/bench_env.py", "--device", "cuda", "--num-envs", "16384", "32768",
+                                "--ticks", "20", "--newton-fk"),
+             "env-scaling's two large rows with Newton's forward kinematics kept after every step (skipped by "
+             "default since session 47): the A/B baseline of that cut, run beside env-scaling"),
         Step("env-press", (*press, *torch_step),
              "the env with every peg pressed onto the board (push-down, 7 N): the contact-loaded rate to set "
              "beside mjw-anchor's contact-rich scene (the zero-action rows have no peg contact)"),

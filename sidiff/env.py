@@ -77,6 +77,8 @@ class PegInHoleEnv(EnvBase):
         fused: MuJoCo Warp only: the controller and sensing as two Warp kernels a physics step
             (:mod:`sidiff.sim.fused`) instead of the torch step; the same equations in float32. ``None``
             (the default): on MuJoCo Warp on CUDA, not elsewhere (:func:`sidiff.sim.core.resolve_fused`).
+        newton_fk: MuJoCo Warp only: keep Newton's forward kinematics after every physics step (its body
+            poses, which the env never reads; default ``False``, skipped: :class:`~sidiff.sim.PegInHoleSim`).
         schedule: ``"two_stage"`` (SI-Diff: search until the z displacement reaches ``task.switch_depth``
             and has stayed there ``task.switch_hold``, then mode 1 with the desired position moved to the
             TCP's position at the switch and shifted by ``-(insertion_depth - switch_depth)`` along z_E;
@@ -102,7 +104,8 @@ class PegInHoleEnv(EnvBase):
                  switch_depth: float | None = None, switch_hold: float | None = None,
                  max_time: float | None = None, max_offset: float | None = None,
                  success_tolerance: float | None = None, trial_seed: int | None = None, trial_offset: int = 0,
-                 trial_stride: int | None = None, trial_start: int = 0, fused: bool | None = None) -> None:
+                 trial_stride: int | None = None, trial_start: int = 0, fused: bool | None = None,
+                 newton_fk: bool = False) -> None:
         backend = resolve_backend(backend, device)
         device = torch.device(device)
         if graph not in GRAPH_MODES:
@@ -120,7 +123,7 @@ class PegInHoleEnv(EnvBase):
         self.task = task = dataclasses.replace(task or load_task_config(), **overrides)
         super().__init__(device=device, batch_size=torch.Size([num_envs]))
         self.sim = PegInHoleSim(shape, clearance=clearance, num_envs=num_envs, scene_cfg=scene_cfg,
-                                backend=backend, device=device, graph=graph, fused=fused)
+                                backend=backend, device=device, graph=graph, fused=fused, newton_fk=newton_fk)
         self.backend = backend
         spec = self.sim.spec
         if schedule == "two_stage" and task.switch_depth >= spec.insertion_depth:

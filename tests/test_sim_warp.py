@@ -137,3 +137,38 @@ def test_grasp_slide_sags_and_presses_alike_on_both_backends():
     sc, sw = slides
     assert sc[1] < -1e-3                          # on the rim: the peg pushed more than 1 mm up into the pads
     assert abs(sc - sw).max() < 2e-4, (sc, sw)     # MuJoCo C and MuJoCo Warp agree
+
+
+def test_skipping_newtons_fk_changes_no_coordinate_and_leaves_its_body_poses():
+    """newton_fk=False (the default) drops Newton's forward kinematics from the solver's step: the joint
+    coordinates are those of a sim that keeps it, bit for bit, Newton's body poses no longer follow them, and
+    Newton's own eval_fk is back in place after every step."""
+    import sys
+
+    import numpy as np
+
+    from sidiff.sim import PegInHoleSim
+
+    off = torch.tensor([[0.0, 0.0], [0.002, 0.001]], dtype=torch.float64)
+    f = torch.zeros(2, 6)
+    f[:, 2] = -6.0
+    f[1, 5] = 1.5
+    runs = {}
+    for fk in (True, False):
+        sim = PegInHoleSimWarp("cuboid", num_envs=2, device="cpu", newton_fk=fk)
+        sim.reset(off)
+        sim.shift_desired_along_z(-0.01)
+        backend = sim.backend
+        body0 = backend._state.body_q.numpy().copy()
+        for _ in range(40):
+            sim.control_step(f)
+        runs[fk] = (sim.qpos(), backend._state_next.body_q.numpy(), body0)
+    solver_module = sys.modules[type(backend._solver).__module__]
+    assert solver_module.eval_fk.__name__ == "eval_fk"  # the swap is scoped to the step
+    np.testing.assert_array_equal(runs[True][0], runs[False][0])
+    assert float(np.abs(runs[True][1] - runs[True][2]).max()) > 1e-4  # kept: the hand moved, its poses too
+    np.testing.assert_array_equal(runs[False][1], runs[False][2])  # skipped: never written again
+    with pytest.raises(ValueError, match="newton_fk"):
+        PegInHoleSim("cuboid", num_envs=1, newton_fk=True)  # MuJoCo C has no Newton FK to keep
+    with pytest.raises(ValueError, match="newton_fk must be True or False, got 'yes'"):
+        PegInHoleSim("cuboid", num_envs=1, newton_fk="yes")

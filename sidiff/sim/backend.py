@@ -39,7 +39,7 @@ from contextlib import AbstractContextManager
 import numpy as np
 import torch
 
-__all__ = ["PhysicsBackend", "BACKENDS", "make_mujoco_solver", "mj_dof_indices", "finger_slice",
+__all__ = ["PhysicsBackend", "BACKENDS", "make_mujoco_solver", "skip_newton_fk", "mj_dof_indices", "finger_slice",
            "canonical_dof_order", "quat_multiply", "quat_rotate", "quat_to_matrix", "hole_geom_poses", "hole_geom_ids",
            "warp_capacities"]
 
@@ -261,15 +261,55 @@ def raise_epa_horizon(size: int) -> int:
     return int(collision_convex.MJ_MAX_EPAHORIZON)
 
 
-def make_mujoco_solver(model, **kwargs):
+def make_mujoco_solver(model, *, newton_fk: bool = True, **kwargs):
     """``newton.solvers.SolverMuJoCo(model, **kwargs)``, silencing Newton's warning that the joint order is
     not depth-first: with a compliant grasp the peg's tilt joint comes after the fingers, and the backends
-    read MuJoCo's own state only (neither Newton's FK nor its body poses), so the order cannot diverge them."""
+    read MuJoCo's own state only (neither Newton's FK nor its body poses), so the order cannot diverge them.
+    ``newton_fk=False``: the solver's ``step`` leaves Newton's body poses alone (:func:`skip_newton_fk`)."""
     import newton  # noqa: PLC0415
 
     with warnings.catch_warnings():
         warnings.filterwarnings("ignore", message="Joint order is not in depth-first")
-        return newton.solvers.SolverMuJoCo(model, **kwargs)
+        solver = newton.solvers.SolverMuJoCo(model, **kwargs)
+    if not newton_fk:
+        skip_newton_fk(solver)
+    return solver
+
+
+def _no_fk(*args, **kwargs) -> None:
+    """Stands in for Newton's ``eval_fk`` inside :func:`skip_newton_fk`'s scope: no launch."""
+
+
+def skip_newton_fk(solver) -> bool:
+    """Make ``solver.step`` (a Newton ``SolverMuJoCo``) skip Newton's forward kinematics, which it runs after
+    every MuJoCo Warp step to fill ``State.body_q`` and ``body_qd`` from the new joint coordinates (one
+    ``eval_articulation_fk`` launch a step: 14 % of the device time of a zero-action tick at 16,384 worlds on an
+    H200, docs/benchmarks.md). The joint coordinates, velocities and every MuJoCo Warp array are unchanged;
+    Newton's body poses keep the values they had (the backends read MuJoCo's kinematics, never these).
+
+    Newton 1.8 has no switch for it: the solver's state pull (its private ``_update_newton_state``) calls the
+    module's ``eval_fk``, which this swaps for a no-op for the length of that call on this solver only. A
+    Newton without that method or that name keeps its FK, with a warning; the return value says whether the
+    FK is skipped."""
+    import sys  # noqa: PLC0415
+
+    module = sys.modules.get(type(solver).__module__)
+    pull = getattr(solver, "_update_newton_state", None)
+    if module is None or pull is None or not callable(getattr(module, "eval_fk", None)):
+        warnings.warn("this Newton's SolverMuJoCo has no _update_newton_state calling eval_fk: its forward "
+                      "kinematics stays on (newton_fk=False has no effect)", RuntimeWarning, stacklevel=2)
+        return False
+
+    def pull_without_fk(*args, **kwargs):
+        fk = module.eval_fk
+        module.eval_fk = _no_fk
+        try:
+            return pull(*args, **kwargs)
+        finally:
+            module.eval_fk = fk
+
+    solver._update_newton_state = pull_without_fk
+    return True
 
 
 def mj_dof_indices(mj_model, labels: tuple[str, ...]) -> list[int]:

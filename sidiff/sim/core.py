@@ -142,15 +142,21 @@ def resolve_backend(backend: str, device: str | torch.device) -> str:
 
 
 def make_backend(spec: ShapeSpec, cfg: SceneConfig, num_envs: int, *, backend: str = "auto",
-                 device: str | torch.device = "cpu") -> PhysicsBackend:
-    """The physics backend ``backend`` (``"auto"``: MuJoCo C on the CPU, MuJoCo Warp on CUDA) on ``device``."""
+                 device: str | torch.device = "cpu", newton_fk: bool = False) -> PhysicsBackend:
+    """The physics backend ``backend`` (``"auto"``: MuJoCo C on the CPU, MuJoCo Warp on CUDA) on ``device``;
+    ``newton_fk`` as :class:`PegInHoleSim` (MuJoCo Warp only; a ValueError names it for MuJoCo C)."""
+    if not isinstance(newton_fk, bool):
+        raise ValueError(f"newton_fk must be True or False, got {newton_fk!r}")
     if resolve_backend(backend, device) == "mujoco":
+        if newton_fk:
+            raise ValueError(f"newton_fk=True needs the MuJoCo Warp backend (backend='warp'), got backend={backend!r} "
+                             f"on {device}")
         from sidiff.sim.mujoco_c import MujocoCBackend  # noqa: PLC0415
 
         return MujocoCBackend(spec, cfg, num_envs)
     from sidiff.sim.mujoco_warp import MujocoWarpBackend  # noqa: PLC0415
 
-    return MujocoWarpBackend(spec, cfg, num_envs, device=device)
+    return MujocoWarpBackend(spec, cfg, num_envs, device=device, newton_fk=newton_fk)
 
 
 class PegInHoleSim:
@@ -169,12 +175,16 @@ class PegInHoleSim:
         fused: MuJoCo Warp only: run the step's controller and sensing as two Warp kernels per step
             (:mod:`sidiff.sim.fused`) instead of about 170 torch launches; the same equations in float32.
             ``None`` (the default): on MuJoCo Warp on CUDA, not elsewhere (:func:`resolve_fused`).
+        newton_fk: MuJoCo Warp only: let Newton's solver run its forward kinematics after every step to fill
+            Newton's ``State.body_q`` / ``body_qd``, which nothing here reads (default ``False``: skipped, one
+            kernel a step less; :func:`sidiff.sim.backend.skip_newton_fk`). For A/B benchmarks.
     """
 
     def __init__(self, shape: str | ShapeSpec = "cuboid", *, clearance: float | None = None,
                  chamfer: float | None = None, num_envs: int = 1, seed: int = 0,
                  scene_cfg: SceneConfig | None = None, backend: str = "mujoco",
-                 device: str | torch.device = "cpu", graph: str = "auto", fused: bool | None = None) -> None:
+                 device: str | torch.device = "cpu", graph: str = "auto", fused: bool | None = None,
+                 newton_fk: bool = False) -> None:
         fused = resolve_fused(fused, backend, device)
         if isinstance(num_envs, bool) or not isinstance(num_envs, int) or num_envs < 1:
             raise ValueError(f"num_envs must be a positive int, got {num_envs!r}")
@@ -185,7 +195,7 @@ class PegInHoleSim:
         self.num_envs = n = num_envs
         self.seed = seed
         self.dt = cfg.controller.dt
-        self.backend: PhysicsBackend = make_backend(spec, cfg, n, backend=backend, device=device)
+        self.backend: PhysicsBackend = make_backend(spec, cfg, n, backend=backend, device=device, newton_fk=newton_fk)
         self.device, self.dtype = dev, dt = self.backend.device, self.backend.dtype
         self._host = dev.type == "cpu"
         ctl = cfg.controller

@@ -6,6 +6,8 @@ Differences from MuJoCo C (docs/physics.md):
   computes it inside ``step`` and there is no split step to read it at the current state.
 - Resets and restores are masked device writes, without a host sync; graph-capable on CUDA.
 - :meth:`body_poses` are those of the last step's kinematics (computed at its start, 1 ms old).
+- Newton's own forward kinematics after each step (``State.body_q``) is skipped unless ``newton_fk=True``
+  (:func:`~sidiff.sim.backend.skip_newton_fk`): nothing here reads Newton's body poses.
 """
 
 from __future__ import annotations
@@ -58,7 +60,8 @@ class MujocoWarpBackend(PhysicsBackend):
 
     name = "warp"
 
-    def __init__(self, spec: ShapeSpec, cfg: SceneConfig, num_envs: int, device: str | torch.device = "cuda:0") -> None:
+    def __init__(self, spec: ShapeSpec, cfg: SceneConfig, num_envs: int, device: str | torch.device = "cuda:0",
+                 newton_fk: bool = False) -> None:
         import mujoco  # noqa: PLC0415
 
         wp = quiet_warp()
@@ -76,7 +79,8 @@ class MujocoWarpBackend(PhysicsBackend):
         self.epa_horizon = raise_epa_horizon(warp_epa_horizon(holes, c.epa_horizon))
         self._solver = make_mujoco_solver(self.model, use_mujoco_cpu=False, separate_worlds=True, cone=c.cone,
                                           iterations=c.iterations, ls_iterations=c.ls_iterations,
-                                          enable_multiccd=True, nconmax=self.nconmax, njmax=self.njmax)
+                                          enable_multiccd=True, nconmax=self.nconmax, njmax=self.njmax,
+                                          newton_fk=newton_fk)
         self.mj_model = self._solver.mj_model
         from mujoco_warp import OverflowType as O  # noqa: PLC0415, N817
 

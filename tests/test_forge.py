@@ -254,10 +254,12 @@ def test_train_rl_recipe_names_bad_flags(tmp_path, capsys):
     assert "--max-minutes must be positive, got -1.0" in capsys.readouterr().err
 
 
-@pytest.mark.parametrize(("name", "frames"), [("forge-cuboid-cpu", 512_000), ("forge-cuboid-gpu", 19_660_800)])
-def test_the_shipped_forge_checkpoint_loads_and_acts(name, frames):
-    """checkpoints/forge-cuboid-{cpu,gpu}: strict load (checksums), the registry runs it single-stage, its F_ff
-    within the 10 N evaluation threshold."""
+@pytest.mark.parametrize(("name", "frames", "torque_scale"), [
+    ("forge-cuboid-cpu", 512_000, 0.5), ("forge-cuboid-gpu", 19_660_800, 0.5),
+    ("forge-cuboid-gpu-m5", 19_660_800, 5.0)])
+def test_the_shipped_forge_checkpoint_loads_and_acts(name, frames, torque_scale):
+    """checkpoints/forge-cuboid-{cpu,gpu,gpu-m5}: strict load (checksums), the registry runs it single-stage,
+    its F_ff within the 10 N evaluation threshold, its torques within its own bound."""
     from pathlib import Path
 
     from sidiff.env import PegInHoleEnv
@@ -266,6 +268,7 @@ def test_the_shipped_forge_checkpoint_loads_and_acts(name, frames):
     ckpt = Path(__file__).resolve().parent.parent / "checkpoints" / name
     actor, critic, cfg, meta = load_forge(ckpt)
     assert meta["train"]["frames"] == frames and meta["train"]["stage"] == 2
+    assert cfg.torque_scale == torque_scale
     assert policy_schedule(str(ckpt)) == "single_stage"
     env = PegInHoleEnv("cuboid", num_envs=2, schedule="single_stage")
     pol = make_policy(str(ckpt), env)
@@ -273,5 +276,6 @@ def test_the_shipped_forge_checkpoint_loads_and_acts(name, frames):
     for _ in range(10):
         stepped = env.step(pol(td))
         assert float(stepped["action"][:, :3].norm(dim=1).max()) <= cfg.eval_force_threshold + 1e-4
+        assert float(stepped["action"][:, 3:].abs().max()) <= torque_scale + 1e-4
         assert bool(((stepped["success_prob"] >= 0) & (stepped["success_prob"] <= 1)).all())
         td = stepped["next"]

@@ -202,6 +202,9 @@ def steps(out: Path, data: Path | None, data_d: Path | None = None) -> list[Step
         Step("env-press-fused", (*press, *fused),
              "env-press with the fused step (two Warp kernels a physics step for the controller and sensing, against "
              "about 250 torch launches)"),
+        Step("env-press-fused-fk", (*press, *fused, "--newton-fk"),
+             "env-press-fused with Newton's forward kinematics kept after every step: the contact-loaded A/B of "
+             "that cut (env-scaling-fk is the zero-action one)"),
         Step("fused-eval-base", (*teacher_r, *torch_step, "--out", str(out / "eval_fused_base")),
              "Teacher-R on 288 cuboid trials on the CUDA env with the torch step: the baseline of fused-eval"),
         Step("fused-eval", (*teacher_r, "--fused", "--out", str(out / "eval_fused")),

@@ -417,7 +417,7 @@ def test_gpu_rows_steps_name_flags_their_recipes_accept_and_resume_by_step(tmp_p
     data, data_d = tmp_path / "demos", tmp_path / "demos_d"
     data.mkdir()
     plan = rows.steps(tmp_path / "out", data, data_d)
-    assert len({s.name for s in plan}) == len(plan) == 56
+    assert len({s.name for s in plan}) == len(plan) == 57
     real = argparse.ArgumentParser.parse_args
 
     def parse_only(self, args=None, namespace=None):
@@ -431,7 +431,7 @@ def test_gpu_rows_steps_name_flags_their_recipes_accept_and_resume_by_step(tmp_p
                 _load(Path(s.argv[0]).stem).main(list(s.argv[1:]))
             checked.append((s.name, got.value.args[0]))
     monkeypatch.setattr(argparse.ArgumentParser, "parse_args", real)
-    assert len(checked) == 52
+    assert len(checked) == 53
     ns = dict(checked)
     assert ns["t2-eval-ddpm-dither"].dither == 3.0 and ns["t2-eval-ddpm"].dither is None  # the checkpoint's own
     assert ns["t2-eval-student-dither"].sampler_levels == [49, 6] and ns["t2-eval-student-dither"].dither == 3.0

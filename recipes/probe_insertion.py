@@ -1,6 +1,6 @@
 """Probe (not a test): does the simulator pose the 0.1 mm insertion problem? (docs/results.md, "Fidelity")
 
-Three measurements, each printed as a table with the machine named:
+Measurements, each printed as a table with the machine named:
 
 * ``jam``: a peg tilted in the grasp by more than the clearance angle, pushed straight down from an aligned
   start, next to the same peg with the tilt corrected (0): depth reached and outcome.
@@ -18,11 +18,16 @@ Three measurements, each printed as a table with the machine named:
   yaw wiggle m_z = A sin(2 pi 1.2 t) for each A of ``--yaw-torques`` [N m], the same ``--trials`` trials for
   every A, the hole's yaw uniform in +-``--hole-yaw`` deg (must be > 0): success overall and by |hole yaw| in
   four equal bins.
+* ``reach``: how far a lateral F_ff moves the hand on the board. The peg pressed onto the board 30 mm beside
+  the hole (+y_B) with 7 N along -z_E, and a constant lateral F_ff of each ``--lateral-forces`` [N] along +x_B,
+  -x_B (toward the robot's base), +y_B and -y_B for 1.5 s: the TCP's travel along that direction [mm].
+  ``--no-joint-friction`` runs the same without the arm joints' friction.
 
     python recipes/probe_insertion.py jam contact
     python recipes/probe_insertion.py starts --distances 0 0.0005 0.001 --grasp-tilt 0.5
     python recipes/probe_insertion.py spectra --methods insertion-teacher checkpoints/sidiff-cuboid --repeats 2
     python recipes/probe_insertion.py yaw --hole-yaw 0.6 --yaw-torques 0 0.5 2.6 5 --trials 64
+    python recipes/probe_insertion.py reach --lateral-forces 2 4 6 [--no-joint-friction]
 """
 
 from __future__ import annotations
@@ -228,6 +233,34 @@ def yaw(scene, task, torques, trials: int, seed: int, max_time: float | None = N
     return rows
 
 
+REACH_DIRECTIONS = {"+x_B": (1.0, 0.0), "-x_B": (-1.0, 0.0), "+y_B": (0.0, 1.0), "-y_B": (0.0, -1.0)}
+
+
+def reach(scene, forces=(2.0, 4.0, 6.0), seconds: float = 1.5, press: float = 7.0) -> list[dict]:
+    """The peg pressed onto the board (``press`` [N] along -z_E) 30 mm beside the hole, pushed sideways by a
+    constant F_ff of each of ``forces`` [N] along the four directions of :data:`REACH_DIRECTIONS` for
+    ``seconds``: one row per force, the TCP's travel along each direction [mm] (MuJoCo C)."""
+    from sidiff.sim import make_sim  # noqa: PLC0415
+
+    dirs = torch.tensor(list(REACH_DIRECTIONS.values()), dtype=torch.float64)
+    n = len(dirs)
+    rows = []
+    for force in forces:
+        sim = make_sim("cuboid", num_envs=n, scene_cfg=scene)
+        sim.reset(torch.tensor([[0.0, 0.03]] * n, dtype=torch.float64))
+        p0, _ = sim.tcp_pose()
+        f = torch.zeros(n, 6, dtype=torch.float64)
+        f[:, 2] = -press
+        f[:, :2] = force * dirs
+        for _ in range(round(seconds / sim.dt)):
+            sim.control_step(f.to(p0.dtype))
+        p1, _ = sim.tcp_pose()
+        travel = ((p1 - p0)[:, :2].to(torch.float64) * dirs).sum(dim=1) * 1e3
+        rows.append({"lateral_force_N": force, **{f"travel {k} [mm]": round(float(t), 2)
+                                                  for k, t in zip(REACH_DIRECTIONS, travel, strict=True)}})
+    return rows
+
+
 def _table(rows: list[dict]) -> str:
     if not rows:
         return ""
@@ -239,7 +272,10 @@ def _table(rows: list[dict]) -> str:
 
 def main(argv: list[str] | None = None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("what", nargs="+", choices=("jam", "contact", "starts", "spectra", "yaw"))
+    ap.add_argument("what", nargs="+", choices=("jam", "contact", "starts", "spectra", "yaw", "reach"))
+    ap.add_argument("--lateral-forces", type=float, nargs="+", default=[2.0, 4.0, 6.0], metavar="F",
+                    help="reach: the lateral F_ff [N] (default 2 4 6)")
+    ap.add_argument("--no-joint-friction", action="store_true", help="the arm joints without friction (every probe)")
     ap.add_argument("--yaw-torques", type=float, nargs="+", default=[0.0, 0.5, 2.6, 5.0], metavar="A",
                     help="yaw: the wiggle amplitudes [N m] (default 0 0.5 2.6 5)")
     ap.add_argument("--trials", type=positive_int, default=64, help="yaw: aligned trials per amplitude (default 64)")
@@ -264,6 +300,8 @@ def main(argv: list[str] | None = None) -> dict:
                                 pose_error=config_from_args(PoseErrorConfig, args, base=base.pose_error),
                                 contact=config_from_args(ContactConfig, args, prefix="contact-", base=base.contact),
                                 safety=config_from_args(SafetyConfig, args, prefix="safety-", base=base.safety))
+    if args.no_joint_friction:
+        scene = dataclasses.replace(scene, robot=dataclasses.replace(scene.robot, joint_friction=(0.0,) * 7))
     task = load_task_config()
     if args.insertion_z:
         task = dataclasses.replace(task, insertion_z=args.insertion_z)
@@ -277,6 +315,7 @@ def main(argv: list[str] | None = None) -> dict:
                 else spectra(scene, task, args.distances, args.methods, args.seed, args.repeats, args.out,
                              args.max_time) if what == "spectra"
                 else yaw(scene, task, args.yaw_torques, args.trials, args.seed, args.max_time) if what == "yaw"
+                else reach(scene, args.lateral_forces) if what == "reach"
                 else starts(scene, task, args.distances, args.methods, args.seed, wiggle={
                     k: v for k, v in (("amplitudes", args.wiggle_amplitudes),
                                       ("frequencies", args.wiggle_frequencies)) if v is not None},

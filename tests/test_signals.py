@@ -98,3 +98,23 @@ def test_probe_yaw_counts_successes_by_the_holes_yaw_for_each_torque(tmp_path):
     assert json.loads((tmp_path / "probe_insertion.json").read_text())["yaw"] == rows
     with pytest.raises(ValueError, match="hole-yaw"):
         mod.main(["yaw", "--hole-yaw", "0", "--trials", "1", "--out", str(tmp_path)])
+
+
+@pytest.mark.slow
+def test_probe_reach_shows_the_joint_frictions_radial_stiffening(tmp_path):
+    """recipes/probe_insertion.py reach: a 6 N lateral push on the pressed peg moves the hand sideways (y_B)
+    more than three times as far as radially (x_B) with the arm joints' friction, and about equally far in
+    every direction without it."""
+    path = Path(__file__).resolve().parents[1] / "recipes" / "probe_insertion.py"
+    spec = importlib.util.spec_from_file_location("recipe_probe_insertion_reach", path)
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = mod
+    spec.loader.exec_module(mod)
+    (row,) = mod.main(["reach", "--lateral-forces", "6", "--out", str(tmp_path / "f")])["reach"]
+    radial = max(row["travel +x_B [mm]"], row["travel -x_B [mm]"])
+    sideways = min(row["travel +y_B [mm]"], row["travel -y_B [mm]"])
+    assert radial > 0.5 and sideways > 3 * radial
+    (free,) = mod.main(["reach", "--lateral-forces", "6", "--no-joint-friction", "--out", str(tmp_path / "n")])["reach"]
+    travels = [free[f"travel {k} [mm]"] for k in mod.REACH_DIRECTIONS]
+    assert min(travels) > 0.8 * max(travels) and min(travels) > sideways
+    assert json.loads((tmp_path / "n" / "probe_insertion.json").read_text())["reach"] == [free]

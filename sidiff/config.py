@@ -380,9 +380,13 @@ def override_scene(cfg: SceneConfig, assignments: list[str] | tuple[str, ...], *
     """``cfg`` with fields replaced by ``SECTION.KEY=VALUE`` assignments, VALUE in TOML syntax
     (``robot.armature=0.03``, ``contact.friction=0.5``, ``robot.joint_friction=[0.6, 0.9, 0.7, 1.3, 0.9, 0.3,
     0.6]``, ``safety.reflex=false``). Each value must have the field's type (an integer is taken for a float,
-    a list of the field's length for a tuple), and the section's own checks run on the result. Errors are
-    ``ValueError`` naming ``source`` and the assignment."""
+    a list of the field's length for a tuple). The checks of each section, and those between sections, run
+    once on the result with every assignment applied, so their order does not matter (``robot.grasp_stiffness=0``
+    before or after ``pose_error.grasp_tilt=0``). Errors are ``ValueError`` naming ``source`` and the
+    assignments involved."""
     sections = {f.name: f for f in fields(SceneConfig)}
+    pending: dict[str, dict] = {}
+    texts: dict[str, list[str]] = {}
     for text in assignments:
         where = f"{source} {text!r}"
         name, sep, value = text.partition("=")
@@ -399,13 +403,18 @@ def override_scene(cfg: SceneConfig, assignments: list[str] | tuple[str, ...], *
             raw = tomllib.loads(f"v = {value.strip()}")["v"]
         except tomllib.TOMLDecodeError as exc:
             raise ValueError(f"{where}: the value is not valid TOML ({exc}); strings need quotes") from None
-        new = _override_value(getattr(sub, key), raw, f"{where} ({section}.{key})")
+        pending.setdefault(section, {})[key] = _override_value(getattr(sub, key), raw, f"{where} ({section}.{key})")
+        texts.setdefault(section, []).append(text)
+    subs = {}
+    for section, values in pending.items():
         try:
-            sub = replace(sub, **{key: new})
+            subs[section] = replace(getattr(cfg, section), **values)
         except ValueError as exc:
-            raise ValueError(f"{where}: {exc}") from None
-        cfg = replace(cfg, **{section: sub})
-    return cfg
+            raise ValueError(f"{source} {', '.join(repr(t) for t in texts[section])}: {exc}") from None
+    try:
+        return replace(cfg, **subs) if subs else cfg
+    except ValueError as exc:
+        raise ValueError(f"{source} {', '.join(repr(t) for t in assignments)}: {exc}") from None
 
 
 # -- the task and the evaluation protocol ------------------------------------------------------------

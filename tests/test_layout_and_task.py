@@ -141,6 +141,13 @@ def test_scene_overrides_take_toml_values_in_the_fields_types_and_name_a_bad_one
         with pytest.raises(ValueError, match=match) as e:
             override_scene(base, [bad])
         assert repr(bad) in str(e.value)  # names the assignment
+    for order in (["robot.grasp_stiffness=0", "pose_error.grasp_tilt=0"],
+                  ["pose_error.grasp_tilt=0", "robot.grasp_stiffness=0"]):  # checked once, on the result
+        rigid = override_scene(base, order)
+        assert rigid.robot.grasp_stiffness == 0.0 and rigid.pose_error.grasp_tilt == 0.0
+    with pytest.raises(ValueError, match="needs a compliant grasp") as e:
+        override_scene(base, ["robot.grasp_stiffness=0"])
+    assert "'robot.grasp_stiffness=0'" in str(e.value)
     ap = argparse.ArgumentParser()
     add_scene_args(ap)
     assert scene_from_args(ap.parse_args([])) is None

@@ -35,7 +35,7 @@ from sidiff.diffusion import TRITON_PRECISIONS
 from sidiff.env import PegInHoleEnv
 from sidiff.machine import machine_name
 from sidiff.policies import make_policy, policy_schedule
-from sidiff.sim import GRAPH_MODES, resolve_fused
+from sidiff.sim import GRAPH_MODES, resolve_backend, resolve_fused
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -79,13 +79,14 @@ def main(argv: list[str] | None = None) -> None:
         fused = resolve_fused(args.fused, backend, args.device)
     except ValueError as exc:
         ap.error(str(exc))
-    if args.newton_fk and backend == "auto" and not cuda:
+    warp = resolve_backend(backend, args.device) == "warp"
+    if args.newton_fk and not warp:
         ap.error("--newton-fk needs MuJoCo Warp: a cuda --device, or --fused on the CPU")
     print(f"machine: {machine_name(args.device)}, torch {torch.__version__}, device {args.device}")
     print(f"policy: {args.policy or 'zero actions'}" + (f", one Triton kernel ({args.triton})" if args.triton else "")
           + (", fused controller and sensing (two Warp kernels a step)" if fused else ", the torch step")
           + ((", Newton's FK after each step" if args.newton_fk else ", Newton's FK skipped")
-             if cuda or backend == "warp" else ""))
+             if warp else ""))
     if scene is not None:
         print(f"scene: {scene_label(scene_info(args))}")
     print("| worlds | policy ticks/s | env-steps/s (1 ms) | CUDA graph | peak CUDA memory per world [kB] |")

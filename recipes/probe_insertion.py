@@ -249,11 +249,11 @@ def reach(scene, forces=(2.0, 4.0, 6.0), seconds: float = 1.5, press: float = 7.
         sim = make_sim("cuboid", num_envs=n, scene_cfg=scene)
         sim.reset(torch.tensor([[0.0, 0.03]] * n, dtype=torch.float64))
         p0, _ = sim.tcp_pose()
-        f = torch.zeros(n, 6, dtype=torch.float64)
+        f = torch.zeros(n, 6, dtype=p0.dtype)
         f[:, 2] = -press
         f[:, :2] = force * dirs
         for _ in range(round(seconds / sim.dt)):
-            sim.control_step(f.to(p0.dtype))
+            sim.control_step(f)
         p1, _ = sim.tcp_pose()
         travel = ((p1 - p0)[:, :2].to(torch.float64) * dirs).sum(dim=1) * 1e3
         rows.append({"lateral_force_N": force, **{f"travel {k} [mm]": round(float(t), 2)

@@ -51,15 +51,21 @@ def test_bad_band_and_short_nfft_are_named():
         mean_spectrum([], 0.01, 8)
 
 
-@pytest.mark.slow
-def test_probe_spectra_compares_the_wiggle_with_the_real_episodes(tmp_path):
-    """recipes/probe_insertion.py spectra: the wiggle teacher's insertions from aligned starts, one row per
-    signal with the real reference beside it, a figure and the JSON."""
+def _probe_insertion():
+    """recipes/probe_insertion.py as a module (registered in sys.modules: its dataclasses look it up)."""
     path = Path(__file__).resolve().parents[1] / "recipes" / "probe_insertion.py"
     spec = importlib.util.spec_from_file_location("recipe_probe_insertion", path)
     mod = importlib.util.module_from_spec(spec)
     sys.modules[spec.name] = mod
     spec.loader.exec_module(mod)
+    return mod
+
+
+@pytest.mark.slow
+def test_probe_spectra_compares_the_wiggle_with_the_real_episodes(tmp_path):
+    """recipes/probe_insertion.py spectra: the wiggle teacher's insertions from aligned starts, one row per
+    signal with the real reference beside it, a figure and the JSON."""
+    mod = _probe_insertion()
     out = mod.main(["spectra", "--methods", "insertion-teacher", "--distances", "0", "--max-time", "1.2",
                     "--out", str(tmp_path)])
     rows = {r["signal"]: r for r in out["spectra"]}
@@ -80,11 +86,7 @@ def test_probe_spectra_compares_the_wiggle_with_the_real_episodes(tmp_path):
 def test_probe_yaw_counts_successes_by_the_holes_yaw_for_each_torque(tmp_path):
     """recipes/probe_insertion.py yaw: one row per wiggle amplitude over the same aligned trials, the
     successes split into four |yaw| bins that hold every trial; a hole that does not turn is refused."""
-    path = Path(__file__).resolve().parents[1] / "recipes" / "probe_insertion.py"
-    spec = importlib.util.spec_from_file_location("recipe_probe_insertion_yaw", path)
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = mod
-    spec.loader.exec_module(mod)
+    mod = _probe_insertion()
     out = mod.main(["yaw", "--hole-yaw", "0.6", "--yaw-torques", "0", "5", "--trials", "3", "--max-time", "0.4",
                     "--out", str(tmp_path)])
     rows = out["yaw"]
@@ -105,11 +107,7 @@ def test_probe_reach_shows_the_joint_frictions_radial_stiffening(tmp_path):
     """recipes/probe_insertion.py reach: a 6 N lateral push on the pressed peg moves the hand sideways (y_B)
     more than three times as far as radially (x_B) with the arm joints' friction, and about equally far in
     every direction without it."""
-    path = Path(__file__).resolve().parents[1] / "recipes" / "probe_insertion.py"
-    spec = importlib.util.spec_from_file_location("recipe_probe_insertion_reach", path)
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = mod
-    spec.loader.exec_module(mod)
+    mod = _probe_insertion()
     (row,) = mod.main(["reach", "--lateral-forces", "6", "--out", str(tmp_path / "f")])["reach"]
     radial = max(row["travel +x_B [mm]"], row["travel -x_B [mm]"])
     sideways = min(row["travel +y_B [mm]"], row["travel -y_B [mm]"])

@@ -25,6 +25,7 @@ the CPU the same table lists torch's operators by CPU time.
 from __future__ import annotations
 
 import argparse
+import sys
 import time
 
 import torch
@@ -92,9 +93,11 @@ def main(argv: list[str] | None = None) -> None:
     print("| worlds | policy ticks/s | env-steps/s (1 ms) | CUDA graph | peak CUDA memory per world [kB] |")
     print("|---:|---:|---:|---|---:|")
     schedule = "two_stage" if args.policy is None else policy_schedule(args.policy)
+    t_run = time.perf_counter()
     for n in args.num_envs:
         if cuda:
             torch.cuda.reset_peak_memory_stats()
+        t_build = time.perf_counter()
         env = PegInHoleEnv(args.shape, num_envs=n, seed=0, device=args.device, schedule=schedule, graph=args.graph,
                            scene_cfg=scene, backend=backend, fused=fused, newton_fk=args.newton_fk)
         td = env.reset()
@@ -114,6 +117,7 @@ def main(argv: list[str] | None = None) -> None:
                 td = tick(td)
             sync()
             t = time.perf_counter()
+            t_setup = t - t_build
             for _ in range(args.ticks):
                 td = tick(td)
             sync()
@@ -122,6 +126,10 @@ def main(argv: list[str] | None = None) -> None:
         graph = getattr(env.sim, "graph_used", "off")
         mem = f"{torch.cuda.max_memory_allocated() / n / 1024:,.0f}" if cuda else "-"
         print(f"| {n} | {rate:,.1f} | {rate * env.decimation * n:,.0f} | {graph} | {mem} |", flush=True)
+        # to stderr, so the table stays one block: where a slow run's time went (build, compile and capture
+        # against the timed ticks), seconds since the bench began
+        print(f"  {n} worlds: build, reset and 5 warm-up ticks {t_setup:.1f} s; row done "
+              f"{time.perf_counter() - t_run:.1f} s into the run", file=sys.stderr, flush=True)
         if split:
             print(f"  {n} worlds, per tick with a sync between: policy {split[0]:.2f} ms, env step and resets "
                   f"{split[1]:.2f} ms", flush=True)
@@ -131,6 +139,8 @@ def main(argv: list[str] | None = None) -> None:
         del env
         if cuda:
             torch.cuda.empty_cache()
+    print(f"  all rows done {time.perf_counter() - t_run:.1f} s into the run (what a caller's wall adds is the "
+          "import and the process's exit)", file=sys.stderr, flush=True)
 
 
 def _split_ticks(policy, env, td, ticks: int, sync) -> tuple[float, float]:

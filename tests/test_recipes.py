@@ -2,6 +2,7 @@
 
 import importlib.util
 import json
+import re
 import sys
 import time
 from pathlib import Path
@@ -308,7 +309,10 @@ def test_bench_env_runs_a_policy_in_the_loop(capsys):
     and prints a positive rate for it."""
     tiny = Path(__file__).resolve().parent / "data" / "tiny_fc"
     _load("bench_env").main(["--num-envs", "2", "--ticks", "3", "--policy", str(tiny)])
-    out = capsys.readouterr().out
+    captured = capsys.readouterr()
+    out = captured.out
+    setup = re.search(r"2 worlds: build, reset and 5 warm-up ticks ([0-9.]+) s; row done ([0-9.]+) s", captured.err)
+    assert setup and 0 < float(setup[1]) <= float(setup[2])  # where a slow run's time went, on stderr
     assert f"policy: {tiny}" in out
     row = next(line for line in out.splitlines() if line.startswith("| 2 |"))
     cells = [c.strip() for c in row.strip("|").split("|")]

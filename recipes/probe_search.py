@@ -265,6 +265,8 @@ def crossing(shape: str, radius: float, speed: float = 0.015, clearance: float |
     f_ff[:, 2] = -press
     deepest = torch.full((n,), -math.inf, dtype=f64)
     passed: list[tuple[float, float, float] | None] = [None] * n
+    tilt_at: list[tuple[float, float] | None] = [None] * n  # the peg's tilt in the grasp there [rad]
+    tilt_dofs = _grasp_tilt_columns(sim)
     u_prev = None
     steps = round(2.0 * run_up / speed / sim.dt)
     for k in range(steps):
@@ -276,20 +278,35 @@ def crossing(shape: str, radius: float, speed: float = 0.015, clearance: float |
         depth = -tip[:, 2]
         u = (tip[:, :2] * tang).sum(dim=1)
         if u_prev is not None:
-            for i in torch.nonzero((u_prev < 0) & (u >= 0)).flatten().tolist():
-                if passed[i] is None:
-                    passed[i] = (float(u[i] - u_prev[i]) / sim.dt, float(depth[i]), float(tip[i, :2].norm()))
+            crossed = [i for i in torch.nonzero((u_prev < 0) & (u >= 0)).flatten().tolist() if passed[i] is None]
+            if crossed and tilt_dofs is not None:
+                q = sim.qpos()
+            for i in crossed:
+                passed[i] = (float(u[i] - u_prev[i]) / sim.dt, float(depth[i]), float(tip[i, :2].norm()))
+                if tilt_dofs is not None:
+                    tilt_at[i] = (float(q[i, tilt_dofs[0]]), float(q[i, tilt_dofs[1]]))
         u_prev = u
         deepest = torch.maximum(deepest, depth)
     rows = []
     for i, (name, _, sign, _) in enumerate(cases):
         v, z, r = passed[i] if passed[i] is not None else (None, None, None)
+        tx, ty = tilt_at[i] if tilt_at[i] is not None else (None, None)
         rows.append({"side": name, "tangent": "+" if sign > 0 else "-", "radius_mm": round(1e3 * radius, 3),
                      "speed_mm_s": None if v is None else round(1e3 * v, 1),
                      "depth_mm": None if z is None else round(1e3 * z, 2),
                      "r_mm": None if r is None else round(1e3 * r, 2),
+                     "grasp_tilt_deg": None if tx is None else [round(math.degrees(tx), 3), round(math.degrees(ty), 3)],
                      "deepest_mm": round(1e3 * float(deepest[i]), 2), "caught": bool(deepest[i] >= switch)})
     return rows
+
+
+def _grasp_tilt_columns(sim) -> tuple[int, int] | None:
+    """Columns of :meth:`PegInHoleSim.qpos` that hold the peg's tilt in the grasp about x_TCP and y_TCP (the
+    last two with a compliant grasp), or None for a rigid grasp."""
+    if sim.cfg.robot.grasp_stiffness <= 0.0:
+        return None
+    nq = sim.qpos().shape[1]
+    return nq - 2, nq - 1
 
 
 def _mm(v: float | None) -> float | None:
@@ -432,12 +449,14 @@ def _crossing_main(args: argparse.Namespace) -> dict:
         rows += crossing(args.shape, radius * 1e-3, args.crossing_speed * 1e-3, args.clearance, scene)
     print(f"\ncrossings at {args.crossing_speed:g} mm/s (tangent stiff, radial free, 7 N press)")
     print("| radius [mm] | side | tangent | speed at the line's closest point [mm/s] | depth there [mm] "
-          "| r there [mm] | deepest [mm] | caught |")
-    print("|---:|---|---|---:|---:|---:|---:|---|")
+          "| r there [mm] | peg's tilt in the grasp there, about x_TCP / y_TCP [deg] | deepest [mm] | caught |")
+    print("|---:|---|---|---:|---:|---:|---|---:|---|")
     for r in rows:
-        cells = [r["speed_mm_s"], r["depth_mm"], r["r_mm"], r["deepest_mm"]]
+        cells = [r["speed_mm_s"], r["depth_mm"], r["r_mm"]]
+        tilt = "-" if r["grasp_tilt_deg"] is None else " / ".join(f"{t:.3f}" for t in r["grasp_tilt_deg"])
         print(f"| {r['radius_mm']:g} | {r['side']} | {r['tangent']} | "
-              + " | ".join("-" if c is None else f"{c:g}" for c in cells) + f" | {'yes' if r['caught'] else 'no'} |")
+              + " | ".join("-" if c is None else f"{c:g}" for c in cells)
+              + f" | {tilt} | {r['deepest_mm']:g} | {'yes' if r['caught'] else 'no'} |")
     result = {"shape": args.shape, "speed_mm_s": args.crossing_speed, "descent_friction": fric, "crossings": rows}
     _save(args.out, result, "results")
     return result

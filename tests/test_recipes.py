@@ -415,6 +415,9 @@ def test_probe_search_crossing_shows_the_joints_holding_the_x_sides_descent(tmp_
     depth_y = [r["depth_mm"] for r in rows if "y" in r["side"]]
     assert min(depth_y) > max(depth_x) > 0.5
     assert all(r["caught"] for r in rows if "y" in r["side"])
+    # the peg's tilt in the compliant grasp where it passes: two angles, well under a degree
+    assert all(len(r["grasp_tilt_deg"]) == 2 and max(map(abs, r["grasp_tilt_deg"])) < 1.0 for r in rows)
+    assert "peg's tilt in the grasp there" in out
     assert json.loads((tmp_path / "probe_search.json").read_text())["crossings"] == rows
     with pytest.raises(ValueError, match="radii >= 0"):
         probe.main(["--crossing", "-1.0"])

@@ -199,6 +199,13 @@ def test_joint_friction_is_felt_by_the_arm_but_not_by_the_wrist_sensor():
     with pytest.raises(ValueError, match=r"pose_error.grasp_tilt = 0.8 deg needs a compliant grasp.*got 0.0"):
         SceneConfig(robot=RobotConfig(grasp_stiffness=0.0), pose_error=PoseErrorConfig(grasp_tilt=0.8))
     assert SceneConfig(robot=RobotConfig(grasp_stiffness=0.0), pose_error=PoseErrorConfig(hole_yaw=0.3))
+    # a tilt spring the 1 ms step cannot integrate (1,000 N m/rad on 1e-4 kg m^2: omega * dt = 3.2; the peg then
+    # flew off in probe_search's crossings) is refused with the fix; the same spring on 4e-4 kg m^2 builds
+    with pytest.raises(ValueError, match=r"robot.grasp_stiffness = 1000.0 N m/rad .* 3162 rad/s.* at least 0.0005"):
+        SceneConfig(robot=RobotConfig(grasp_stiffness=1000.0, grasp_armature=1.0e-4))
+    with pytest.raises(ValueError, match="grasp_armature = 0.0"):
+        SceneConfig(robot=RobotConfig(grasp_stiffness=10.0, grasp_armature=0.0))
+    assert SceneConfig(robot=RobotConfig(grasp_stiffness=1000.0, grasp_armature=4.0e-4))
 
 
 def test_joint_damping_slows_the_arm_and_is_not_an_external_wrench():

@@ -191,14 +191,10 @@ def cartesian_dynamics(shape: str, clearance: float | None = None,
     return rows
 
 
-#: The sides of the hole a crossing passes on (the peg's offset from the hole axis, in B) and, for each, the
-#: two tangents it crosses along (perpendicular to the offset).
-CROSSING_SIDES = AXIS_DIRECTIONS
-
-
 def _crossings() -> list[tuple[str, tuple[float, float], int, tuple[float, float]]]:
-    """(side, offset direction, tangent sign, tangent direction) of the 8 crossings, in B's x-y."""
-    return [(name, (sx, sy), sg, (-sy * sg, sx * sg)) for name, (sx, sy) in CROSSING_SIDES.items() for sg in (1, -1)]
+    """(side, offset direction, tangent sign, tangent direction) of the 8 crossings, in B's x-y: each side of
+    the hole (the peg's offset from its axis, :data:`AXIS_DIRECTIONS`) with the two tangents perpendicular to it."""
+    return [(name, (sx, sy), sg, (-sy * sg, sx * sg)) for name, (sx, sy) in AXIS_DIRECTIONS.items() for sg in (1, -1)]
 
 
 def descent_friction(shape: str, clearance: float | None = None, scene_cfg: SceneConfig | None = None,
@@ -266,7 +262,7 @@ def crossing(shape: str, radius: float, speed: float = 0.015, clearance: float |
     deepest = torch.full((n,), -math.inf, dtype=f64)
     passed: list[tuple[float, float, float] | None] = [None] * n
     tilt_at: list[tuple[float, float] | None] = [None] * n  # the peg's tilt in the grasp there [rad]
-    tilt_dofs = _grasp_tilt_columns(sim)
+    compliant = sim.cfg.robot.grasp_stiffness > 0.0  # then qpos ends with the tilt about x_TCP, y_TCP
     u_prev = None
     steps = round(2.0 * run_up / speed / sim.dt)
     for k in range(steps):
@@ -279,12 +275,11 @@ def crossing(shape: str, radius: float, speed: float = 0.015, clearance: float |
         u = (tip[:, :2] * tang).sum(dim=1)
         if u_prev is not None:
             crossed = [i for i in torch.nonzero((u_prev < 0) & (u >= 0)).flatten().tolist() if passed[i] is None]
-            if crossed and tilt_dofs is not None:
-                q = sim.qpos()
+            q = sim.qpos() if crossed and compliant else None
             for i in crossed:
                 passed[i] = (float(u[i] - u_prev[i]) / sim.dt, float(depth[i]), float(tip[i, :2].norm()))
-                if tilt_dofs is not None:
-                    tilt_at[i] = (float(q[i, tilt_dofs[0]]), float(q[i, tilt_dofs[1]]))
+                if q is not None:
+                    tilt_at[i] = (float(q[i, -2]), float(q[i, -1]))
         u_prev = u
         deepest = torch.maximum(deepest, depth)
     rows = []
@@ -298,15 +293,6 @@ def crossing(shape: str, radius: float, speed: float = 0.015, clearance: float |
                      "grasp_tilt_deg": None if tx is None else [round(math.degrees(tx), 3), round(math.degrees(ty), 3)],
                      "deepest_mm": round(1e3 * float(deepest[i]), 2), "caught": bool(deepest[i] >= switch)})
     return rows
-
-
-def _grasp_tilt_columns(sim) -> tuple[int, int] | None:
-    """Columns of :meth:`PegInHoleSim.qpos` that hold the peg's tilt in the grasp about x_TCP and y_TCP (the
-    last two with a compliant grasp), or None for a rigid grasp."""
-    if sim.cfg.robot.grasp_stiffness <= 0.0:
-        return None
-    nq = sim.qpos().shape[1]
-    return nq - 2, nq - 1
 
 
 def _mm(v: float | None) -> float | None:
@@ -394,7 +380,7 @@ def main(argv: list[str] | None = None) -> dict:
     print("| side of the hole at r_min (the pass runs across it) | trials | solved | fly-overs | median r_min [mm] "
           "| median depth there [mm] | median speed there [mm/s] |")
     print("|---|---:|---:|---:|---:|---:|---:|")
-    for side in CROSSING_SIDES:
+    for side in AXIS_DIRECTIONS:
         g = [r for r in rows if r["side_at_r_min"] == side]
         if g:
             fly = sum(r["stage"] == "search" and r["capture_entries"] > 0 for r in g)

@@ -305,9 +305,10 @@ class SceneConfig:
         k, arm, dt = self.robot.grasp_stiffness, self.robot.grasp_armature, self.controller.dt
         # the tilt springs are integrated explicitly: a spring on the armature alone (the peg's own inertia only
         # lowers the frequency) must stay below omega * dt = 2, where the step diverges (docs/physics.md)
-        if k > 0 and (arm <= 0 or math.sqrt(k / arm) * dt >= 2.0):
+        omega = math.sqrt(k / arm) if arm > 0 else math.inf
+        if k > 0 and omega * dt >= 2.0:
             raise ValueError(f"robot.grasp_stiffness = {k} N m/rad on robot.grasp_armature = {arm} kg m^2 is a tilt "
-                             f"spring of {math.sqrt(k / arm) if arm > 0 else math.inf:.0f} rad/s, which the "
+                             f"spring of {omega:.0f} rad/s, which the "
                              f"controller.dt = {dt} s step cannot integrate (omega * dt >= 2): raise "
                              f"robot.grasp_armature to at least {k * dt * dt / 2:.3g} or lower the stiffness")
 
